@@ -1,0 +1,44 @@
+# Every target creates .venv on first use (pinned versions) and reuses it after.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+OUT ?= out
+
+.PHONY: demo test test-fast extension bench bench-bake bench-fit bench-live bench-scale venv clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements.txt requirements-dev.txt
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements-dev.txt
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	./pvrt run phantom -o $(OUT)/demo.blend
+
+test: $(STAMP)
+	$(PY) -m pytest tests -q
+
+test-fast: $(STAMP)
+	$(PY) -m pytest tests -q -m "not slow"
+
+extension: $(STAMP)
+	$(PY) tools/build_extension.py --out dist
+
+bench-bake: $(STAMP)
+	$(PY) benchmarks/bench_bake.py
+
+bench-fit: $(STAMP)
+	$(PY) benchmarks/bench_fit.py
+
+bench-live: $(STAMP)
+	$(PY) benchmarks/bench_live.py
+
+bench-scale: $(STAMP)
+	$(PY) benchmarks/bench_scale.py
+
+bench: bench-bake bench-fit bench-live
+
+clean:
+	rm -rf $(OUT) dist build .pytest_cache

@@ -1,0 +1,1 @@
+"""The PVRT pipeline. Modules documented as numpy-only never import bpy."""

@@ -1,0 +1,12 @@
+"""Entry point of ./pvrt: run the CLI with the repository loaded as ``pvrt``."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import load_pvrt  # noqa: E402
+
+load_pvrt.load()
+from pvrt.addon import cli  # noqa: E402
+
+sys.exit(cli.main(sys.argv[1:]))
