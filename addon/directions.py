@@ -1,0 +1,72 @@
+"""View directions: Fibonacci spheres, a held-out set, and which directions a vertex faces.
+
+All numpy. A direction points from the surface towards the viewer (see ARCHITECTURE.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
+
+#: Directions with ``n . d`` above this are baked: slightly negative so that silhouettes and
+#: perspective views (which see a vertex from up to a few degrees behind its tangent plane)
+#: still have data.
+DEFAULT_MARGIN = -0.1
+
+
+def fibonacci_sphere(n: int, offset: float = 0.5) -> np.ndarray:
+    """``n`` nearly uniform unit vectors, shape (n, 3), float64.
+
+    ``offset`` in (0, 1) shifts the spiral; 0.5 is the usual choice.
+    """
+    if n < 1:
+        raise ValueError("need at least one direction")
+    i = np.arange(n, dtype=np.float64) + offset
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, 1.0))
+    phi = GOLDEN_ANGLE * np.arange(n)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def random_rotation(seed: int) -> np.ndarray:
+    """A uniformly random 3x3 rotation (QR of a Gaussian matrix), deterministic in ``seed``."""
+    q, r = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] = -q[:, 0]
+    return q
+
+
+def heldout_directions(n: int, seed: int = 1234) -> np.ndarray:
+    """A held-out set of ``n`` directions, never used for fitting.
+
+    A randomly rotated Fibonacci sphere: as uniform as the training set, but its points fall
+    between the training directions rather than on them.
+    """
+    return fibonacci_sphere(n) @ random_rotation(seed).T
+
+
+def faced_mask(normals: np.ndarray, directions: np.ndarray,
+               margin: float = DEFAULT_MARGIN) -> np.ndarray:
+    """Which (vertex, direction) pairs are baked: ``n . d > margin``.
+
+    Parameters
+    ----------
+    normals : (V, 3) outward unit normals
+    directions : (D, 3) unit directions
+    Returns
+    -------
+    (V, D) bool
+    """
+    return (np.asarray(normals, np.float64) @ np.asarray(directions, np.float64).T) > margin
+
+
+def nearest_direction_spacing(directions: np.ndarray) -> float:
+    """Median angle in radians between a direction and its nearest neighbour."""
+    d = np.asarray(directions, np.float64)
+    if len(d) > 4096:
+        d = d[np.random.default_rng(0).choice(len(d), 4096, replace=False)]
+    cos = d @ d.T
+    np.fill_diagonal(cos, -1.0)
+    return float(np.median(np.arccos(np.clip(cos.max(axis=1), -1, 1))))
