@@ -1,0 +1,128 @@
+"""The isosurface that bounds what the transfer function makes visible (numpy + scikit-image).
+
+Only what a scene needs: specks below a voxel count are dropped, cavities that no ray from
+outside can reach are filled before extraction, and a vertex budget is met by extracting from
+a resampled volume, which keeps the silhouette.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from skimage import measure
+
+from .volume import Volume
+
+
+@dataclass
+class Surface:
+    """A triangle mesh in Blender world coordinates.
+
+    Attributes
+    ----------
+    vertices : (N, 3) float32
+    normals : (N, 3) float32, unit, pointing out of the visible region
+    faces : (F, 3) int32
+    stats : dict  counts before and after each reduction step
+    """
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+class SurfaceError(ValueError):
+    """The requested isosurface is empty or cannot be built."""
+
+
+def _keep_reachable(mask: np.ndarray, min_voxels: int) -> tuple[np.ndarray, int, int]:
+    """Drop components under ``min_voxels``, fill enclosed cavities. Returns mask, counts."""
+    labels, n = ndimage.label(mask)
+    sizes = np.bincount(labels.ravel())[1:]
+    keep = np.flatnonzero(sizes >= max(min_voxels, 1)) + 1
+    kept = np.isin(labels, keep)
+    filled = ndimage.binary_fill_holes(kept)
+    return filled, int(n - len(keep)), int(np.count_nonzero(filled & ~kept))
+
+
+def _march(data, iso, spacing):
+    """Marching cubes on ``data`` padded with a border below ``iso`` (closed surfaces)."""
+    low = min(float(data.min()), iso) - 1.0
+    padded = np.pad(data, 1, constant_values=low)
+    verts, faces, normals, _ = measure.marching_cubes(
+        padded, level=iso, spacing=tuple(spacing), gradient_direction="descent",
+        allow_degenerate=False)
+    return verts - np.asarray(spacing), faces, normals
+
+
+def _vertex_normals(verts, faces):
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    vn = np.zeros_like(verts)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn / np.where(norm > 0, norm, 1.0)
+
+
+def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int = 27,
+                       max_vertices: int | None = None) -> Surface:
+    """Extract the outer isosurface of ``volume`` at ``iso``, in Blender world coordinates.
+
+    Parameters
+    ----------
+    volume : Volume
+    iso : float  level in the volume's units; the visible region is ``data >= iso``
+    min_component_voxels : int  components with fewer visible voxels are dropped
+    max_vertices : int, optional  decimate to at most this many vertices
+    """
+    data = volume.data
+    lo, hi = volume.value_range
+    if not lo < iso < hi:
+        raise SurfaceError(f"iso value {iso:g} lies outside the volume's range ({lo:g}, {hi:g}): "
+                           "the isosurface would be empty")
+    mask, specks, cavity_voxels = _keep_reachable(data >= iso, min_component_voxels)
+    if not mask.any():
+        raise SurfaceError(f"no component of at least {min_component_voxels} voxels above {iso:g}")
+    # Cavity voxels are raised above iso and speck voxels lowered, so that marching cubes sees
+    # only the reachable boundary while edges that cross it keep their true interpolation.
+    work = np.where(mask & (data < iso), hi, np.where(~mask & (data >= iso), lo, data))
+    verts, faces, grad_normals = _march(work, iso, volume.spacing)
+    stats = {"vertices_full": int(len(verts)), "specks_removed": specks,
+             "cavity_voxels_filled": cavity_voxels}
+    if max_vertices is not None and len(verts) > max_vertices:
+        verts, faces, grad_normals = _decimate(work, iso, volume.spacing, max_vertices,
+                                               len(verts))
+    world = volume.world_matrix()
+    index = verts / volume.spacing
+    wverts = index @ world[:3, :3].T + world[:3, 3]
+    normals = _vertex_normals(wverts, faces)
+    # Orient the winding so that face normals agree with the gradient (outward) normals.
+    grad_world = (grad_normals / volume.spacing) @ np.linalg.inv(world[:3, :3])
+    if np.sum(normals * grad_world) < 0:
+        faces = faces[:, ::-1]
+        normals = -normals
+    stats["vertices"] = int(len(wverts))
+    stats["faces"] = int(len(faces))
+    return Surface(wverts.astype(np.float32), normals.astype(np.float32),
+                   np.ascontiguousarray(faces, dtype=np.int32), stats)
+
+
+def _decimate(work, iso, spacing, max_vertices, full_count):
+    """Extract from a resampled volume until the vertex count fits the budget.
+
+    Vertex counts scale with the square of the linear resampling factor.
+    """
+    factor = np.sqrt(max_vertices / full_count)
+    for _ in range(12):
+        small = ndimage.zoom(work, factor, order=1, grid_mode=True, mode="nearest")
+        step = np.asarray(spacing) * np.array(work.shape) / np.array(small.shape)
+        verts, faces, grad_normals = _march(small, iso, step)
+        if len(verts) <= max_vertices and len(verts) > 0:
+            # marching cubes on the grid of voxel centres of ``small``: map to original mm
+            verts = (verts + 0.5 * step) - 0.5 * np.asarray(spacing)
+            return verts, faces, grad_normals
+        factor *= 0.97 * np.sqrt(max_vertices / max(len(verts), 1))
+    raise SurfaceError(f"could not decimate to {max_vertices} vertices")

@@ -1,0 +1,103 @@
+"""Blender objects of the pipeline: the volume (a real OpenVDB grid) and the surface mesh."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from .isosurface import Surface
+from .transfer import TransferFunction
+from .volume import Volume
+from ..shaders.volume_material import GRID_NAME, build_volume_material
+
+VOLUME_NAME = "PVRT Volume"
+SURFACE_NAME = "PVRT Surface"
+
+
+def openvdb():
+    """The openvdb module that Blender bundles (hidden from sys.path until exposed)."""
+    bpy.utils.expose_bundled_modules()
+    import openvdb as vdb
+
+    return vdb
+
+
+def write_vdb(volume: Volume, path: str | os.PathLike) -> Path:
+    """Write ``volume`` as a float grid ``density`` whose transform maps index to world."""
+    vdb = openvdb()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    grid = vdb.FloatGrid(float(volume.data.min()))
+    grid.copyFromArray(volume.data)
+    grid.transform = vdb.createLinearTransform(volume.world_matrix().T.tolist())
+    grid.name = GRID_NAME
+    tmp = path.with_suffix(".vdb.part")
+    vdb.write(str(tmp), grids=[grid])
+    os.replace(tmp, path)
+    return path
+
+
+def create_volume_object(volume: Volume, tf: TransferFunction, vdb_path,
+                         name: str = VOLUME_NAME) -> bpy.types.Object:
+    """A Volume object showing ``volume`` through ``tf`` (writes the .vdb first)."""
+    path = write_vdb(volume, vdb_path)
+    data = bpy.data.volumes.new(name)
+    data.filepath = bpy.path.relpath(str(path)) if bpy.data.filepath else str(path)
+    obj = bpy.data.objects.new(name, data)
+    data.materials.append(build_volume_material(tf, name))
+    obj["pvrt_role"] = "volume"
+    obj["pvrt_source"] = volume.source
+    obj["pvrt_scene_scale"] = volume.scene_scale
+    obj["pvrt_preset"] = tf.name
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def create_surface_object(surface: Surface, name: str = SURFACE_NAME) -> bpy.types.Object:
+    """A mesh object with the isosurface, its outward normals as attribute ``pvrt_normal``."""
+    mesh = bpy.data.meshes.new(name)
+    nv, nf = len(surface.vertices), len(surface.faces)
+    mesh.vertices.add(nv)
+    mesh.vertices.foreach_set("co", surface.vertices.astype(np.float32).ravel())
+    mesh.loops.add(3 * nf)
+    mesh.loops.foreach_set("vertex_index", surface.faces.astype(np.int32).ravel())
+    mesh.polygons.add(nf)
+    mesh.polygons.foreach_set("loop_start", np.arange(0, 3 * nf, 3, dtype=np.int32))
+    mesh.polygons.foreach_set("use_smooth", np.ones(nf, dtype=bool))
+    mesh.update(calc_edges=True)
+    mesh.validate(clean_customdata=False)
+    attr = mesh.attributes.new("pvrt_normal", "FLOAT_VECTOR", "POINT")
+    attr.data.foreach_set("vector", surface.normals.astype(np.float32).ravel())
+    obj = bpy.data.objects.new(name, mesh)
+    obj["pvrt_role"] = "surface"
+    for key, value in surface.stats.items():
+        obj[f"pvrt_{key}"] = value
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def find_object(role: str, scene=None) -> bpy.types.Object | None:
+    """The scene's object with ``pvrt_role == role``, if any."""
+    scene = scene or bpy.context.scene
+    for obj in scene.objects:
+        if obj.get("pvrt_role") == role:
+            return obj
+    return None
+
+
+def surface_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
+    """World-space vertex positions and outward unit normals, each (N, 3) float64."""
+    mesh = obj.data
+    n = len(mesh.vertices)
+    co = np.empty(3 * n, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    nrm = np.empty(3 * n, np.float32)
+    mesh.attributes["pvrt_normal"].data.foreach_get("vector", nrm)
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    pos = co.reshape(n, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    nw = nrm.reshape(n, 3).astype(np.float64) @ np.linalg.inv(m[:3, :3])
+    nw /= np.linalg.norm(nw, axis=1, keepdims=True).clip(1e-12)
+    return pos, nw

@@ -1,0 +1,1 @@
+"""Node-tree builders (volume and display materials) and the OSL bake camera."""
