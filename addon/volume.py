@@ -93,7 +93,7 @@ def phantom(n: int = 48, spacing=(1.0, 1.0, 1.0)) -> Volume:
     t = (np.arange(n, dtype=np.float64) + 0.5) / n * 2 - 1
     x, y, z = np.meshgrid(t, t, t, indexing="ij")
     r = np.sqrt(x * x + y * y + z * z)
-    field_ = 0.55 * np.exp(-((r - 0.62) / 0.09) ** 2)  # shell
+    field_ = 0.32 * np.exp(-((r - 0.62) / 0.09) ** 2)  # shell
     for cx, cy, cz, w, a in [(0.3, 0.0, 0.0, 0.22, 1.0), (-0.25, 0.25, 0.1, 0.18, 0.9),
                              (-0.1, -0.3, -0.2, 0.15, 0.8)]:
         field_ += a * np.exp(-((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2) / (2 * w * w))

@@ -1,1 +1,69 @@
-CLASSES = ()
+"""Import volume: the first step of the sidebar."""
+
+import tempfile
+from pathlib import Path
+
+import bpy
+from bpy_extras.io_utils import ImportHelper
+
+from ..addon import pipeline
+
+FILE_FILTER = "*.raw;*.npy;*.nii;*.nii.gz;*.nrrd;*.nhdr;*.mha;*.mhd;*.tif;*.tiff;*.dcm"
+
+
+def _vdb_path(source: str) -> Path:
+    stem = Path(source.rstrip("/")).name.split(".")[0] or "volume"
+    if bpy.data.filepath:
+        return pipeline.cache_dir_for(bpy.data.filepath) / f"{stem}.vdb"
+    return Path(tempfile.mkdtemp(prefix="pvrt-")) / f"{stem}.vdb"
+
+
+def run_import(context, source: str, props) -> pipeline.Imported:
+    """Import ``source`` with the sidebar's settings (shared by the operator and tests)."""
+    vol = pipeline.load_volume(source)
+    return pipeline.import_volume(
+        vol, preset=None if props.preset == "AUTO" else props.preset,
+        iso=props.iso if props.use_iso else None,
+        max_vertices=props.max_vertices or None,
+        min_component_voxels=props.min_component_voxels, vdb_path=_vdb_path(source))
+
+
+class PVRT_OT_import_volume(bpy.types.Operator, ImportHelper):
+    """Import a CT, MR or density scan and extract the isosurface the bake will colour"""
+
+    bl_idname = "pvrt.import_volume"
+    bl_label = "Import Volume"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filter_glob: bpy.props.StringProperty(default=FILE_FILTER, options={"HIDDEN"})
+    directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN"})
+    use_phantom: bpy.props.BoolProperty(name="Built-in Phantom", default=False,
+                                        description="Import the analytic phantom instead")
+
+    def invoke(self, context, event):
+        if self.use_phantom:
+            return self.execute(context)
+        return ImportHelper.invoke(self, context, event)
+
+    def execute(self, context):
+        source = "phantom" if self.use_phantom else self.filepath
+        if not self.use_phantom and not self.filepath and self.directory:
+            source = self.directory  # a DICOM folder
+        if not self.use_phantom and Path(source).is_file() and source.endswith(".dcm"):
+            source = str(Path(source).parent)
+        try:
+            imported = run_import(context, source, context.scene.pvrt)
+        except (ValueError, OSError) as exc:
+            self.report({"ERROR"}, " ".join(str(exc).split()))
+            return {"CANCELLED"}
+        for obj in context.selected_objects:
+            obj.select_set(False)
+        imported.surface_object.select_set(True)
+        context.view_layer.objects.active = imported.surface_object
+        stats = imported.stats
+        self.report({"INFO"}, f"Isosurface at {imported.iso:g}: {stats['vertices']} vertices "
+                              f"(from {stats['vertices_full']})")
+        return {"FINISHED"}
+
+
+CLASSES = (PVRT_OT_import_volume,)

@@ -28,7 +28,8 @@ def _set_ramp(ramp, tf: TransferFunction):
 def build_volume_material(tf: TransferFunction, name: str = "PVRT Volume") -> bpy.types.Material:
     """A new material whose volume output renders ``tf`` over grid ``density``."""
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):  # 5.0 gives every material a node tree
+        mat.use_nodes = True
     nt = mat.node_tree
     nt.nodes.clear()
     n = nt.nodes.new

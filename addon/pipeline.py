@@ -1,0 +1,65 @@
+"""The pipeline steps that both front ends (sidebar and CLI) call."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import bpy
+
+from . import isosurface, scene, transfer, volume as volume_mod
+
+PHANTOM_PREFIX = "phantom"
+
+
+def cache_dir_for(blend_path: str | Path) -> Path:
+    """The folder next to a .blend that holds its volume, bake and fit data."""
+    blend_path = Path(blend_path)
+    return blend_path.with_name(blend_path.stem + "_pvrt")
+
+
+def load_volume(source: str, **raw_options) -> volume_mod.Volume:
+    """Read a file or folder, or make the built-in phantom (``phantom`` or ``phantom:N``)."""
+    if source == PHANTOM_PREFIX or source.startswith(PHANTOM_PREFIX + ":"):
+        size = int(source.split(":", 1)[1]) if ":" in source else 48
+        return volume_mod.phantom(size)
+    from . import readers
+
+    return readers.read_volume(source, **raw_options)
+
+
+@dataclass
+class Imported:
+    volume_object: bpy.types.Object
+    surface_object: bpy.types.Object
+    iso: float
+    stats: dict
+
+
+def import_volume(vol: volume_mod.Volume, *, preset: str | None, iso: float | None,
+                  max_vertices: int | None, min_component_voxels: int,
+                  vdb_path: str | Path) -> Imported:
+    """Build the volume object and its isosurface mesh in the current scene.
+
+    Everything that can fail (TF, isosurface) runs before anything is created, so a bad input
+    leaves neither Blender data nor files behind.
+    """
+    tf = transfer.preset_for(vol, preset)
+    level = tf.lowest_visible_value() if iso is None else float(iso)
+    surface = isosurface.extract_isosurface(vol, level, min_component_voxels=min_component_voxels,
+                                            max_vertices=max_vertices)
+    vdb_path = Path(vdb_path)
+    created_dir = not vdb_path.parent.exists()
+    try:
+        vol_obj = scene.create_volume_object(vol, tf, vdb_path)
+    except Exception:
+        if created_dir:
+            shutil.rmtree(vdb_path.parent, ignore_errors=True)
+        raise
+    surf_obj = scene.create_surface_object(surface)
+    surf_obj["pvrt_iso"] = level
+    surf_obj["pvrt_preset"] = tf.name
+    surf_obj["pvrt_source"] = vol.source
+    surf_obj["pvrt_scene_scale"] = vol.scene_scale
+    return Imported(vol_obj, surf_obj, level, dict(surface.stats))

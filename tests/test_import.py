@@ -1,0 +1,82 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import bpy
+import pytest
+
+from pvrt.addon import cli, scene
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _datablock_counts():
+    return (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.volumes),
+            len(bpy.data.materials))
+
+
+def test_import_operator_builds_volume_and_surface():
+    result = bpy.ops.pvrt.import_volume(use_phantom=True)
+    assert result == {"FINISHED"}
+    vol = scene.find_object("volume")
+    surf = scene.find_object("surface")
+    assert vol.type == "VOLUME" and surf.type == "MESH"
+    assert len(surf.data.vertices) == surf["pvrt_vertices"] > 100
+    assert vol.data.materials[0].node_tree.nodes.get("Transfer Function") is not None
+    vol.data.grids.load()
+    assert vol.data.grids[0].name == "density"
+
+
+def test_import_operator_bad_file_creates_nothing(tmp_path):
+    before = _datablock_counts()
+    with pytest.raises(RuntimeError, match="missing.nii"):
+        bpy.ops.pvrt.import_volume(filepath=str(tmp_path / "missing.nii"))
+    assert _datablock_counts() == before
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_import_operator_unreachable_iso_creates_nothing():
+    bpy.context.scene.pvrt.use_iso = True
+    bpy.context.scene.pvrt.iso = 1e6
+    before = _datablock_counts()
+    with pytest.raises(RuntimeError, match="outside the volume's range"):
+        bpy.ops.pvrt.import_volume(use_phantom=True)
+    assert _datablock_counts() == before
+
+
+def test_import_operator_is_undoable():
+    assert "UNDO" in bpy.types.PVRT_OT_import_volume.bl_options
+
+
+def test_cli_import_writes_a_blend_that_reopens(tmp_path, capsys):
+    out = tmp_path / "demo.blend"
+    assert cli.main(["import", "phantom:24", "-o", str(out), "--max-vertices", "800"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["vertices"] <= 800 < summary["vertices_full"]
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    vol = scene.find_object("volume")
+    assert vol.data.filepath.startswith("//")
+    vol.data.grids.load()
+    assert vol.data.grids.is_loaded
+    assert len(scene.find_object("surface").data.vertices) == summary["vertices"]
+
+
+def test_cli_bad_input_exits_2_with_one_line(tmp_path):
+    out = tmp_path / "x.blend"
+    proc = subprocess.run([str(ROOT / "pvrt"), "import", str(tmp_path / "nope.raw"), "-o",
+                           str(out)], capture_output=True, text=True)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "nope.raw" in lines[0]
+    assert not out.exists() and not (tmp_path / "x_pvrt").exists()
+
+
+def test_register_unregister_leaves_nothing_behind():
+    import pvrt
+
+    for _ in range(100):
+        pvrt.unregister()
+        pvrt.register()
+    assert hasattr(bpy.types, "PVRT_OT_import_volume")
+    assert hasattr(bpy.types.Scene, "pvrt")

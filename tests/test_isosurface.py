@@ -1,0 +1,103 @@
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from pvrt.addon import isosurface, transfer, volume
+
+
+def _sample(vol, points):
+    inv = np.linalg.inv(vol.world_matrix())
+    idx = (points @ inv[:3, :3].T + inv[:3, 3]).T
+    return ndimage.map_coordinates(vol.data, idx, order=1)
+
+
+def _sphere(n=32, radius=0.6, spacing=(1, 1, 1), affine=None):
+    t = np.linspace(-1, 1, n)
+    x, y, z = np.meshgrid(t, t, t, indexing="ij")
+    data = 100.0 * np.clip(1 - np.sqrt(x * x + y * y + z * z) / (2 * radius), 0, 1)
+    aff = volume.axis_affine(spacing) if affine is None else affine
+    return volume.Volume(data, spacing, aff)
+
+
+@pytest.mark.parametrize("affine", [None, np.diag([-1.0, 1.0, 2.0, 1.0]),
+                                    np.array([[0, 1.0, 0, 0], [1.0, 0, 0, 0], [0, 0, 1.0, 0],
+                                              [0, 0, 0, 1]])])
+def test_normals_point_out_of_the_visible_region(affine):
+    vol = _sphere(affine=affine)
+    surf = isosurface.extract_isosurface(vol, 50.0)
+    eps = 0.3 * vol.scene_scale
+    outside = _sample(vol, surf.vertices + eps * surf.normals)
+    inside = _sample(vol, surf.vertices - eps * surf.normals)
+    assert np.mean(outside < inside) > 0.99
+    np.testing.assert_allclose(np.linalg.norm(surf.normals, axis=1), 1, atol=1e-5)
+
+
+def test_vertices_lie_on_the_iso_level():
+    vol = _sphere()
+    surf = isosurface.extract_isosurface(vol, 50.0)
+    assert np.abs(_sample(vol, surf.vertices) - 50.0).mean() < 1.0
+
+
+def test_anisotropic_spacing_gives_proportioned_mesh():
+    vol = _sphere(spacing=(1.0, 1.0, 3.0))
+    surf = isosurface.extract_isosurface(vol, 50.0)
+    extent = np.ptp(surf.vertices, axis=0)
+    assert extent[2] / extent[0] == pytest.approx(3.0, rel=0.05)
+    assert extent.max() <= volume.SCENE_SIZE + 1e-6
+
+
+def test_enclosed_cavity_and_specks_are_dropped():
+    vol = _sphere(n=40)
+    data = vol.data.copy()
+    data[18:22, 18:22, 18:22] = 0.0  # a cavity inside the visible region
+    data[2, 2, 2] = 100.0  # a one-voxel speck outside
+    holed = volume.Volume(data, vol.spacing, vol.affine)
+    clean = isosurface.extract_isosurface(vol, 50.0)
+    surf = isosurface.extract_isosurface(holed, 50.0, min_component_voxels=8)
+    assert surf.stats["specks_removed"] == 1
+    assert surf.stats["cavity_voxels_filled"] == 64
+    assert surf.stats["vertices"] == clean.stats["vertices"]
+    kept = isosurface.extract_isosurface(holed, 50.0, min_component_voxels=1)
+    assert kept.stats["vertices"] > clean.stats["vertices"]
+
+
+def test_vertex_budget_keeps_the_silhouette():
+    vol = _sphere(n=48)
+    full = isosurface.extract_isosurface(vol, 50.0)
+    small = isosurface.extract_isosurface(vol, 50.0, max_vertices=full.stats["vertices"] // 5)
+    assert small.stats["vertices"] <= full.stats["vertices"] // 5
+    assert small.stats["vertices"] > full.stats["vertices"] // 20
+    np.testing.assert_allclose(np.ptp(small.vertices, 0), np.ptp(full.vertices, 0), rtol=0.05)
+
+
+def test_iso_outside_range_is_refused():
+    vol = _sphere()
+    with pytest.raises(isosurface.SurfaceError, match="outside the volume's range"):
+        isosurface.extract_isosurface(vol, 500.0)
+
+
+def test_lowest_visible_value_of_presets():
+    vol = volume.phantom(16)
+    tf = transfer.preset_for(vol, "electron_density")
+    lo, hi = vol.value_range
+    assert tf.lowest_visible_value() == pytest.approx(lo + 40 / 255 * (hi - lo))
+    assert tf.rgba([lo])[0, 3] == 0
+    assert tf.rgba([tf.lowest_visible_value() + 1.0])[0, 3] > 0
+    ct = transfer.PRESETS["ct_bone"]
+    assert ct.lowest_visible_value() == pytest.approx(150, abs=1e-6)
+
+
+def test_hu_preset_on_non_ct_is_refused():
+    with pytest.raises(ValueError, match="Hounsfield"):
+        transfer.preset_for(volume.phantom(16), "ct_bone")
+
+
+def test_neghip_isosurface_vertex_count(shared_data):
+    raw = np.fromfile(shared_data / "neghip_64x64x64_uint8.raw", np.uint8)
+    vol = volume.Volume(raw.reshape(64, 64, 64).transpose(2, 1, 0), (1, 1, 1),
+                        volume.axis_affine((1, 1, 1)))
+    tf = transfer.preset_for(vol, "electron_density")
+    surf = isosurface.extract_isosurface(vol, tf.lowest_visible_value())
+    print("Neghip vertices at the lowest visible value:", surf.stats)
+    # the paper reports 35,435 vertices; same order of magnitude
+    assert 10_000 < surf.stats["vertices"] < 60_000
