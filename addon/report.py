@@ -1,0 +1,156 @@
+"""The HTML report: Table 1 rebuilt, speed against error, images, scaling (numpy + matplotlib).
+
+``write_report(out_dir, data)`` takes plain measurements (see ``REPORT_KEYS``) so that the
+numbers it shows are exactly the ones the pipeline measured.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+
+#: The paper's Table 1 (Neghip 64^3, 35,435 vertices, 512x512, GeForce FX 5900).
+PAPER_TABLE1 = {
+    "cycles": {"bytes_per_vertex": None, "fps": 0.042, "label": "OpenSplat"},
+    "sh49": {"bytes_per_vertex": 294, "fps": 15.8},
+    "sh100": {"bytes_per_vertex": 600, "fps": 12.5},
+    "sh196": {"bytes_per_vertex": 1200, "fps": 7.9},
+    "sh400": {"bytes_per_vertex": 2400, "fps": 4.5},
+    "interp": {"bytes_per_vertex": 12000, "fps": 31.5},
+}
+
+REPORT_KEYS = ("title", "machine", "command", "vertices", "rows", "images", "scaling")
+
+COLUMNS = (("mode", "mode"), ("bytes_per_vertex", "bytes/vertex"),
+           ("recolours_per_s", "recolours/s"), ("bake_s", "bake s"), ("fit_s", "fit s"),
+           ("psnr_vertex", "per-vertex PSNR dB"), ("psnr_image", "image PSNR dB"),
+           ("paper_bytes_per_vertex", "paper bytes/vertex"), ("paper_fps", "paper frames/s"))
+
+
+def fit_exponent(x, y) -> float:
+    """Least-squares slope of log y against log x: y ~ x**slope."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    keep = (x > 0) & (y > 0)
+    if keep.sum() < 2:
+        return float("nan")
+    return float(np.polyfit(np.log(x[keep]), np.log(y[keep]), 1)[0])
+
+
+def _paper_columns(row: dict) -> dict:
+    ref = PAPER_TABLE1.get(row["mode"], {})
+    return {"paper_bytes_per_vertex": ref.get("bytes_per_vertex"), "paper_fps": ref.get("fps")}
+
+
+def _cell(value) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "&ndash;"
+    if isinstance(value, float):
+        return f"{value:,.3g}" if abs(value) < 1000 else f"{value:,.0f}"
+    return html.escape(str(value))
+
+
+def _table(rows) -> str:
+    head = "".join(f"<th>{html.escape(t)}</th>" for _, t in COLUMNS)
+    body = []
+    for row in rows:
+        full = {**row, **_paper_columns(row)}
+        body.append("<tr>" + "".join(f"<td>{_cell(full.get(k))}</td>" for k, _ in COLUMNS)
+                    + "</tr>")
+    return f"<table><tr>{head}</tr>{''.join(body)}</table>"
+
+
+def _plot_speed_error(rows, path: Path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for row in rows:
+        if row.get("psnr_vertex") is None or row["mode"] == "cycles":
+            continue
+        for ax, key in zip(axes, ("bytes_per_vertex", "recolours_per_s")):
+            if row.get(key):
+                ax.scatter(row[key], row["psnr_vertex"])
+                ax.annotate(row["mode"], (row[key], row["psnr_vertex"]), fontsize=8)
+    axes[0].set_xlabel("bytes per vertex")
+    axes[1].set_xlabel("recolours per second")
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_ylabel("held-out PSNR (dB)")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_scaling(scaling: list[dict], path: Path) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    v = [s["vertices"] for s in scaling]
+    exps = {}
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, label in (("bake_s", "bake s"), ("fit_s", "fit s"),
+                       ("recolour_s", "one recolour s")):
+        y = [s.get(key) for s in scaling]
+        if any(val is None for val in y):
+            continue
+        exps[key] = fit_exponent(v, y)
+        ax.loglog(v, y, "o-", label=f"{label} (exponent {exps[key]:.2f})")
+    ax.set_xlabel("vertices")
+    ax.set_ylabel("seconds")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return exps
+
+
+def write_report(out_dir, data: dict) -> Path:
+    """Write ``index.html``, its PNG plots and ``report.json`` into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = data.get("rows", [])
+    parts = [f"<h1>{html.escape(data.get('title', 'PVRT report'))}</h1>",
+             f"<p>{html.escape(data.get('machine', ''))}<br><code>"
+             f"{html.escape(data.get('command', ''))}</code></p>",
+             f"<p>{data.get('vertices', '?')} vertices. PSNR = 20 log10(peak / RMSE) over RGB, "
+             "peak = 99.9th percentile of the ground truth, held-out directions the vertex "
+             "faces (per-vertex) or the whole 512x512 frame (image).</p>",
+             "<h2>Table 1 rebuilt</h2>", _table(rows)]
+    if rows:
+        _plot_speed_error(rows, out / "speed_error.png")
+        parts.append('<h2>Speed against error</h2><img src="speed_error.png">')
+    images = data.get("images", [])
+    if images:
+        parts.append("<h2>Images</h2><div class='grid'>")
+        for title, src in images:
+            parts.append(f"<figure><img src='{html.escape(str(src))}' width='256'>"
+                         f"<figcaption>{html.escape(title)}</figcaption></figure>")
+        parts.append("</div>")
+    scaling = data.get("scaling", [])
+    if len(scaling) >= 2:
+        data["scaling_exponents"] = _plot_scaling(scaling, out / "scaling.png")
+        parts.append("<h2>Scaling</h2><img src='scaling.png'>" + _table_scaling(scaling))
+    style = ("<style>body{font-family:sans-serif;max-width:1100px;margin:auto}"
+             "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:3px 8px;"
+             "text-align:right}.grid{display:flex;flex-wrap:wrap}figure{margin:4px}</style>")
+    (out / "index.html").write_text(f"<!doctype html><meta charset='utf-8'>{style}"
+                                    + "\n".join(parts))
+    (out / "report.json").write_text(json.dumps(data, indent=1, default=float))
+    return out / "index.html"
+
+
+def _table_scaling(scaling) -> str:
+    keys = [k for k in ("size", "vertices", "bake_s", "fit_s", "recolour_s") if k in scaling[0]]
+    head = "".join(f"<th>{k}</th>" for k in keys)
+    rows = "".join("<tr>" + "".join(f"<td>{_cell(s.get(k))}</td>" for k in keys) + "</tr>"
+                   for s in scaling)
+    return f"<table><tr>{head}</tr>{rows}</table>"
