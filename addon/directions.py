@@ -47,9 +47,32 @@ def heldout_directions(n: int, seed: int = 1234) -> np.ndarray:
     return fibonacci_sphere(n) @ random_rotation(seed).T
 
 
+#: Normals are snapped to this many bins before deciding which directions to bake, so that
+#: all vertices of a bin share one mask and the fit needs one solve per bin, not per vertex.
+NORMAL_BINS = 256
+
+
+def normal_bins(n: int = NORMAL_BINS) -> tuple[np.ndarray, float]:
+    """Bin centres (n, 3) and their covering radius as a chord length.
+
+    Every unit vector lies within the returned chord length of its nearest bin centre
+    (measured on a dense random sample, plus 10% slack).
+    """
+    bins = fibonacci_sphere(n)
+    probe = np.random.default_rng(0).normal(size=(20000, 3))
+    probe /= np.linalg.norm(probe, axis=1, keepdims=True)
+    cos = (probe @ bins.T).max(axis=1).clip(-1, 1)
+    return bins, 1.1 * float(np.sqrt(2 - 2 * cos.min()))
+
+
 def faced_mask(normals: np.ndarray, directions: np.ndarray,
-               margin: float = DEFAULT_MARGIN) -> np.ndarray:
-    """Which (vertex, direction) pairs are baked: ``n . d > margin``.
+               margin: float = DEFAULT_MARGIN, bins: int | None = NORMAL_BINS) -> np.ndarray:
+    """Which (vertex, direction) pairs are baked: at least every pair with ``n . d > margin``.
+
+    With ``bins``, each normal is snapped to its nearest bin centre ``b`` and the pair is
+    baked when ``b . d > margin - r`` (``r`` the bins' covering chord): since
+    ``|n . d - b . d| <= |n - b|``, no pair with ``n . d > margin`` is missed, and vertices
+    in one bin share their mask row. ``bins=None`` uses the exact normals.
 
     Parameters
     ----------
@@ -59,7 +82,13 @@ def faced_mask(normals: np.ndarray, directions: np.ndarray,
     -------
     (V, D) bool
     """
-    return (np.asarray(normals, np.float64) @ np.asarray(directions, np.float64).T) > margin
+    n = np.asarray(normals, np.float64)
+    d = np.asarray(directions, np.float64)
+    if bins is None:
+        return (n @ d.T) > margin
+    centres, radius = normal_bins(bins)
+    nearest = np.argmax(n @ centres.T, axis=1)
+    return ((centres @ d.T) > margin - radius)[nearest]
 
 
 def nearest_direction_spacing(directions: np.ndarray) -> float:
