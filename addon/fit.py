@@ -1,0 +1,220 @@
+"""Least-squares SH fit of per-vertex radiance, and choice of the SH order.
+
+All numpy. For vertex ``v`` with baked directions ``S_v`` (``mask[v]``) the coefficients
+minimise ::
+
+    w * sum_{d in S_v} |B[d] c - R[v, d]|^2 + lam * |c|^2,     w = 4 pi / D
+
+so that with all ``D`` (near uniform) directions baked the data term approximates the L2 norm
+on the sphere and ``lam`` is relative to it. Vertices with the same mask row share one
+matrix ``P = (w B_S^T B_S + lam I)^-1 w B_S^T`` (one Cholesky per distinct mask), and the fit
+of the group is one matrix product. The ridge keeps the coefficients bounded where a vertex
+has no data (the back hemisphere of ``directions.faced_mask``).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from . import metrics, sh
+from .models import SHModel
+
+log = logging.getLogger(__name__)
+
+#: Default ridge ``lam`` (relative to the L2 norm on the sphere, see the module docstring).
+DEFAULT_RIDGE = 1e-3
+#: Ridge floor for a group with fewer baked directions than coefficients.
+UNDERDETERMINED_RIDGE = 1e-2
+#: Vertices per matrix product (bounds the temporary memory of a fit).
+CHUNK = 2048
+DEFAULT_ORDERS = (9, 16, 49, 100, 196, 400)
+
+
+def lanczos_sigma(L: int) -> np.ndarray:
+    """Lanczos sigma factors ``sinc(l / (L+1))`` per coefficient, shape (K,), float64."""
+    return np.sinc(sh.sh_degrees(L) / (L + 1.0))
+
+
+def check_samples(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Validate shapes and refuse non-finite baked values.
+
+    Parameters
+    ----------
+    values : (V, D, C) float32 or float64
+    mask : (V, D) bool, True where baked; entries where False are never read
+    dirs : (D, 3) unit directions
+
+    Returns
+    -------
+    mask as (V, D) bool
+
+    Raises
+    ------
+    ValueError
+        on mismatched shapes, or NaN/inf in a baked entry (naming the first one).
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if values.ndim != 3 or mask.shape != values.shape[:2] or np.shape(dirs) != (
+            values.shape[1], 3):
+        raise ValueError(f"values (V, D, C) {values.shape}, mask (V, D) {mask.shape} and "
+                         f"dirs (D, 3) {np.shape(dirs)} do not match")
+    bad = mask & ~np.isfinite(values).all(axis=2)
+    if bad.any():
+        v, d = np.argwhere(bad)[0]
+        raise ValueError(f"refusing to fit: {int(bad.sum())} baked (vertex, direction) "
+                         f"entries are NaN or infinite, first at vertex {v}, direction {d}; "
+                         "re-bake them or mark them missing in the mask")
+    return mask
+
+
+def mask_groups(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct mask rows.
+
+    Parameters
+    ----------
+    mask : (V, D) bool
+
+    Returns
+    -------
+    rows : (G, D) bool, the distinct rows
+    inverse : (V,) int64, ``mask[v] == rows[inverse[v]]``
+    """
+    packed = np.packbits(mask, axis=1)
+    uniq, inverse = np.unique(packed, axis=0, return_inverse=True)
+    rows = np.unpackbits(uniq, axis=1, count=mask.shape[1]).astype(bool)
+    return rows, inverse.reshape(-1)
+
+
+def ridge_projector(basis: np.ndarray, row: np.ndarray, ridge: float):
+    """Least-squares projector of one mask row.
+
+    Parameters
+    ----------
+    basis : (D, K) float64 SH basis at all directions
+    row : (D,) bool, baked directions
+    ridge : float, requested ``lam``
+
+    Returns
+    -------
+    P : (K, n) float64 with ``n = row.sum()``; coefficients are ``P @ values[row]``
+    lam : float, the ridge used (raised to ``UNDERDETERMINED_RIDGE`` if ``n < K``)
+    """
+    b = basis[row]
+    n, k = b.shape
+    lam = max(ridge, UNDERDETERMINED_RIDGE) if n < k else ridge
+    w = 4.0 * np.pi / len(basis)
+    gram = w * (b.T @ b) + lam * np.eye(k)
+    chol = np.linalg.cholesky(gram)
+    p = np.linalg.solve(chol.T, np.linalg.solve(chol, w * b.T))
+    return p, lam
+
+
+def _fit_group(values, idx, row, p, out):
+    """``out[idx] = (values[idx][:, row] . P^T)`` in chunks; ``out`` is (V, C, K)."""
+    p = p.astype(np.float32 if values.dtype == np.float32 else np.float64)
+    for start in range(0, len(idx), CHUNK):
+        ci = idx[start:start + CHUNK]
+        vals = values[ci][:, row] if not row.all() else values[ci]
+        out[ci] = np.matmul(vals.transpose(0, 2, 1), p.T)
+
+
+def _fit_warnings(L, k, counts, group_sizes, lams):
+    """Messages about groups with fewer baked directions than ``K``, or none at all."""
+    out = []
+    under = (counts < k) & (counts > 0)
+    if under.any():
+        out.append(f"SH order L={L} ({k} coefficients) is more than the baked directions "
+                   f"support for {int(group_sizes[under].sum())} vertices (as few as "
+                   f"{int(counts[under].min())} directions); regularised with ridge "
+                   f"{lams[under].max():g}")
+    if (counts == 0).any():
+        out.append(f"{int(group_sizes[counts == 0].sum())} vertices have no baked "
+                   "direction; their coefficients are zero")
+    return out
+
+
+def fit_sh(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, L: int,
+           ridge: float = DEFAULT_RIDGE, window: str | None = None) -> SHModel:
+    """Fit SH coefficients to baked radiance.
+
+    Parameters
+    ----------
+    values : (V, D, C) float32 or float64, radiance ``R[v, d]``; unbaked entries ignored
+    mask : (V, D) bool, True where baked
+    dirs : (D, 3) unit directions
+    L : int, SH order (``K = (L+1)**2`` coefficients)
+    ridge : float, ridge ``lam`` (module docstring)
+    window : None or ``'lanczos'``, sigma factors applied to the fitted coefficients
+
+    Returns
+    -------
+    SHModel with coeffs (V, C, K) float32; ``model.warnings`` lists (and the module logger
+    logs) vertices whose baked directions were fewer than ``K`` (the ridge then is at
+    least ``UNDERDETERMINED_RIDGE``) and vertices with none (coefficients zero).
+
+    Raises
+    ------
+    ValueError
+        bad shapes, NaN/inf in a baked entry, or an unknown window.
+    """
+    if window not in (None, "lanczos"):
+        raise ValueError(f"unknown window {window!r} (None or 'lanczos')")
+    values = np.asarray(values)
+    mask = check_samples(values, mask, dirs)
+    basis = sh.sh_basis(dirs, L)
+    k = basis.shape[1]
+    rows, inverse = mask_groups(mask)
+    out = np.zeros((values.shape[0], values.shape[2], k),
+                   dtype=np.float32 if values.dtype == np.float32 else np.float64)
+    lams = np.zeros(len(rows))
+    sizes = np.bincount(inverse, minlength=len(rows))
+    members = np.split(np.argsort(inverse, kind="stable"), np.cumsum(sizes)[:-1])
+    for g, row in enumerate(rows):
+        if row.any():
+            p, lams[g] = ridge_projector(basis, row, ridge)
+            _fit_group(values, members[g], row, p, out)
+    if window == "lanczos":
+        out *= lanczos_sigma(L)
+    model = SHModel(out)
+    model.warnings = _fit_warnings(L, k, rows.sum(axis=1), sizes, lams)
+    for message in model.warnings:
+        log.warning(message)
+    return model
+
+
+def heldout_psnr(model, heldout_values: np.ndarray, heldout_mask: np.ndarray,
+                 heldout_dirs: np.ndarray) -> float:
+    """:func:`metrics.psnr` of ``model`` against held-out samples (V, H, C) / (V, H)."""
+    return metrics.psnr(model.evaluate_set(heldout_dirs), heldout_values, heldout_mask)
+
+
+def auto_order(values, mask, dirs, heldout_values, heldout_mask, heldout_dirs,
+               tolerance_db: float, orders=DEFAULT_ORDERS, ridge: float = DEFAULT_RIDGE):
+    """The fewest SH coefficients whose held-out PSNR is at least ``tolerance_db``.
+
+    Parameters
+    ----------
+    values, mask, dirs : as :func:`fit_sh`, the training bake
+    heldout_values : (V, H, C), heldout_mask : (V, H) bool, heldout_dirs : (H, 3)
+    tolerance_db : float, required held-out PSNR in dB
+    orders : coefficient counts ``K`` to try (squares), tried in increasing order
+
+    Returns
+    -------
+    model : SHModel, the first order that meets the tolerance, else the largest tried (its
+        ``warnings`` then say the tolerance was not met)
+    table : list of (K, psnr_db) for every order tried
+    """
+    table = []
+    for k in sorted(orders):
+        model = fit_sh(values, mask, dirs, sh.sh_order(k), ridge=ridge)
+        table.append((k, heldout_psnr(model, heldout_values, heldout_mask, heldout_dirs)))
+        if table[-1][1] >= tolerance_db:
+            return model, table
+    message = (f"no SH order met {tolerance_db:g} dB on the held-out directions; best was "
+               f"{max(p for _, p in table):.2f} dB; using K={table[-1][0]}")
+    log.warning(message)
+    model.warnings.append(message)
+    return model, table

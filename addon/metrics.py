@@ -1,0 +1,69 @@
+"""Image-quality metrics: the one definition of PSNR and alpha error used everywhere.
+
+All numpy. Arrays are premultiplied RGBA (or RGB) with channels last.
+
+PSNR
+    ``20 log10(peak / RMSE)``, RMSE over the R, G, B channels of the selected entries, and
+    ``peak`` the 99.9th percentile of the ground truth's R, G, B values over the same entries
+    (robust to a few fireflies, unlike the maximum). If that percentile is not positive (an
+    all-black test) ``peak`` is 1.0, the nominal white. A perfect prediction gives ``inf``.
+Alpha RMSE
+    Root mean square error of channel 3 (alpha) over the selected entries.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PEAK_PERCENTILE = 99.9
+
+
+def _selected(pred: np.ndarray, truth: np.ndarray, mask, channels: slice):
+    """Selected entries of both arrays, each (n, c) float64."""
+    pred = np.asarray(pred)
+    truth = np.asarray(truth)
+    if pred.shape != truth.shape:
+        raise ValueError(f"prediction {pred.shape} and truth {truth.shape} differ in shape")
+    if mask is None:
+        mask = np.ones(truth.shape[:-1], dtype=bool)
+    mask = np.broadcast_to(np.asarray(mask, dtype=bool), truth.shape[:-1])
+    if not mask.any():
+        raise ValueError("the mask selects no entries")
+    return (pred[mask][:, channels].astype(np.float64),
+            truth[mask][:, channels].astype(np.float64))
+
+
+def psnr(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Peak signal-to-noise ratio in dB over RGB (definition in the module docstring).
+
+    Parameters
+    ----------
+    pred, truth : (..., C) float arrays of the same shape, C >= 3 (RGB first)
+    mask : (...) bool array_like broadcastable to ``truth.shape[:-1]``, or None for all
+
+    Returns
+    -------
+    float, dB; ``inf`` when the selected RGB entries agree exactly.
+    """
+    p, t = _selected(pred, truth, mask, slice(0, 3))
+    peak = float(np.percentile(t, PEAK_PERCENTILE))
+    if not peak > 0.0:
+        peak = 1.0
+    rmse = float(np.sqrt(np.mean((p - t) ** 2)))
+    return float("inf") if rmse == 0.0 else 20.0 * np.log10(peak / rmse)
+
+
+def alpha_rmse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """RMSE of alpha (channel 3) over the selected entries.
+
+    Parameters
+    ----------
+    pred, truth : (..., 4) float arrays of the same shape, premultiplied RGBA
+    mask : (...) bool array_like broadcastable to ``truth.shape[:-1]``, or None for all
+
+    Returns
+    -------
+    float
+    """
+    p, t = _selected(pred, truth, mask, slice(3, 4))
+    return float(np.sqrt(np.mean((p - t) ** 2)))

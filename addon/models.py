@@ -1,0 +1,188 @@
+"""Radiance models: the one interface shared by the SH, CPCA and interpolated modes.
+
+All numpy. A model reconstructs ``R[v, d]`` (premultiplied RGBA, ARCHITECTURE.md) for every
+vertex:
+
+- ``evaluate(dirs)``: ``dirs`` (3,) is one direction shared by all vertices (orthographic
+  view), (V, 3) one direction per vertex (perspective); returns (V, C) float32.
+- ``bytes_per_vertex(dtype)``: storage per vertex counting everything stored, shared arrays
+  (a CPCA basis, quantisation scales) amortised over the vertices.
+- ``to_arrays()`` / ``Model.from_arrays(arrays)`` / ``load_model(arrays)``: a dict of arrays
+  for an ``.npz``; ``arrays['kind']`` names the class.
+- ``quantized(bits)``: a copy whose per-vertex arrays went through :func:`quantize` and back,
+  so the loss of storing them in ``bits`` bits can be measured.
+- ``name``: ``'sh49'``, ``'pca49'``, ``'interp'``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import sh
+
+_KINDS: dict[str, type] = {}
+
+
+def quantize(array: np.ndarray, bits: int = 16):
+    """Uniform quantisation with one scale and offset per coefficient (column).
+
+    Parameters
+    ----------
+    array : (V, ...) float array; quantised along axis 0 (vertices)
+    bits : 16 or 8
+
+    Returns
+    -------
+    q : (V, ...) uint16 or uint8
+    scale, offset : (...) float32, ``array ~= q * scale + offset``
+    """
+    if bits not in (8, 16):
+        raise ValueError(f"bits must be 8 or 16, got {bits}")
+    a = np.asarray(array, dtype=np.float64)
+    lo = a.min(axis=0)
+    span = a.max(axis=0) - lo
+    scale = np.where(span > 0, span / (2 ** bits - 1), 1.0)
+    q = np.rint((a - lo) / scale).astype(np.uint16 if bits == 16 else np.uint8)
+    return q, scale.astype(np.float32), lo.astype(np.float32)
+
+
+def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`quantize`: ``q * scale + offset`` as float32, shape of ``q``."""
+    return (q.astype(np.float32) * scale + offset).astype(np.float32)
+
+
+def _itemsize_and_extra(dtype, columns: int, n_vertices: int) -> tuple[int, float]:
+    """Bytes per stored number and the amortised scale/offset bytes for integer storage."""
+    dt = np.dtype(dtype)
+    extra = 2 * 4 * columns / n_vertices if dt.kind in "ui" else 0.0
+    return dt.itemsize, extra
+
+
+class Model:
+    """Base class; subclasses set ``kind`` and the names of their stored arrays.
+
+    ``per_vertex``: float arrays with the vertex axis first (quantised by :meth:`quantized`);
+    ``indices``: integer per-vertex arrays (never quantised, counted at their own itemsize);
+    ``shared``: float arrays stored once for all vertices.
+    """
+
+    kind = ""
+    per_vertex: tuple[str, ...] = ()
+    indices: tuple[str, ...] = ()
+    shared: tuple[str, ...] = ()
+    bits: int | None = None
+
+    def __init_subclass__(cls, **kw):
+        super().__init_subclass__(**kw)
+        _KINDS[cls.kind] = cls
+
+    @property
+    def name(self) -> str:
+        raise NotImplementedError
+
+    @property
+    def n_vertices(self) -> int:
+        return len(getattr(self, self.per_vertex[0]))
+
+    def evaluate(self, dirs: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def evaluate_set(self, dirs: np.ndarray) -> np.ndarray:
+        """Radiance of every vertex towards each of ``dirs`` (H, 3); returns (V, H, C)."""
+        return np.stack([self.evaluate(d) for d in np.asarray(dirs, np.float64)], axis=1)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Every stored array plus ``kind``; the arrays are the model's own (not copies)."""
+        out = {f: getattr(self, f) for f in self.per_vertex + self.indices + self.shared}
+        out["kind"] = np.array(self.kind)
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: dict) -> "Model":
+        """Rebuild from :meth:`to_arrays` output (e.g. an ``np.load``-ed ``.npz``)."""
+        fields = cls.per_vertex + cls.indices + cls.shared
+        return cls(**{f: np.asarray(arrays[f]) for f in fields})
+
+    def quantized(self, bits: int = 16) -> "Model":
+        """Copy whose per-vertex arrays were quantised to ``bits`` bits and dequantised."""
+        arrays = self.to_arrays()
+        for f in self.per_vertex:
+            arrays[f] = dequantize(*quantize(arrays[f], bits))
+        model = type(self).from_arrays(arrays)
+        model.bits = bits
+        return model
+
+    def bytes_per_vertex(self, dtype=None) -> float:
+        """Bytes per vertex if the per-vertex arrays were stored as ``dtype``.
+
+        ``dtype`` None means uint16/uint8 for a :meth:`quantized` model, else float32.
+        Index arrays count at their own itemsize; shared arrays as float32 divided by the
+        number of vertices; integer storage adds its per-column float32 scale and offset,
+        amortised the same way.
+        """
+        if dtype is None:
+            dtype = {None: np.float32, 16: np.uint16, 8: np.uint8}[self.bits]
+        v = self.n_vertices
+        total = 0.0
+        for f in self.per_vertex:
+            a = getattr(self, f)
+            size, extra = _itemsize_and_extra(dtype, a[0].size, v)
+            total += a[0].size * size + extra
+        for f in self.indices:
+            a = getattr(self, f)
+            total += a[0].size * a.itemsize
+        for f in self.shared:
+            total += getattr(self, f).size * 4 / v
+        return total
+
+
+def load_model(arrays: dict) -> Model:
+    """Rebuild whichever model :meth:`Model.to_arrays` saved, dispatching on ``kind``."""
+    from . import interp, pca  # noqa: F401  (their models register on import)
+    kind = str(np.asarray(arrays["kind"]))
+    if kind not in _KINDS:
+        raise ValueError(f"unknown model kind {kind!r}")
+    return _KINDS[kind].from_arrays(arrays)
+
+
+def _as_dirs(dirs: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Validate ``dirs`` as (3,) or (V, 3); returns float64 of the same shape."""
+    d = np.asarray(dirs, dtype=np.float64)
+    if d.shape != (3,) and d.shape != (n_vertices, 3):
+        raise ValueError(f"dirs must be (3,) or ({n_vertices}, 3), got {d.shape}")
+    return d
+
+
+class SHModel(Model):
+    """Per-vertex SH coefficients.
+
+    Parameters
+    ----------
+    coeffs : (V, C, K) float32, ``R[v, d, c] ~= sum_k coeffs[v, c, k] Y_k(d)``; channels
+        before coefficients so that one view direction is a single matrix-vector product.
+    """
+
+    kind = "sh"
+    per_vertex = ("coeffs",)
+
+    def __init__(self, coeffs: np.ndarray):
+        self.coeffs = np.ascontiguousarray(coeffs, dtype=np.float32)
+        self.order = sh.sh_order(self.coeffs.shape[2])
+        self.warnings: list[str] = []
+
+    @property
+    def name(self) -> str:
+        return f"sh{self.coeffs.shape[2]}"
+
+    def evaluate(self, dirs: np.ndarray) -> np.ndarray:
+        """Radiance towards ``dirs`` (3,) or (V, 3); returns (V, C) float32."""
+        d = _as_dirs(dirs, self.n_vertices)
+        basis = sh.sh_basis(d, self.order).astype(np.float32)
+        if d.ndim == 1:
+            return self.coeffs @ basis
+        return (self.coeffs @ basis[:, :, None])[:, :, 0]
+
+    def evaluate_set(self, dirs: np.ndarray) -> np.ndarray:
+        """Radiance of every vertex towards each of ``dirs`` (H, 3); returns (V, H, C)."""
+        basis = sh.sh_basis(dirs, self.order).astype(np.float32)
+        return np.ascontiguousarray((self.coeffs @ basis.T).transpose(0, 2, 1))

@@ -1,0 +1,195 @@
+"""Clustered PCA of per-vertex radiance (after Sloan et al. 2003), in SH coefficient space.
+
+All numpy. The radiance is first fitted with high-order SH (``fit.fit_sh``, default L = 19,
+400 coefficients), so directions a vertex never saw are already filled in by the ridge fit
+and every vertex is one vector ``x_v`` of ``C * K`` numbers. The vertices are clustered by
+k-means on ``x_v`` (k-means++ seeding, deterministic ``seed``); each cluster ``q`` keeps its
+mean ``mu_q`` and an orthonormal basis of ``M`` principal components ``U_q`` (rows), and each
+vertex keeps ``M`` weights ``w_v = U_q (x_v - mu_q)``, shared by all its channels (RGBA is
+one vector, so correlated channels cost nothing extra).
+
+To evaluate towards ``d``: the SH basis ``Y(d)`` is computed once, every cluster's mean and
+basis are projected onto it (``Q x M x C`` numbers), then each vertex is ``M`` weights dotted
+with its cluster's projected basis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import fit, sh
+from .models import Model, _as_dirs
+
+DEFAULT_SH_ORDER = 19
+KMEANS_ITERATIONS = 50
+
+
+def kmeans(x: np.ndarray, k: int, seed: int = 0, iterations: int = KMEANS_ITERATIONS):
+    """Lloyd's k-means with k-means++ seeding.
+
+    Parameters
+    ----------
+    x : (N, F) float array
+    k : int, number of clusters (at most N)
+    seed : int, seeds the k-means++ draws
+    iterations : int, at most this many Lloyd steps (stops when labels stop changing)
+
+    Returns
+    -------
+    (N,) int64 labels in ``0..k-1``; every cluster non-empty.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if not 1 <= k <= len(x):
+        raise ValueError(f"need 1 <= clusters <= {len(x)} vertices, got {k}")
+    centres = _kmeans_pp(x, k, np.random.default_rng(seed))
+    labels = np.full(len(x), -1)
+    for _ in range(iterations):
+        dist = _sq_distances(x, centres)
+        new = dist.argmin(axis=1)
+        new = _refill_empty(new, dist, k)
+        if np.array_equal(new, labels):
+            break
+        labels = new
+        centres = np.stack([x[labels == j].mean(axis=0) for j in range(k)])
+    return labels
+
+
+def _sq_distances(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Squared distances (N, k) between rows of ``x`` and ``centres``."""
+    d = (x * x).sum(1)[:, None] - 2.0 * x @ centres.T + (centres * centres).sum(1)[None]
+    return np.maximum(d, 0.0)
+
+
+def _kmeans_pp(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k-means++ seeding: each new centre drawn with probability ~ squared distance."""
+    centres = [x[rng.integers(len(x))]]
+    closest = _sq_distances(x, centres[0][None])[:, 0]
+    for _ in range(1, k):
+        total = closest.sum()
+        i = rng.choice(len(x), p=closest / total) if total > 0 else rng.integers(len(x))
+        centres.append(x[i])
+        closest = np.minimum(closest, _sq_distances(x, x[i][None])[:, 0])
+    return np.stack(centres)
+
+
+def _refill_empty(labels: np.ndarray, dist: np.ndarray, k: int) -> np.ndarray:
+    """Give every empty cluster the point farthest from its current centre."""
+    labels = labels.copy()
+    own = dist[np.arange(len(labels)), labels]
+    for j in np.flatnonzero(np.bincount(labels, minlength=k) == 0):
+        far = int(own.argmax())
+        labels[far] = j
+        own[far] = -1.0
+    return labels
+
+
+def principal_components(x: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
+    """Top ``m`` right singular vectors of a centred matrix.
+
+    Exact SVD when ``x`` is small, else a randomised range finder (Halko et al. 2011, ten
+    extra columns, two power iterations). Rows beyond ``min(N, F)`` are zero.
+
+    Parameters
+    ----------
+    x : (N, F) float64, centred
+    m : int
+
+    Returns
+    -------
+    (m, F) float64 with orthonormal non-zero rows
+    """
+    p = m + 10
+    if min(x.shape) <= 2 * p:
+        vt = np.linalg.svd(x, full_matrices=False)[2]
+    else:
+        y = x @ np.random.default_rng(seed).normal(size=(x.shape[1], p))
+        for _ in range(2):
+            y = x @ (x.T @ np.linalg.qr(y)[0])
+        vt = np.linalg.svd(np.linalg.qr(y)[0].T @ x, full_matrices=False)[2]
+    out = np.zeros((m, x.shape[1]))
+    out[:min(m, len(vt))] = vt[:m]
+    return out
+
+
+class PCAModel(Model):
+    """Clustered PCA over SH coefficients.
+
+    Parameters
+    ----------
+    weights : (V, M) float32, per-vertex weights
+    labels : (V,) uint16, cluster of each vertex
+    means : (Q, C, K) float32, cluster means (SH coefficients)
+    bases : (Q, M, C, K) float32, cluster principal components (SH coefficients)
+    """
+
+    kind = "pca"
+    per_vertex = ("weights",)
+    indices = ("labels",)
+    shared = ("means", "bases")
+
+    def __init__(self, weights, labels, means, bases):
+        self.weights = np.ascontiguousarray(weights, dtype=np.float32)
+        self.labels = np.asarray(labels, dtype=np.uint16)
+        self.means = np.ascontiguousarray(means, dtype=np.float32)
+        self.bases = np.ascontiguousarray(bases, dtype=np.float32)
+        self.order = sh.sh_order(self.means.shape[2])
+        self.members = np.split(np.argsort(self.labels, kind="stable"),
+                                np.cumsum(np.bincount(self.labels,
+                                                      minlength=len(self.means)))[:-1])
+
+    @property
+    def name(self) -> str:
+        return f"pca{self.weights.shape[1]}"
+
+    def evaluate(self, dirs: np.ndarray) -> np.ndarray:
+        """Radiance towards ``dirs`` (3,) or (V, 3); returns (V, C) float32."""
+        d = _as_dirs(dirs, self.n_vertices)
+        basis = sh.sh_basis(d, self.order).astype(np.float32)
+        out = np.empty((self.n_vertices, self.means.shape[1]), dtype=np.float32)
+        for q, idx in enumerate(self.members):
+            if d.ndim == 1:
+                out[idx] = self.means[q] @ basis + self.weights[idx] @ (self.bases[q] @ basis)
+            else:
+                b = basis[idx]
+                out[idx] = b @ self.means[q].T + np.einsum(
+                    "nm,nmc->nc", self.weights[idx],
+                    np.einsum("nk,mck->nmc", b, self.bases[q], optimize=True))
+        return out
+
+
+def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
+            L: int = DEFAULT_SH_ORDER, ridge: float = fit.DEFAULT_RIDGE, seed: int = 0,
+            sh_model=None) -> PCAModel:
+    """Clustered PCA of baked radiance with budget ``pca(n_components, n_clusters)``.
+
+    Parameters
+    ----------
+    values, mask, dirs : as :func:`fit.fit_sh`
+    n_components : int, ``M`` weights per vertex
+    n_clusters : int, ``Q`` clusters (at most 65535)
+    L, ridge : the high-order SH fit the PCA works on
+    seed : int, k-means++ seed
+    sh_model : optional SHModel already fitted to these values (then ``L``, ``ridge``,
+        ``values``, ``mask`` and ``dirs`` are not used)
+
+    Returns
+    -------
+    PCAModel
+    """
+    if sh_model is None:
+        sh_model = fit.fit_sh(values, mask, dirs, L, ridge=ridge)
+    coeffs = sh_model.coeffs.astype(np.float64)
+    v, c, k = coeffs.shape
+    x = coeffs.reshape(v, c * k)
+    labels = kmeans(x, n_clusters, seed)
+    weights = np.zeros((v, n_components))
+    means = np.zeros((n_clusters, c * k))
+    bases = np.zeros((n_clusters, n_components, c * k))
+    for q in range(n_clusters):
+        idx = np.flatnonzero(labels == q)
+        means[q] = x[idx].mean(axis=0)
+        centred = x[idx] - means[q]
+        bases[q] = principal_components(centred, n_components, seed)
+        weights[idx] = centred @ bases[q].T
+    return PCAModel(weights, labels, means.reshape(n_clusters, c, k),
+                    bases.reshape(n_clusters, n_components, c, k))

@@ -1,0 +1,251 @@
+import logging
+
+import numpy as np
+import pytest
+
+from pvrt.addon import directions, fit, metrics, models, sh
+
+DIRS = directions.fibonacci_sphere(600)
+UPPER = DIRS[:, 2] > 0
+
+
+def band_limited(n_vertices, L, channels=4, seed=0):
+    """Random coefficients (V, C, K) with a decaying spectrum, and their samples (V, D, C)."""
+    rng = np.random.default_rng(seed)
+    decay = 1.0 / (1.0 + sh.sh_degrees(L))
+    coeffs = rng.normal(size=(n_vertices, channels, (L + 1) ** 2)) * decay
+    return coeffs, np.einsum("vck,dk->vdc", coeffs, sh.sh_basis(DIRS, L))
+
+
+def lobes(n_vertices, sharpness=8.0, seed=0):
+    """Smooth positive radiance: a few Gaussian lobes per vertex, RGB + alpha 1, (V, D, 4)."""
+    rng = np.random.default_rng(seed)
+    c = rng.normal(size=(n_vertices, 4, 3))
+    c /= np.linalg.norm(c, axis=2, keepdims=True)
+    rgb = np.exp(sharpness * (np.einsum("vjx,dx->vdj", c, DIRS) - 1))[..., :3]
+    return np.concatenate([rgb, np.ones(rgb.shape[:2] + (1,))], axis=2)
+
+
+def full_mask(n_vertices):
+    return np.ones((n_vertices, len(DIRS)), dtype=bool)
+
+
+def test_band_limited_signal_recovers_its_coefficients():
+    coeffs, values = band_limited(5, 4)
+    model = fit.fit_sh(values, full_mask(5), DIRS, 4, ridge=1e-12)
+    np.testing.assert_allclose(model.coeffs, coeffs, atol=1e-5)
+    assert model.name == "sh25" and model.warnings == []
+
+
+def test_masked_out_entries_do_not_count():
+    coeffs, values = band_limited(6, 3, seed=1)
+    mask = np.random.default_rng(2).random((6, len(DIRS))) < 0.7
+    garbage = values.copy()
+    garbage[~mask] = np.nan
+    garbage[~mask & (np.arange(len(DIRS)) % 2 == 0)] = 1e9
+    model = fit.fit_sh(garbage, mask, DIRS, 3, ridge=1e-12)
+    np.testing.assert_allclose(model.coeffs, coeffs, atol=1e-5)
+
+
+def test_hemisphere_only_fit_stays_bounded_in_the_unseen_hemisphere():
+    values = lobes(30)
+    mask = np.broadcast_to(UPPER, (30, len(DIRS)))
+    peak = np.abs(values[:, UPPER]).max()
+    for L in (6, 9, 14):
+        pred = fit.fit_sh(values, mask, DIRS, L).evaluate_set(DIRS)
+        assert np.abs(pred[:, DIRS[:, 2] < -0.2]).max() < 1.5 * peak
+        assert metrics.psnr(pred, values, mask) > 28
+
+
+def test_single_bright_spike_direction():
+    values = np.zeros((2, len(DIRS), 4))
+    spike = 123
+    values[0, spike] = [1000.0, 500.0, 0.0, 1.0]
+    model = fit.fit_sh(values, full_mask(2), DIRS, 8)
+    pred = model.evaluate_set(DIRS)
+    assert np.all(np.isfinite(pred))
+    assert np.argmax(pred[0, :, 0]) == spike
+    assert np.abs(pred[0]).max() <= 1000.0
+    np.testing.assert_allclose(pred[0, :, 1], pred[0, :, 0] / 2, rtol=1e-5, atol=1e-3)
+    assert not pred[1].any()
+
+
+def test_zero_radiance_vertex_has_zero_coefficients():
+    values = lobes(3)
+    values[1] = 0.0
+    model = fit.fit_sh(values, full_mask(3), DIRS, 6)
+    assert not model.coeffs[1].any()
+    assert not model.evaluate(DIRS[7])[1].any()
+    assert model.coeffs[0].any()
+
+
+def test_alpha_identically_one():
+    values = lobes(4)
+    pred_full = fit.fit_sh(values, full_mask(4), DIRS, 6).evaluate_set(DIRS)
+    np.testing.assert_allclose(pred_full[..., 3], 1.0, atol=2e-3)
+    hemi = np.broadcast_to(UPPER, (4, len(DIRS)))
+    pred = fit.fit_sh(values, hemi, DIRS, 6).evaluate_set(DIRS)
+    assert metrics.alpha_rmse(pred, values, hemi) < 0.02
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_baked_chunk_is_refused(bad):
+    values = lobes(5)
+    values[3, 100:140, :] = bad
+    with pytest.raises(ValueError, match=r"NaN or infinite.*vertex 3, direction 100"):
+        fit.fit_sh(values, full_mask(5), DIRS, 4)
+
+
+def test_missing_chunk_masked_out_is_fitted():
+    values = lobes(5)
+    mask = full_mask(5)
+    values[3, 100:140, :] = np.nan
+    mask[3, 100:140] = False
+    model = fit.fit_sh(values, mask, DIRS, 4)
+    assert np.all(np.isfinite(model.coeffs))
+
+
+def test_float32_and_float64_inputs_agree():
+    values = lobes(8)
+    mask = np.broadcast_to(UPPER, (8, len(DIRS)))
+    c64 = fit.fit_sh(values, mask, DIRS, 9).coeffs
+    c32 = fit.fit_sh(values.astype(np.float32), mask, DIRS, 9).coeffs
+    assert c32.dtype == c64.dtype == np.float32
+    np.testing.assert_allclose(c32, c64, rtol=1e-4, atol=1e-5 * np.abs(c64).max())
+
+
+def test_order_beyond_the_directions_is_regularised_and_said(caplog):
+    few = directions.fibonacci_sphere(30)
+    values = lobes(3)[:, ::20][:, :30]
+    with caplog.at_level(logging.WARNING, logger=fit.log.name):
+        model = fit.fit_sh(values, np.ones((3, 30), bool), few, 6)
+    assert len(model.warnings) == 1 and "L=6" in model.warnings[0]
+    assert "as few as 30 directions" in model.warnings[0]
+    assert model.warnings[0] in caplog.text
+    pred = model.evaluate_set(directions.heldout_directions(500))
+    assert np.abs(pred).max() < 2 * np.abs(values).max()
+    _, lam = fit.ridge_projector(sh.sh_basis(few, 6), np.ones(30, bool), 0.0)
+    assert lam == fit.UNDERDETERMINED_RIDGE
+
+
+def test_vertex_seen_from_only_a_few_directions():
+    values = lobes(4)
+    mask = np.broadcast_to(UPPER, (4, len(DIRS))).copy()
+    mask[2] = False
+    seen = np.flatnonzero(UPPER)[::60][:5]
+    mask[2, seen] = True
+    model = fit.fit_sh(values, mask, DIRS, 4)
+    assert any("as few as 5 directions" in w for w in model.warnings)
+    pred = model.evaluate_set(DIRS)[2]
+    assert np.abs(pred[seen] - values[2, seen]).max() < 0.3 * np.abs(values[2, seen]).max()
+    assert np.abs(pred).max() < 1.5 * np.abs(values[2, seen]).max()
+    alone = fit.fit_sh(values[[0, 1, 3]], mask[[0, 1, 3]], DIRS, 4)
+    np.testing.assert_allclose(model.coeffs[[0, 1, 3]], alone.coeffs, rtol=1e-6)
+
+
+def test_vertex_with_no_baked_direction_is_said():
+    mask = full_mask(3)
+    mask[1] = False
+    model = fit.fit_sh(lobes(3), mask, DIRS, 3)
+    assert not model.coeffs[1].any()
+    assert any("1 vertices have no baked direction" in w for w in model.warnings)
+
+
+def test_mask_groups_share_rows():
+    rng = np.random.default_rng(3)
+    patterns = rng.random((4, 50)) < 0.5
+    mask = patterns[rng.integers(0, 4, size=200)]
+    rows, inverse = fit.mask_groups(mask)
+    assert len(rows) == 4
+    np.testing.assert_array_equal(rows[inverse], mask)
+
+
+def test_lanczos_window_scales_each_band():
+    values = lobes(2)
+    plain = fit.fit_sh(values, full_mask(2), DIRS, 5).coeffs
+    windowed = fit.fit_sh(values, full_mask(2), DIRS, 5, window="lanczos").coeffs
+    sigma = fit.lanczos_sigma(5)
+    assert sigma[0] == 1.0 and np.all(np.diff(sigma) <= 0) and sigma[-1] > 0
+    np.testing.assert_allclose(windowed, plain * sigma, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="window"):
+        fit.fit_sh(values, full_mask(2), DIRS, 5, window="hann")
+
+
+def test_evaluate_single_and_per_vertex_match_direct_sum():
+    rng = np.random.default_rng(4)
+    coeffs = rng.normal(size=(7, 3, 16)).astype(np.float32)
+    model = models.SHModel(coeffs)
+    d = directions.heldout_directions(7)
+    direct = np.einsum("vck,vk->vc", coeffs.astype(np.float64), sh.sh_basis(d, 3))
+    per_vertex = model.evaluate(d)
+    assert per_vertex.dtype == np.float32 and per_vertex.shape == (7, 3)
+    np.testing.assert_allclose(per_vertex, direct, rtol=1e-5, atol=1e-5)
+    for v in (0, 4):
+        np.testing.assert_allclose(model.evaluate(d[v])[v], direct[v], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(model.evaluate_set(d)[:, 2], model.evaluate(d[2]), rtol=1e-6)
+    with pytest.raises(ValueError):
+        model.evaluate(d[:3])
+
+
+def test_to_arrays_round_trip_through_npz(tmp_path):
+    model = fit.fit_sh(lobes(3), full_mask(3), DIRS, 4)
+    np.savez(tmp_path / "m.npz", **model.to_arrays())
+    back = models.load_model(np.load(tmp_path / "m.npz"))
+    assert isinstance(back, models.SHModel) and back.name == "sh25"
+    np.testing.assert_array_equal(back.coeffs, model.coeffs)
+
+
+def test_16_bit_quantisation_loses_under_a_tenth_of_a_db():
+    values = lobes(40, sharpness=4.0)
+    model = fit.fit_sh(values, full_mask(40), DIRS, 6)
+    held = directions.heldout_directions(200)
+    exact = metrics.psnr(model.evaluate_set(DIRS), values)
+    q16 = model.quantized(16)
+    q8 = model.quantized(8)
+    assert exact - metrics.psnr(q16.evaluate_set(DIRS), values) < 0.1
+    assert metrics.psnr(q8.evaluate_set(held), model.evaluate_set(held)) < \
+        metrics.psnr(q16.evaluate_set(held), model.evaluate_set(held)) - 20
+    assert model.bytes_per_vertex() == 49 * 4 * 4
+    assert q16.bytes_per_vertex() == pytest.approx(49 * 4 * 2 + 49 * 4 * 8 / 40)
+    assert model.bytes_per_vertex(np.float16) == 49 * 4 * 2
+
+
+def test_quantize_inverse_is_within_half_a_step():
+    a = np.random.default_rng(5).normal(size=(100, 6)) * [1, 10, 100, 0, 1e-3, 5]
+    q, scale, offset = models.quantize(a, 8)
+    assert q.dtype == np.uint8 and scale.shape == (6,)
+    err = np.abs(models.dequantize(q, scale, offset) - a)
+    assert np.all(err <= 0.5 * scale * (1 + 1e-5) + 1e-6 * np.abs(a))
+    with pytest.raises(ValueError):
+        models.quantize(a, 12)
+
+
+def test_auto_order_picks_the_fewest_coefficients_that_meet_the_tolerance():
+    coeffs, values = band_limited(6, 3, seed=6)
+    held = directions.heldout_directions(150)
+    held_values = np.einsum("vck,dk->vdc", coeffs, sh.sh_basis(held, 3))
+    mask, held_mask = full_mask(6), np.ones((6, 150), bool)
+    model, table = fit.auto_order(values, mask, DIRS, held_values, held_mask, held, 45.0)
+    assert model.name == "sh16" and [k for k, _ in table] == [9, 16]
+    assert table[0][1] < 45.0 <= table[1][1]
+    model, table = fit.auto_order(values, mask, DIRS, held_values, held_mask, held, 1e3,
+                                  orders=(4, 9))
+    assert model.name == "sh9" and "no SH order met" in model.warnings[-1]
+
+
+def test_psnr_and_alpha_rmse_definition():
+    rng = np.random.default_rng(7)
+    truth = rng.random((50, 40, 4))
+    pred = truth + 0.01
+    peak = np.percentile(truth[..., :3], 99.9)
+    assert metrics.psnr(pred, truth) == pytest.approx(20 * np.log10(peak / 0.01))
+    assert metrics.alpha_rmse(pred, truth) == pytest.approx(0.01)
+    mask = np.ones((50, 40), bool)
+    mask[:, 0] = False
+    pred[:, 0] = 100.0
+    assert metrics.psnr(pred, truth, mask) == pytest.approx(
+        20 * np.log10(np.percentile(truth[:, 1:, :3], 99.9) / 0.01))
+    assert metrics.psnr(truth, truth) == np.inf
+    assert metrics.psnr(np.full((3, 4), 0.1), np.zeros((3, 4))) == pytest.approx(20.0)
+    with pytest.raises(ValueError):
+        metrics.psnr(pred, truth, np.zeros((50, 40), bool))

@@ -1,0 +1,105 @@
+import numpy as np
+import pytest
+
+from pvrt.addon import directions, fit, metrics, models, pca, sh
+
+DIRS = directions.fibonacci_sphere(900)
+HELD = directions.heldout_directions(300)
+
+
+def low_rank_sharp(n_vertices, dirs, seed=0):
+    """Radiance (V, D, 4) that is rank 3 across the vertices of each of two groups but sharp
+    across directions (lobes ~8 degrees wide). Vertex v belongs to group v % 2."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(2, 3, 4, 3))
+    centres /= np.linalg.norm(centres, axis=-1, keepdims=True)
+    patterns = np.exp(60.0 * (np.einsum("gpjx,dx->gpdj", centres, dirs) - 1)).sum(-1)
+    colour = rng.random((2, 3, 4))
+    colour[..., 3] = 0.2
+    mix = np.random.default_rng(seed + 1).random((n_vertices, 3))
+    group = np.arange(n_vertices) % 2
+    return np.einsum("vp,vpd,vpc->vdc", mix, patterns[group], colour[group])
+
+
+def test_kmeans_finds_separated_blobs_deterministically():
+    rng = np.random.default_rng(0)
+    truth = rng.integers(0, 3, size=300)
+    x = np.array([[0, 0], [10, 0], [0, 10]])[truth] + rng.normal(scale=0.5, size=(300, 2))
+    labels = pca.kmeans(x, 3, seed=5)
+    assert len({(a, b) for a, b in zip(truth, labels)}) == 3
+    np.testing.assert_array_equal(labels, pca.kmeans(x, 3, seed=5))
+    with pytest.raises(ValueError):
+        pca.kmeans(x[:2], 3)
+
+
+def test_kmeans_never_leaves_a_cluster_empty():
+    x = np.repeat(np.eye(2), 10, axis=0)
+    labels = pca.kmeans(x, 4, seed=1)
+    assert set(labels) == {0, 1, 2, 3}
+
+
+def test_randomised_components_span_the_exact_subspace():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(200, 4)) @ rng.normal(size=(4, 120))
+    x -= x.mean(axis=0)
+    fast = pca.principal_components(x, 4)
+    exact = np.linalg.svd(x, full_matrices=False)[2][:4]
+    np.testing.assert_allclose(fast @ fast.T, np.eye(4), atol=1e-10)
+    np.testing.assert_allclose(np.abs(fast @ exact.T).sum(axis=0), 1.0, atol=1e-8)
+    three = x[:3] - x[:3].mean(axis=0)
+    padded = pca.principal_components(three, 5)
+    assert not padded[3:].any()
+    np.testing.assert_allclose(three @ padded.T @ padded, three, atol=1e-10)
+
+
+def test_pca_of_a_low_rank_signal_reproduces_its_sh_fit():
+    values = low_rank_sharp(60, DIRS)
+    mask = np.ones(values.shape[:2], bool)
+    high = fit.fit_sh(values, mask, DIRS, 12)
+    model = pca.fit_pca(values, mask, DIRS, 3, 2, sh_model=high)
+    assert model.name == "pca3"
+    assert len(set(model.labels[::2])) == 1 and len(set(model.labels[1::2])) == 1
+    ref = high.evaluate_set(HELD)
+    assert metrics.psnr(model.evaluate_set(HELD), ref) > 80
+
+
+def test_evaluate_single_and_per_vertex_match_direct_numpy():
+    values = low_rank_sharp(40, DIRS, seed=3)
+    model = pca.fit_pca(values, np.ones(values.shape[:2], bool), DIRS, 2, 3, L=6)
+    coeffs = model.means[model.labels] + np.einsum("vm,vmck->vck", model.weights,
+                                                   model.bases[model.labels])
+    d = HELD[:40]
+    direct = np.einsum("vck,vk->vc", coeffs.astype(np.float64), sh.sh_basis(d, 6))
+    np.testing.assert_allclose(model.evaluate(d), direct, rtol=1e-4, atol=1e-5)
+    shared = np.einsum("vck,k->vc", coeffs.astype(np.float64), sh.sh_basis(d[5], 6))
+    np.testing.assert_allclose(model.evaluate(d[5]), shared, rtol=1e-4, atol=1e-5)
+    assert model.evaluate(d[5]).dtype == np.float32
+
+
+def test_cpca_beats_sh_at_an_equal_byte_budget():
+    n = 400
+    values = low_rank_sharp(n, DIRS)
+    truth = low_rank_sharp(n, HELD)
+    mask = np.ones(values.shape[:2], bool)
+    cpca = pca.fit_pca(values, mask, DIRS, 3, 2)
+    budget = cpca.bytes_per_vertex()
+    k = max(k for k in (1, 4, 9, 16, 25) if k * 4 * 4 <= budget + 1e-9) + 0
+    sh_model = fit.fit_sh(values, mask, DIRS, sh.sh_order(k))
+    assert sh_model.bytes_per_vertex() <= budget
+    assert metrics.psnr(cpca.evaluate_set(HELD), truth) > \
+        metrics.psnr(sh_model.evaluate_set(HELD), truth) + 10
+
+
+def test_bytes_round_trip_and_quantisation():
+    values = low_rank_sharp(50, DIRS, seed=4)
+    model = pca.fit_pca(values, np.ones(values.shape[:2], bool), DIRS, 4, 2, L=6)
+    shared = 2 * (1 + 4) * 4 * 49 * 4 / 50
+    assert model.bytes_per_vertex() == pytest.approx(4 * 4 + 2 + shared)
+    q = model.quantized(16)
+    assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared + 4 * 8 / 50)
+    ref = model.evaluate_set(HELD)
+    assert metrics.psnr(q.evaluate_set(HELD), ref) > 70
+    np.testing.assert_array_equal(q.labels, model.labels)
+    back = models.load_model(model.to_arrays())
+    assert isinstance(back, pca.PCAModel)
+    np.testing.assert_array_equal(back.evaluate(HELD[0]), model.evaluate(HELD[0]))
