@@ -1,0 +1,662 @@
+"""Volume readers: raw, .npy, NIfTI, NRRD, MetaImage, DICOM and TIFF to a `Volume` (numpy only).
+
+Every reader checks what a header declares against what the file holds *before* allocating the
+voxel array, and refuses bad input with a one-line `VolumeError` naming the file. The format
+libraries are imported inside their readers so that enabling the extension stays fast.
+"""
+
+from __future__ import annotations
+
+import bz2
+import gzip
+import re
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .volume import Volume, axis_affine
+
+#: NIfTI world space is RAS; LPS = this @ RAS.
+RAS_TO_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+_SUFFIXES = (
+    (".nii.gz", "nifti"), (".nii", "nifti"), (".raw", "raw"), (".npy", "npy"),
+    (".nrrd", "nrrd"), (".nhdr", "nrrd"), (".mha", "metaimage"), (".mhd", "metaimage"),
+    (".tif", "tiff"), (".tiff", "tiff"), (".dcm", "dicom"),
+)
+_RAW_NAME = re.compile(r"_(\d+)x(\d+)x(\d+)_([a-z]+\d+)\.raw$", re.IGNORECASE)
+_RAW_DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "float32", "float64")
+_ENDIAN = {"little": "<", "big": ">"}
+#: NRRD patient spaces as sign flips of their axes relative to LPS.
+_NRRD_SPACES = {
+    "left-posterior-superior": (1, 1, 1), "lps": (1, 1, 1),
+    "right-anterior-superior": (-1, -1, 1), "ras": (-1, -1, 1),
+    "left-anterior-superior": (1, -1, 1), "las": (1, -1, 1),
+}
+_MET_TYPES = {
+    "MET_UCHAR": "u1", "MET_CHAR": "i1", "MET_USHORT": "u2", "MET_SHORT": "i2",
+    "MET_UINT": "u4", "MET_INT": "i4", "MET_ULONG": "u4", "MET_LONG": "i4",
+    "MET_ULONG_LONG": "u8", "MET_LONG_LONG": "i8", "MET_FLOAT": "f4", "MET_DOUBLE": "f8",
+}
+#: A MetaImage header longer than this is not a header.
+_MET_MAX_HEADER = 1 << 16
+_CHUNK = 1 << 20
+
+
+class VolumeError(ValueError):
+    """Bad input volume. The message is one line: ``<file name>: <problem>``."""
+
+
+@dataclass
+class _Decoded:
+    """What a format reader hands to `_finish`: voxels [x, y, z] in the file's dtype."""
+
+    data: np.ndarray
+    affine: np.ndarray
+    dtype: str
+    modality: str | None = None
+    units: str = "intensity"
+    warnings: list = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+
+def _error(path, problem) -> VolumeError:
+    return VolumeError(f"{Path(path).name}: {' '.join(str(problem).split())}")
+
+
+def _dims(shape) -> str:
+    return "x".join(str(int(s)) for s in shape)
+
+
+def read_volume(path, *, shape=None, dtype=None, spacing=None, endian=None) -> Volume:
+    """Read a scalar volume from a file or a DICOM series folder.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.raw``, ``.npy``, ``.nii``/``.nii.gz``, ``.nrrd``/``.nhdr``, ``.mha``/``.mhd``,
+        ``.tif``/``.tiff`` (pages are z), a multi-frame ``.dcm`` or a folder holding one DICOM
+        series.
+    shape, dtype, endian : optional, raw files only
+        ``(X, Y, Z)`` with X fastest in the file, a numpy dtype name and ``'little'`` (default)
+        or ``'big'``. They override what a ``name_XxYxZ_dtype.raw`` file name says.
+    spacing : 3 floats, optional, raw, .npy and TIFF only
+        Voxel size in mm along x, y, z (default 1). Other formats carry their own.
+
+    Returns
+    -------
+    Volume
+        float32 data indexed [x, y, z]; ``affine`` maps voxel index to LPS mm; ``metadata`` has
+        ``'dtype'`` (the file's), ``'format'`` and ``'warnings'``.
+
+    Raises
+    ------
+    VolumeError
+        On a missing, unsupported, truncated, corrupt, non-3-D, constant or all-NaN input.
+        NaN/Inf voxels are not an error: they are set to the minimum finite value and
+        counted in a warning.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise _error(path, "file does not exist")
+    kind = _kind(path)
+    if kind != "raw" and (shape, dtype, endian) != (None, None, None):
+        raise _error(path, "shape=, dtype= and endian= only apply to .raw files")
+    if spacing is not None and kind not in ("raw", "npy", "tiff"):
+        raise _error(path, f"spacing= only applies to raw, .npy and TIFF files; {kind} files "
+                           "carry their own geometry")
+    if kind == "raw":
+        decoded = _read_raw(path, shape, dtype, _spacing(path, spacing), endian)
+    elif kind in ("npy", "tiff"):
+        decoded = _READERS[kind](path, _spacing(path, spacing))
+    else:
+        decoded = _READERS[kind](path)
+    return _finish(path, kind, decoded)
+
+
+def volume_info(vol: Volume) -> dict:
+    """A JSON-serialisable summary of a volume (shape, dtype, geometry, provenance)."""
+    meta = vol.metadata
+    return {
+        "shape": list(vol.shape),
+        "dtype": meta.get("dtype", str(vol.data.dtype)),
+        "spacing_mm": [float(s) for s in vol.spacing],
+        "value_range": list(vol.value_range),
+        "affine": vol.affine.tolist(),
+        "modality": vol.modality,
+        "units": vol.units,
+        "format": meta.get("format"),
+        "source": vol.source,
+        "warnings": [str(w) for w in meta.get("warnings", [])],
+    }
+
+
+def _kind(path: Path) -> str:
+    if path.is_dir():
+        return "dicom"
+    name = path.name.lower()
+    for suffix, kind in _SUFFIXES:
+        if name.endswith(suffix):
+            return kind
+    expected = ", ".join(s for s, _ in _SUFFIXES)
+    raise _error(path, f"unsupported file type (expected {expected} or a DICOM folder)")
+
+
+def _spacing(path, spacing) -> np.ndarray:
+    if spacing is None:
+        return np.ones(3)
+    s = np.asarray(spacing, dtype=np.float64).ravel()
+    if s.size != 3 or not np.all(np.isfinite(s) & (s > 0)):
+        raise _error(path, f"spacing must be 3 positive numbers, got {spacing!r}")
+    return s
+
+
+def _check_holds(path, declared: str, needed: int, available: int, holder="the file"):
+    """Refuse when the file holds fewer bytes than a header declares (before allocating)."""
+    if available < needed:
+        raise _error(path, f"header declares {declared} = {needed} bytes but {holder} holds "
+                           f"only {available}")
+
+
+def _inflated_size(path, stream, cap: int) -> int:
+    """Bytes a decompressing stream yields, counting up to just past ``cap`` (nothing kept).
+
+    Reading on to the end when the stream is no longer than ``cap`` also verifies its CRC.
+    """
+    total = 0
+    try:
+        while total <= cap and (chunk := stream.read(_CHUNK)):
+            total += len(chunk)
+    except (OSError, EOFError, zlib.error) as exc:
+        raise _error(path, f"corrupt compressed data ({exc})") from None
+    return total
+
+
+# --- raw and .npy ------------------------------------------------------------------------------
+
+def _raw_dtype(path, dtype, endian) -> np.dtype:
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        dt = None
+    if dt is None or dt.name not in _RAW_DTYPES:
+        raise _error(path, f"unsupported raw dtype {dtype!r} (expected one of "
+                           f"{', '.join(_RAW_DTYPES)})")
+    if endian not in (None, *_ENDIAN):
+        raise _error(path, f"endian must be 'little' or 'big', got {endian!r}")
+    return dt.newbyteorder(_ENDIAN[endian or "little"])
+
+
+def _read_raw(path, shape, dtype, spacing, endian) -> _Decoded:
+    match = _RAW_NAME.search(path.name)
+    if (shape is None or dtype is None) and match is None:
+        raise _error(path, "name is not <name>_<X>x<Y>x<Z>_<dtype>.raw: pass shape=(X, Y, Z) "
+                           "and dtype=")
+    shape = tuple(int(s) for s in (shape if shape is not None else match.groups()[:3]))
+    dt = _raw_dtype(path, dtype if dtype is not None else match.group(4).lower(), endian)
+    if len(shape) != 3 or min(shape) < 1:
+        raise _error(path, f"shape must be 3 positive sizes (X, Y, Z), got {shape}")
+    needed = int(np.prod(shape, dtype=object)) * dt.itemsize
+    size = path.stat().st_size
+    if size != needed:
+        order = "" if dt.itemsize == 1 or endian in (None, "little") else " big-endian"
+        raise _error(path, f"file has {size} bytes but shape {_dims(shape)} {dt.name}{order} "
+                           f"needs {needed}")
+    data = np.fromfile(path, dtype=dt).reshape(shape[::-1]).transpose(2, 1, 0)
+    return _Decoded(data, axis_affine(spacing), str(dt))
+
+
+def _read_npy(path, spacing) -> _Decoded:
+    fmt = np.lib.format
+    headers = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}
+    with open(path, "rb") as fh:
+        try:
+            version = fmt.read_magic(fh)
+            shape, _, dt = headers[version](fh)
+        except KeyError:
+            raise _error(path, f"unsupported .npy format version {version}") from None
+        except ValueError as exc:
+            raise _error(path, f"not a readable .npy file ({exc})") from None
+        start = fh.tell()
+    if dt.hasobject or dt.kind not in "biuf":
+        raise _error(path, f"unsupported .npy dtype {dt} (expected a real numeric type)")
+    needed = int(np.prod(shape, dtype=object)) * dt.itemsize
+    _check_holds(path, f"{_dims(shape)} {dt}", needed, path.stat().st_size - start)
+    return _Decoded(np.load(path, allow_pickle=False), axis_affine(spacing), str(dt))
+
+
+# --- NIfTI -------------------------------------------------------------------------------------
+
+def _read_nifti(path) -> _Decoded:
+    import nibabel as nib
+
+    try:
+        img = nib.load(str(path))
+        header = img.header
+        dt = header.get_data_dtype()
+        needed = int(header.get_data_offset()) + int(np.prod(img.shape, dtype=object)) * dt.itemsize
+    except (gzip.BadGzipFile, EOFError, zlib.error) as exc:
+        raise _error(path, f"corrupt compressed data ({exc})") from None
+    except (nib.filebasedimages.ImageFileError, OSError) as exc:
+        if path.name.lower().endswith(".gz"):  # nibabel hides a truncated stream: probe it
+            with gzip.open(path, "rb") as stream:
+                _inflated_size(path, stream, _CHUNK)
+        raise _error(path, f"not a readable NIfTI file ({exc})") from None
+    if path.name.lower().endswith(".gz"):
+        with gzip.open(path, "rb") as stream:
+            available = _inflated_size(path, stream, needed)
+    else:
+        available = path.stat().st_size
+    _check_holds(path, f"{_dims(img.shape)} {dt}", needed, available)
+    try:
+        data = img.get_fdata(dtype=np.float32)  # applies scl_slope / scl_inter
+    except (OSError, EOFError, zlib.error, ValueError) as exc:
+        raise _error(path, f"cannot read the NIfTI voxels ({exc})") from None
+    return _Decoded(data, RAS_TO_LPS @ img.affine, str(dt))
+
+
+# --- NRRD --------------------------------------------------------------------------------------
+
+def _read_nrrd(path) -> _Decoded:
+    import nrrd
+
+    with open(path, "rb") as fh:
+        try:
+            header = nrrd.read_header(fh)
+            _volume_shape(path, header["sizes"])
+            _check_nrrd_size(path, header, fh.tell())
+            data = nrrd.read_data(header, fh, str(path), index_order="F")
+        except (nrrd.NRRDError, KeyError, OSError, EOFError, zlib.error) as exc:
+            raise _error(path, f"not a readable NRRD file ({exc})") from None
+    affine, warnings = _nrrd_affine(header)
+    return _Decoded(data, affine, str(data.dtype), warnings=warnings)
+
+
+def _check_nrrd_size(path, header, start: int):
+    """Compare the voxel bytes the header declares with what the (data) file holds.
+
+    ``start`` is where attached data begin; a detached ``data file`` is read from its start.
+    """
+    from nrrd.reader import _determine_datatype  # the NRRD type-name table of pinned pynrrd
+
+    dt = _determine_datatype(header)
+    count = int(np.prod(header["sizes"], dtype=object))
+    encoding = header["encoding"].lower()
+    data_file = header.get("data file", header.get("datafile"))
+    source = path.parent / data_file if data_file is not None else path
+    openers = {"gzip": gzip.open, "gz": gzip.open, "bzip2": bz2.open, "bz2": bz2.open}
+    with open(source, "rb") as fh:
+        fh.seek(0 if data_file is not None else start)
+        if encoding in openers:
+            with openers[encoding](fh) as stream:
+                available = _inflated_size(path, stream, count * dt.itemsize)
+        else:
+            available = source.stat().st_size - fh.tell()
+    # a text value takes at least one byte
+    needed = count if encoding in ("ascii", "text", "txt") else count * dt.itemsize
+    _check_holds(path, f"{_dims(header['sizes'])} {dt}", needed, available)
+
+
+def _nrrd_affine(header) -> tuple[np.ndarray, list]:
+    """LPS affine from ``space``, ``space directions`` and ``space origin``.
+
+    An absent or non-patient space (``scanner-xyz``, ``3D-right-handed`` ...) gives an
+    axis-aligned affine with the axis spacings (a warning for a space that is present).
+    """
+    space = str(header.get("space", "")).lower()
+    directions = header.get("space directions")
+    flips = _NRRD_SPACES.get(space)
+    if flips is not None and directions is not None:
+        flip = np.asarray(flips, dtype=np.float64)
+        affine = np.eye(4)
+        affine[:3, :3] = flip[:, None] * np.asarray(directions, dtype=np.float64).T
+        affine[:3, 3] = flip * np.asarray(header.get("space origin", np.zeros(3)), dtype=float)
+        return affine, []
+    if directions is not None:
+        spacing = np.linalg.norm(np.asarray(directions, dtype=np.float64), axis=1)
+    else:
+        spacing = np.asarray(header.get("spacings", np.ones(3)), dtype=np.float64)
+    spacing = np.where(np.isfinite(spacing) & (spacing > 0), spacing, 1.0)
+    text = " x ".join(f"{s:g}" for s in spacing)
+    warnings = [f"NRRD space '{space}' is not a patient space: read axis-aligned with "
+                f"spacing {text} mm"] if space else []
+    return axis_affine(spacing), warnings
+
+
+# --- MetaImage ---------------------------------------------------------------------------------
+
+def _metaimage_header(path) -> tuple[dict, int]:
+    """``key = value`` fields (keys lower-cased) up to ElementDataFile, and the header length."""
+    with open(path, "rb") as fh:
+        head = fh.read(_MET_MAX_HEADER)
+    fields, offset = {}, 0
+    for line in head.splitlines(keepends=True):
+        offset += len(line)
+        key, sep, value = line.decode("latin-1").partition("=")
+        if not sep:
+            if line.strip():
+                raise _error(path, f"not a MetaImage header line: {line[:40]!r}")
+            continue
+        fields[key.strip().lower()] = value.strip()
+        if key.strip().lower() == "elementdatafile":
+            return fields, offset
+    raise _error(path, "no ElementDataFile line in the MetaImage header")
+
+
+def _floats(path, fields, keys, default, count) -> np.ndarray:
+    """The first of ``keys`` present in ``fields`` as ``count`` floats, else ``default``."""
+    text = next((fields[k] for k in keys if k in fields), None)
+    if text is None:
+        return np.asarray(default, dtype=np.float64)
+    try:
+        values = np.array(text.split(), dtype=np.float64)
+    except ValueError:
+        values = np.array([])
+    if values.size != count:
+        raise _error(path, f"{keys[0]} = {text!r}: expected {count} numbers")
+    return values
+
+
+def _read_metaimage(path) -> _Decoded:
+    fields, header_end = _metaimage_header(path)
+    if "dimsize" not in fields:
+        raise _error(path, "no DimSize in the MetaImage header")
+    ndims = int(_floats(path, fields, ("ndims",), [3], 1)[0])
+    dims = _volume_shape(path, _floats(path, fields, ("dimsize",), [], ndims).astype(np.int64))
+    if _floats(path, fields, ("elementnumberofchannels",), [1], 1)[0] != 1:
+        raise _error(path, "ElementNumberOfChannels > 1: only scalar images are supported")
+    etype = fields.get("elementtype", "")
+    if etype not in _MET_TYPES:
+        raise _error(path, f"unsupported ElementType {etype!r}")
+    msb = fields.get("elementbyteordermsb", fields.get("binarydatabyteordermsb", "False"))
+    dt = np.dtype(_MET_TYPES[etype]).newbyteorder(">" if msb.lower() == "true" else "<")
+    spacing = _floats(path, fields, ("elementspacing", "elementsize"), np.ones(3), 3)
+    matrix = _floats(path, fields, ("transformmatrix", "rotation", "orientation"),
+                     np.eye(3).ravel(), 9).reshape(3, 3)
+    affine = np.eye(4)
+    affine[:3, :3] = matrix.T * spacing  # row i of TransformMatrix is the direction of axis i
+    affine[:3, 3] = _floats(path, fields, ("offset", "position", "origin"), np.zeros(3), 3)
+    data = _metaimage_voxels(path, fields, header_end, dims, dt)
+    return _Decoded(data.reshape(dims[::-1]).transpose(2, 1, 0), affine, str(dt))
+
+
+def _metaimage_voxels(path, fields, header_end, dims, dt) -> np.ndarray:
+    """The flat voxel array, from LOCAL data or the ElementDataFile, raw or zlib-compressed."""
+    name = fields["elementdatafile"]
+    if name.upper() == "LOCAL":
+        source, start = path, header_end
+    elif name.upper().startswith("LIST") or "%" in name:
+        raise _error(path, f"ElementDataFile = {name}: multi-file data is not supported")
+    else:
+        source = path.parent / name
+        start = int(_floats(path, fields, ("headersize",), [0], 1)[0])
+        if not source.is_file():
+            raise _error(path, f"ElementDataFile {name} not found next to the header")
+    count = int(np.prod(dims, dtype=object))
+    needed = count * dt.itemsize
+    size = source.stat().st_size
+    declared = f"DimSize {_dims(dims)} {fields['elementtype']}"
+    if fields.get("compresseddata", "false").lower() == "true":
+        with open(source, "rb") as fh:
+            fh.seek(start)
+            try:
+                raw = zlib.decompressobj(zlib.MAX_WBITS | 32).decompress(fh.read(), needed)
+            except zlib.error as exc:
+                raise _error(path, f"corrupt compressed data ({exc})") from None
+        _check_holds(path, declared, needed, len(raw), "the decompressed stream")
+        return np.frombuffer(raw, dtype=dt)
+    if start == -1:  # HeaderSize = -1: the data are the last bytes of the file
+        start = max(size - needed, 0)
+    _check_holds(path, declared, needed, size - start)
+    return np.fromfile(source, dtype=dt, count=count, offset=start)
+
+
+# --- TIFF --------------------------------------------------------------------------------------
+
+def _read_tiff(path, spacing) -> _Decoded:
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            if not tif.series:
+                raise _error(path, "no image pages in the TIFF file")
+            series = tif.series[0]
+            if len(series.shape) == 4 and series.shape[-1] in (3, 4):
+                raise _error(path, f"pages have {series.shape[-1]} samples per pixel "
+                                   "(colour?): only scalar stacks are supported")
+            _volume_shape(path, series.shape)
+            if series.dataoffset is not None:  # uncompressed, contiguous
+                _check_holds(path, f"{_dims(series.shape)} {series.dtype}",
+                             series.dataoffset + series.nbytes, path.stat().st_size)
+            data = series.asarray()
+    except (tifffile.TiffFileError, OSError) as exc:
+        raise _error(path, f"not a readable TIFF file ({exc})") from None
+    return _Decoded(data.transpose(2, 1, 0), axis_affine(spacing), str(data.dtype))
+
+
+# --- DICOM -------------------------------------------------------------------------------------
+
+def _read_dicom(path) -> _Decoded:
+    import pydicom
+
+    headers = _dicom_headers(path) if path.is_dir() else [(path, None)]
+    if len(headers) > 1:
+        return _dicom_series(path, headers)
+    try:
+        ds = pydicom.dcmread(headers[0][0])
+    except (pydicom.errors.InvalidDicomError, OSError, EOFError) as exc:
+        raise _error(path, f"not a readable DICOM file ({exc})") from None
+    if int(ds.get("NumberOfFrames", 1) or 1) < 2:
+        raise _error(path, "only one 2-D DICOM image in the folder" if path.is_dir() else
+                     "holds a single 2-D DICOM image: pass the folder of its series")
+    return _dicom_multiframe(path, ds)
+
+
+def _dicom_headers(folder) -> list:
+    """(file, dataset without pixels) of the one image series in ``folder``, in name order."""
+    import pydicom
+
+    series = {}
+    for file in sorted(p for p in folder.iterdir() if p.is_file()):
+        try:
+            ds = pydicom.dcmread(file, stop_before_pixels=True)
+        except (pydicom.errors.InvalidDicomError, OSError, EOFError):
+            continue  # LICENSE.txt, metadata.csv ...
+        if "Rows" in ds:  # an image, not a DICOMDIR or report
+            series.setdefault(str(ds.get("SeriesInstanceUID", "?")), []).append((file, ds))
+    if not series:
+        raise _error(folder, "no DICOM image files in the folder")
+    if len(series) > 1:
+        listed = ", ".join(f"{uid} ({len(files)} files)" for uid, files in series.items())
+        raise _error(folder, f"folder mixes {len(series)} DICOM series: {listed}; "
+                             "put each series in its own folder")
+    return next(iter(series.values()))
+
+
+def _required(path, value, what):
+    if value is None:
+        raise _error(path, f"no {what}")
+    return [float(v) for v in value]
+
+
+def _dicom_series(path, headers) -> _Decoded:
+    import pydicom
+
+    first_file, first = headers[0]
+    iop = _required(path, first.get("ImageOrientationPatient"), "ImageOrientationPatient")
+    spacing = _required(path, first.get("PixelSpacing"), "PixelSpacing")
+    for file, ds in headers:
+        if not _same_grid(ds, first):
+            raise _error(path, f"{file.name} differs from {first_file.name} in size, "
+                               "orientation or pixel spacing")
+    positions = [_required(path, ds.get("ImagePositionPatient"),
+                           f"ImagePositionPatient in {f.name}") for f, ds in headers]
+    order, affine = _slice_geometry(path, iop, spacing, positions, [f.name for f, _ in headers])
+    slices = []
+    for index in order:
+        ds = pydicom.dcmread(headers[index][0])
+        pixels = _pixels(path, ds)
+        slope, intercept = float(ds.get("RescaleSlope", 1)), float(ds.get("RescaleIntercept", 0))
+        slices.append(pixels.T.astype(np.float32) * slope + intercept)
+    return _dicom_decoded(first, np.stack(slices, axis=2), affine, str(pixels.dtype), [])
+
+
+def _same_grid(ds, first) -> bool:
+    """Whether slice ``ds`` has the size, orientation and pixel spacing of slice ``first``."""
+    return ((ds.Rows, ds.Columns) == (first.Rows, first.Columns)
+            and np.allclose(ds.get("ImageOrientationPatient", [np.nan] * 6),
+                            first.ImageOrientationPatient, atol=1e-4)
+            and np.allclose(ds.get("PixelSpacing", [np.nan] * 2), first.PixelSpacing,
+                            rtol=1e-4))
+
+
+def _dicom_multiframe(path, ds) -> _Decoded:
+    frames = int(ds.NumberOfFrames)
+    iop = _required(path, _group_value(ds, 0, "PlaneOrientationSequence",
+                                       "ImageOrientationPatient"), "ImageOrientationPatient")
+    spacing = _required(path, _group_value(ds, 0, "PixelMeasuresSequence", "PixelSpacing"),
+                        "PixelSpacing")
+    positions = [_group_value(ds, f, "PlanePositionSequence", "ImagePositionPatient",
+                              per_frame_only=True) for f in range(frames)]
+    warnings = []
+    if any(p is None for p in positions):
+        step = float(_group_value(ds, 0, "PixelMeasuresSequence", "SpacingBetweenSlices")
+                     or _group_value(ds, 0, "PixelMeasuresSequence", "SliceThickness") or 1.0)
+        origin = np.asarray(ds.get("ImagePositionPatient", [0.0, 0.0, 0.0]), dtype=np.float64)
+        normal = np.cross(iop[:3], iop[3:])
+        positions = [origin + f * step * normal for f in range(frames)]
+        warnings.append(f"no per-frame positions: frames stacked in file order, {step:g} mm "
+                        "apart")
+    order, affine = _slice_geometry(path, iop, spacing, positions,
+                                    [f"frame {f + 1}" for f in range(frames)])
+    pixels = _pixels(path, ds)
+    slices = []
+    for f in order:
+        slope = float(_group_value(ds, f, "PixelValueTransformationSequence", "RescaleSlope")
+                      or 1.0)
+        intercept = float(_group_value(ds, f, "PixelValueTransformationSequence",
+                                       "RescaleIntercept") or 0.0)
+        slices.append(pixels[f].T.astype(np.float32) * slope + intercept)
+    return _dicom_decoded(ds, np.stack(slices, axis=2), affine, str(pixels.dtype), warnings)
+
+
+def _group_value(ds, frame, sequence, keyword, per_frame_only=False):
+    """``keyword`` from frame ``frame``'s functional group, else the shared one, else top level
+    (unless ``per_frame_only``); None when absent."""
+    places = [("PerFrameFunctionalGroupsSequence", frame)]
+    if not per_frame_only:
+        places.append(("SharedFunctionalGroupsSequence", 0))
+    for groups, index in places:
+        items = ds.get(groups)
+        if items is not None and len(items) > index and sequence in items[index]:
+            item = items[index][sequence][0]
+            if keyword in item:
+                return item[keyword].value
+    return None if per_frame_only else ds.get(keyword)
+
+
+def _slice_geometry(path, iop, pixel_spacing, positions, names) -> tuple[np.ndarray, np.ndarray]:
+    """Slice order along the normal and the LPS affine; refuse irregular slice spacing.
+
+    Parameters
+    ----------
+    iop : 6 floats
+        ImageOrientationPatient: the direction of increasing column index (x), then of
+        increasing row index (y).
+    pixel_spacing : 2 floats
+        PixelSpacing: row spacing (along y), then column spacing (along x).
+    positions : list of 3-vectors
+        ImagePositionPatient of each slice (centre of its first pixel).
+    names : list of str
+        How to name each slice in an error message.
+    """
+    row, col = np.asarray(iop[:3]), np.asarray(iop[3:])
+    points = np.asarray(positions, dtype=np.float64)
+    along = points @ np.cross(row, col)
+    order = np.argsort(along, kind="stable")
+    steps = np.diff(along[order])
+    step = float(np.median(steps))
+    if step < 1e-3:
+        raise _error(path, f"slices share positions along the slice normal (median spacing "
+                           f"{step:g} mm): duplicate slices or several stacks?")
+    off = np.flatnonzero(np.abs(steps - step) > 0.05 * step)
+    if off.size:
+        i = int(off[0])
+        raise _error(path, f"irregular slice spacing: {names[order[i]]} at {along[order[i]]:g} "
+                           f"mm and {names[order[i + 1]]} at {along[order[i + 1]]:g} mm along "
+                           f"the slice normal are {steps[i]:g} mm apart, expected {step:g} mm "
+                           "(missing or duplicate slices?)")
+    affine = np.eye(4)
+    affine[:3, 0] = row * pixel_spacing[1]
+    affine[:3, 1] = col * pixel_spacing[0]
+    affine[:3, 2] = (points[order[-1]] - points[order[0]]) / (len(order) - 1)
+    affine[:3, 3] = points[order[0]]
+    return order, affine
+
+
+def _pixels(path, ds) -> np.ndarray:
+    try:
+        return ds.pixel_array
+    except (NotImplementedError, RuntimeError, ValueError, AttributeError) as exc:
+        syntax = getattr(ds.get("file_meta", {}), "TransferSyntaxUID", "unknown syntax")
+        raise _error(path, f"cannot decode the DICOM pixel data ({syntax}: {exc})") from None
+
+
+def _dicom_decoded(ds, data, affine, dtype, warnings) -> _Decoded:
+    modality = str(ds.get("Modality", "")) or None
+    return _Decoded(data, affine, dtype, modality=modality,
+                    units="HU" if modality == "CT" else "intensity", warnings=warnings,
+                    extra={"series_instance_uid": str(ds.get("SeriesInstanceUID", ""))})
+
+
+# --- common ------------------------------------------------------------------------------------
+
+def _volume_shape(path, shape) -> tuple[int, int, int]:
+    """``shape`` without trailing singleton axes past the third; refuse anything not 3-D."""
+    shape = tuple(int(s) for s in shape)
+    while len(shape) > 3 and shape[-1] == 1:
+        shape = shape[:-1]
+    if len(shape) != 3 or min(shape) < 2:
+        raise _error(path, f"shape {_dims(shape)} is not a 3-D volume (needs 3 axes of at "
+                           "least 2 voxels)")
+    return shape
+
+
+def _mask_non_finite(path, data) -> list:
+    """Set NaN/Inf voxels to the minimum finite value, in place; the warning that says so."""
+    bad = ~np.isfinite(data)
+    count = int(bad.sum())
+    if count == 0:
+        return []
+    if count == data.size:
+        raise _error(path, f"all {count} voxels are NaN or Inf")
+    fill = float(data[~bad].min())
+    data[bad] = fill
+    return [f"masked {count} NaN/Inf voxels of {data.size} (set to the minimum finite value "
+            f"{fill:g})"]
+
+
+def _finish(path, kind, decoded: _Decoded) -> Volume:
+    """Checks common to all formats, float32 conversion and the `Volume`."""
+    if np.iscomplexobj(decoded.data):
+        raise _error(path, "complex voxels are not supported")
+    data = np.array(decoded.data.reshape(_volume_shape(path, decoded.data.shape)),
+                    dtype=np.float32, order="C")
+    warnings = list(decoded.warnings) + _mask_non_finite(path, data)
+    low, high = float(data.min()), float(data.max())
+    if low == high:
+        raise _error(path, f"constant volume: every voxel is {low:g}")
+    affine = np.asarray(decoded.affine, dtype=np.float64)
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    if (not np.all(np.isfinite(affine)) or np.any(spacing == 0)
+            or abs(np.linalg.det(affine[:3, :3])) < 1e-6 * np.prod(spacing)):
+        raise _error(path, f"degenerate voxel-to-world matrix {affine[:3, :3].tolist()}")
+    metadata = {"dtype": decoded.dtype, "format": kind, "warnings": warnings, **decoded.extra}
+    return Volume(data, spacing, affine, modality=decoded.modality, units=decoded.units,
+                  source=str(path), metadata=metadata)
+
+
+_READERS = {"npy": _read_npy, "nifti": _read_nifti, "nrrd": _read_nrrd,
+            "metaimage": _read_metaimage, "tiff": _read_tiff, "dicom": _read_dicom}
