@@ -1,0 +1,611 @@
+"""Live recolour of the PVRT surface: numpy path, viewport watcher, native scene-camera path.
+
+State lives in ID properties of the surface object, so it is saved with the file and needs no
+registered class to be read:
+
+- ``obj["pvrt_live"]`` (0/1): live viewport recolour on;
+- ``obj["pvrt_live_model"]``: the shown model's name (``sh49``, ``pca8``, ``interp``), or
+  ``gpu9`` / ``gpu16`` for the GPU per-pixel material over ``sh9`` / ``sh16``;
+- ``obj["pvrt_live_models"]``: ``{name: path of its .npz ('' if in memory only)}``;
+- ``obj["pvrt_live_status"]``: what the panel shows (e.g. a mode that cannot fit).
+
+Three ways the colour gets made:
+
+1. Python (viewport, any model): a ``bpy.app.timers`` callback compares every 3D view's
+   ``view_matrix`` and perspective flag with the last ones; when one changed, every live
+   surface is recoloured for that view (:func:`recolour_view`: numpy
+   :class:`recolour.Recolourer`, ``foreach_set`` into colour attribute ``pvrt_color``,
+   ``mesh.update()``). Idle, its interval backs off to ``MAX_INTERVAL``.
+2. Native (renders, ``blender -b -a``, files opened without the add-on): a Geometry Nodes
+   modifier ``PVRT Native`` that evaluates an SH model with at most ``NATIVE_MAX_K``
+   coefficients for the scene camera (Active Camera + Object Info, Math nodes) from packed
+   colour attributes and stores ``pvrt_color``; its "Orthographic" input is a driver with a
+   simple expression on the active scene's camera type. No Python at render time.
+   While the watcher drives the viewport the modifier is hidden in the viewport and shown in
+   renders; the file is saved with it visible, so a copy of Blender without the add-on shows
+   the scene camera's colours (else the last colours written, never black).
+3. GPU per-pixel material for 9 or 16 SH coefficients (``shaders/display.py``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import bpy
+import numpy as np
+from bpy.app.handlers import persistent
+
+from . import recolour, sh
+from ..shaders import display
+
+ATTR = display.COLOR_ATTRIBUTE
+MODIFIER = "PVRT Native"
+#: Largest SH coefficient count of the native GN path (measured: bench_live.py 'native_*').
+NATIVE_MAX_K = 100
+MIN_INTERVAL = 1.0 / 100.0
+MAX_INTERVAL = 0.5
+BACKOFF = 1.5
+
+_models: dict[int, dict[str, object]] = {}       # obj.session_uid -> {name: model}
+_recolourers: dict[tuple[int, str], recolour.Recolourer] = {}
+_positions: dict[int, tuple[tuple, np.ndarray]] = {}  # uid -> (matrix key, (V, 3))
+_watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0}
+_stats: dict[int, dict] = {}                      # uid -> {"times": [...], "ms": float}
+
+
+# ------------------------------------------------------------------------- models
+def _uid(obj) -> int:
+    return obj.session_uid
+
+
+def models_of(obj) -> dict[str, object]:
+    """Models attached to ``obj`` in this session (loading recorded .npz files if needed)."""
+    uid = _uid(obj)
+    if uid not in _models:
+        _models[uid] = {}
+        _reload_models(obj)
+    return _models[uid]
+
+
+def _record(obj) -> dict:
+    rec = obj.get("pvrt_live_models")
+    return {} if rec is None else {k: str(v) for k, v in rec.items()}
+
+
+def _reload_models(obj) -> list[str]:
+    """Load every recorded model file; SH models stored as packed attributes come back too."""
+    from .models import load_model
+    loaded, missing = [], []
+    for name, path in _record(obj).items():
+        if name in _models[_uid(obj)]:
+            continue
+        full = bpy.path.abspath(path) if path else ""
+        if full and os.path.isfile(full):
+            with np.load(full) as f:
+                _models[_uid(obj)][name] = load_model({k: f[k] for k in f.files})
+            loaded.append(name)
+            continue
+        model = _model_from_attributes(obj, name)
+        if model is not None:
+            _models[_uid(obj)][name] = model
+            loaded.append(name)
+        else:
+            missing.append(name)
+    if missing:
+        obj["pvrt_live_status"] = f"model file(s) not found: {', '.join(missing)}"
+    return loaded
+
+
+def _model_from_attributes(obj, name: str):
+    """An SHModel rebuilt from the packed coefficient attributes of ``name`` (``shK``)."""
+    if not name.startswith("sh") or not name[2:].isdigit():
+        return None
+    from .models import SHModel
+    K = int(name[2:])
+    names = recolour.packed_attribute_names(K)
+    mesh = obj.data
+    if any(n not in mesh.attributes for row in names for n in row):
+        return None
+    v = len(mesh.vertices)
+    packed = np.empty((4, len(names[0]), v * 4), np.float32)
+    for c, row in enumerate(names):
+        for j, n in enumerate(row):
+            mesh.attributes[n].data.foreach_get("color", packed[c, j])
+    coeffs = packed.reshape(4, len(names[0]), v, 4).transpose(2, 0, 1, 3).reshape(v, 4, -1)
+    return SHModel(coeffs[:, :, :K])
+
+
+def attach_model(obj, model, path: str | os.PathLike | None = None,
+                 store_attributes: bool | None = None) -> str:
+    """Make ``model`` available to the live preview of ``obj``; returns its name.
+
+    ``path``: write ``model.to_arrays()`` there (an .npz) and record it (relative to the
+    .blend when saved), so reopening the file finds it. SH models with at most
+    ``NATIVE_MAX_K`` coefficients (or ``store_attributes=True``) are also stored in the mesh
+    as packed colour attributes: the native GN path and the GPU material read those, and they
+    bring the model back without any file.
+    """
+    name = model.name
+    models_of(obj)[name] = model
+    _recolourers.pop((_uid(obj), name), None)
+    rec = _record(obj)
+    if path is not None:
+        path = os.fspath(path)
+        os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
+        tmp = path + ".part.npz"
+        np.savez(tmp, **model.to_arrays())
+        os.replace(tmp, path)
+        rec[name] = bpy.path.relpath(path) if bpy.data.filepath else path
+    else:
+        rec.setdefault(name, "")
+    obj["pvrt_live_models"] = rec
+    if getattr(model, "kind", "") == "sh":
+        K = model.coeffs.shape[2]
+        if store_attributes or (store_attributes is None and K <= NATIVE_MAX_K):
+            write_packed_coefficients(obj, model.coeffs)
+    return name
+
+
+def write_packed_coefficients(obj, coeffs: np.ndarray, prefix: str | None = None) -> list:
+    """Store (V, C, K) coefficients as FLOAT_COLOR point attributes, 4 floats each."""
+    mesh = obj.data
+    v, c, K = coeffs.shape
+    packed = recolour.pack_coefficients(rgba_coeffs(coeffs))
+    names = recolour.packed_attribute_names(K, 4, prefix)
+    for ci, row in enumerate(names):
+        for j, n in enumerate(row):
+            attr = _ensure_attribute(mesh, n)
+            attr.data.foreach_set("color", packed[ci, j].ravel())
+    mesh.update()
+    return names
+
+
+def rgba_coeffs(coeffs: np.ndarray) -> np.ndarray:
+    """(V, C, K) -> (V, 4, K): 3 channels get an alpha of one (coefficient of Y_00 only)."""
+    if coeffs.shape[1] == 4:
+        return coeffs
+    v, c, k = coeffs.shape
+    out = np.zeros((v, 4, k), np.float32)
+    out[:, :min(c, 3)] = coeffs[:, :3]
+    out[:, 3, 0] = 2.0 * np.sqrt(np.pi)
+    return out
+
+
+def recolourer(obj, name: str | None = None) -> recolour.Recolourer:
+    """The cached :class:`recolour.Recolourer` of ``obj``'s model ``name`` (default: shown)."""
+    name = name or model_name(obj)
+    if name.startswith("gpu"):
+        name = "sh" + name[3:]
+    key = (_uid(obj), name)
+    if key not in _recolourers:
+        models = models_of(obj)
+        if name not in models:
+            raise KeyError(f"no model {name!r} attached to {obj.name!r} "
+                           f"(have {sorted(models)})")
+        _recolourers[key] = recolour.Recolourer(models[name])
+    return _recolourers[key]
+
+
+def model_name(obj) -> str:
+    name = obj.get("pvrt_live_model", "")
+    if not name:
+        models = models_of(obj)
+        name = next(iter(models), "")
+    return str(name)
+
+
+# ------------------------------------------------------------------- colour attribute
+def _ensure_attribute(mesh, name: str):
+    attr = mesh.attributes.get(name)
+    if attr is not None and (attr.data_type != "FLOAT_COLOR" or attr.domain != "POINT"):
+        mesh.attributes.remove(attr)
+        attr = None
+    if attr is None:
+        attr = mesh.attributes.new(name, "FLOAT_COLOR", "POINT")
+    return attr
+
+
+def colour_attribute(mesh):
+    """The ``pvrt_color`` attribute (POINT, FLOAT_COLOR), created and made active if needed."""
+    attr = mesh.color_attributes.get(ATTR)
+    if attr is None or attr.data_type != "FLOAT_COLOR" or attr.domain != "POINT":
+        attr = _ensure_attribute(mesh, ATTR)
+        mesh.color_attributes.active_color_name = ATTR
+        mesh.color_attributes.render_color_index = mesh.color_attributes.find(ATTR)
+    return attr
+
+
+def write_colours(obj, colours: np.ndarray, update: str = "update") -> None:
+    """Write (V, 4) premultiplied RGBA into ``pvrt_color`` and tag the mesh.
+
+    ``update``: ``'update'`` (``mesh.update()``), ``'tag'`` (``mesh.update_tag()``) or ``''``.
+    """
+    mesh = obj.data
+    attr = colour_attribute(mesh)
+    attr.data.foreach_set("color", recolour.rgba(colours).ravel())
+    if update == "update":
+        mesh.update()
+    elif update == "tag":
+        mesh.update_tag()
+
+
+def read_colours(obj, evaluated: bool = False, depsgraph=None) -> np.ndarray:
+    """(V, 4) float32 of ``pvrt_color`` (of the evaluated mesh if ``evaluated``)."""
+    if evaluated:
+        depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
+        mesh = obj.evaluated_get(depsgraph).data
+    else:
+        mesh = obj.data
+    out = np.empty(len(mesh.vertices) * 4, np.float32)
+    mesh.attributes[ATTR].data.foreach_get("color", out)
+    return out.reshape(-1, 4)
+
+
+# -------------------------------------------------------------------------- recolour
+def world_positions(obj) -> np.ndarray:
+    """(V, 3) world-space vertex positions, cached until the object's matrix changes."""
+    key = tuple(v for row in obj.matrix_world for v in row)
+    cached = _positions.get(_uid(obj))
+    if cached is not None and cached[0] == key and len(cached[1]) == len(obj.data.vertices):
+        return cached[1]
+    mesh = obj.data
+    co = np.empty(3 * len(mesh.vertices), np.float32)
+    mesh.vertices.foreach_get("co", co)
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    pos = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    _positions[_uid(obj)] = (key, pos)
+    return pos
+
+
+def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
+                       update: str = "update") -> np.ndarray:
+    """Recolour ``obj`` for ``dirs`` (3,) or (V, 3); returns the colours written."""
+    t0 = time.perf_counter()
+    colours = recolourer(obj, name).colours(dirs)
+    write_colours(obj, colours, update)
+    _note(obj, time.perf_counter() - t0)
+    return colours
+
+
+def recolour_view(obj, view_matrix, perspective: bool, name: str | None = None) -> np.ndarray:
+    """Recolour for a world-to-view matrix (``RegionView3D.view_matrix``)."""
+    pos = world_positions(obj) if perspective else None
+    return recolour_direction(obj, recolour.view_directions(np.array(view_matrix), pos,
+                                                            perspective), name)
+
+
+def recolour_camera(obj, camera=None, scene=None, name: str | None = None) -> np.ndarray:
+    """Recolour for a camera object (default: the scene camera)."""
+    scene = scene or bpy.context.scene
+    camera = camera or scene.camera
+    if camera is None:
+        raise ValueError("the scene has no camera")
+    persp = getattr(camera.data, "type", "PERSP") != "ORTHO"
+    pos = world_positions(obj) if persp else None
+    dirs = recolour.camera_directions(np.array(camera.matrix_world), pos, persp)
+    return recolour_direction(obj, dirs, name)
+
+
+def _note(obj, seconds: float) -> None:
+    st = _stats.setdefault(_uid(obj), {"times": [], "ms": 0.0})
+    now = time.perf_counter()
+    st["times"] = [t for t in st["times"] if now - t < 1.0] + [now]
+    st["ms"] = 1e3 * seconds
+
+
+def rate(obj) -> tuple[float, float]:
+    """(recolours in the last second, milliseconds of the last recolour)."""
+    st = _stats.get(_uid(obj))
+    if not st:
+        return 0.0, 0.0
+    now = time.perf_counter()
+    return float(sum(1 for t in st["times"] if now - t < 1.0)), st["ms"]
+
+
+# ------------------------------------------------------------------ modes and status
+def available(obj) -> list[str]:
+    """Model names the preview can show (``gpu9``/``gpu16`` where ``sh9``/``sh16`` exist)."""
+    names = list(models_of(obj))
+    names += ["gpu" + n[2:] for n in names if n.startswith("sh")]
+    return names
+
+
+def set_model(obj, name: str) -> bool:
+    """Show model ``name``; returns False (and sets the status) when it cannot be shown."""
+    mesh = obj.data
+    if name.startswith("gpu"):
+        K = int(name[3:])
+        plan = recolour.gpu_plan(K)
+        if not plan["ok"]:
+            obj["pvrt_live_status"] = plan["message"]
+            return False
+        if "sh" + name[3:] not in models_of(obj):
+            obj["pvrt_live_status"] = f"GPU mode needs a fitted sh{K} model"
+            return False
+        write_packed_coefficients(obj, models_of(obj)["sh" + name[3:]].coeffs)
+        mat, plan = display.build_gpu_material(K)
+        _set_material(mesh, mat)
+        obj["pvrt_live_model"] = name
+        obj["pvrt_live_status"] = plan["message"]
+        _set_native(obj, None)
+        return True
+    if name not in models_of(obj):
+        obj["pvrt_live_status"] = f"no fitted model {name!r} (have {', '.join(available(obj))})"
+        return False
+    obj["pvrt_live_model"] = name
+    _set_material(mesh, display.build_display_material())
+    model = models_of(obj)[name]
+    native_k = model.coeffs.shape[2] if getattr(model, "kind", "") == "sh" else None
+    if native_k is not None and native_k <= NATIVE_MAX_K:
+        write_packed_coefficients(obj, model.coeffs)
+        _set_native(obj, native_k)
+        status = f"{name}: renders recolour natively for the scene camera"
+    else:
+        _set_native(obj, None)
+        status = (f"{name}: renders use the add-on (frame change) or the last colours; "
+                  f"native path only up to {NATIVE_MAX_K} SH coefficients")
+    obj["pvrt_live_status"] = status
+    try:
+        recolour_for_scene_or_last(obj)
+    except (ValueError, KeyError):
+        pass
+    return True
+
+
+def recolour_for_scene_or_last(obj):
+    """Write colours for the scene camera (or a view from +Y / the front if there is none)."""
+    scene = bpy.context.scene
+    if scene.camera is not None:
+        return recolour_camera(obj, scene.camera, scene)
+    return recolour_direction(obj, np.array([0.0, -1.0, 0.0]))
+
+
+def _set_material(mesh, mat) -> None:
+    if len(mesh.materials) == 0:
+        mesh.materials.append(mat)
+    else:
+        mesh.materials[0] = mat
+
+
+def _native_key(ng) -> str:
+    for item in ng.interface.items_tree:
+        if getattr(item, "in_out", "") == "INPUT" and item.name == "Orthographic":
+            return item.identifier
+    raise KeyError("Orthographic")
+
+
+def _set_native(obj, K: int | None) -> None:
+    """Put the native GN modifier for ``K`` SH coefficients on ``obj`` (None: remove it)."""
+    mod = obj.modifiers.get(MODIFIER)
+    if K is None:
+        if mod is not None:
+            obj.driver_remove(f'modifiers["{MODIFIER}"]["{_native_key(mod.node_group)}"]') \
+                if mod.node_group else None
+            obj.modifiers.remove(mod)
+        return
+    ng = display.build_native_group(K)
+    if mod is None:
+        mod = obj.modifiers.new(MODIFIER, "NODES")
+    if mod.node_group is not ng:
+        if mod.node_group is not None:
+            obj.driver_remove(f'modifiers["{MODIFIER}"]["{_native_key(mod.node_group)}"]')
+        mod.node_group = ng
+    key = _native_key(ng)
+    fc = obj.driver_add(f'modifiers["{MODIFIER}"]["{key}"]')
+    drv = fc.driver
+    drv.type = "SCRIPTED"
+    while drv.variables:
+        drv.variables.remove(drv.variables[0])
+    var = drv.variables.new()
+    var.name = "cam_type"
+    var.type = "CONTEXT_PROP"
+    var.targets[0].context_property = "ACTIVE_SCENE"
+    var.targets[0].data_path = "camera.data.type"
+    drv.expression = "cam_type == 1"   # Camera.type enum: PERSP 0, ORTHO 1, PANO 2
+    mod.show_render = True
+    mod.show_viewport = not is_live(obj)
+    obj.update_tag()
+
+
+def native_driver(obj):
+    """The driver of the native modifier's Orthographic input (or None)."""
+    ad = obj.animation_data
+    if ad is None:
+        return None
+    for fc in ad.drivers:
+        if fc.data_path.startswith(f'modifiers["{MODIFIER}"]'):
+            return fc.driver
+    return None
+
+
+# --------------------------------------------------------------------------- watcher
+def is_live(obj) -> bool:
+    return bool(obj.get("pvrt_live", 0))
+
+
+def live_surfaces() -> list:
+    return [o for o in bpy.data.objects
+            if o.get("pvrt_role") == "surface" and is_live(o) and o.type == "MESH"]
+
+
+def set_live(obj, on: bool) -> None:
+    """Turn live viewport recolour of ``obj`` on or off (the watcher starts/stops with it)."""
+    obj["pvrt_live"] = int(bool(on))
+    mod = obj.modifiers.get(MODIFIER)
+    if mod is not None:
+        mod.show_viewport = not on
+    if on:
+        if not obj.get("pvrt_live_model") and models_of(obj):
+            set_model(obj, next(iter(models_of(obj))))
+        _watch["last"].clear()
+        start_watcher()
+    elif not live_surfaces():
+        stop_watcher()
+
+
+def _view_signatures():
+    """Yield ``(key, signature, view_matrix, perspective)`` of every 3D view."""
+    wm = bpy.context.window_manager
+    if wm is None:
+        return
+    for window in wm.windows:
+        screen = window.screen
+        if screen is None:
+            continue
+        for area in screen.areas:
+            if area.type != "VIEW_3D":
+                continue
+            space = area.spaces.active
+            r3d = getattr(space, "region_3d", None)
+            if r3d is None:
+                continue
+            vm = r3d.view_matrix
+            sig = (tuple(round(x, 7) for row in vm for x in row), bool(r3d.is_perspective))
+            yield (window.as_pointer(), area.as_pointer()), sig, vm, bool(r3d.is_perspective)
+
+
+def watch_tick(views=None) -> float | None:
+    """The timer callback: recolour when a 3D view moved; back off while nothing moves.
+
+    ``views``: optional iterable of ``(key, signature, view_matrix, perspective)`` (tests);
+    default the open 3D views. Returns the next interval, or None (timer stops) when no
+    surface is live.
+    """
+    _watch["calls"] += 1
+    surfaces = live_surfaces()
+    if not surfaces:
+        _watch["last"].clear()
+        return None
+    moved = None
+    seen = set()
+    for key, sig, vm, persp in (views if views is not None else _view_signatures()):
+        seen.add(key)
+        if _watch["last"].get(key) != sig:
+            _watch["last"][key] = sig
+            moved = (vm, persp)
+    for key in list(_watch["last"]):
+        if key not in seen:
+            del _watch["last"][key]
+    if moved is None:
+        _watch["interval"] = min(_watch["interval"] * BACKOFF, MAX_INTERVAL)
+        return _watch["interval"]
+    vm, persp = moved
+    for obj in surfaces:
+        try:
+            recolour_view(obj, vm, persp)
+        except (KeyError, ValueError) as exc:
+            obj["pvrt_live_status"] = str(exc)
+    _watch["recolours"] += 1
+    _watch["interval"] = MIN_INTERVAL
+    for window in bpy.context.window_manager.windows if bpy.context.window_manager else ():
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+    return _watch["interval"]
+
+
+def start_watcher() -> None:
+    _watch["interval"] = MIN_INTERVAL
+    if not bpy.app.timers.is_registered(watch_tick):
+        bpy.app.timers.register(watch_tick, first_interval=MIN_INTERVAL)
+
+
+def stop_watcher() -> None:
+    if bpy.app.timers.is_registered(watch_tick):
+        bpy.app.timers.unregister(watch_tick)
+    _watch["last"].clear()
+
+
+def watcher_running() -> bool:
+    return bpy.app.timers.is_registered(watch_tick)
+
+
+# -------------------------------------------------------------------------- handlers
+@persistent
+def on_load_post(*_args):
+    """Resume live recolour in a file that has live PVRT surfaces."""
+    _models.clear()
+    _recolourers.clear()
+    _positions.clear()
+    _stats.clear()
+    _watch["last"].clear()
+    if live_surfaces():
+        for obj in live_surfaces():
+            mod = obj.modifiers.get(MODIFIER)
+            if mod is not None:
+                mod.show_viewport = False
+        start_watcher()
+    else:
+        stop_watcher()
+
+
+@persistent
+def on_save_pre(*_args):
+    """Save native modifiers visible in the viewport: without the add-on the file shows them."""
+    for obj in bpy.data.objects:
+        mod = obj.modifiers.get(MODIFIER) if obj.type == "MESH" else None
+        if mod is not None and obj.get("pvrt_role") == "surface":
+            mod.show_viewport = True
+
+
+@persistent
+def on_save_post(*_args):
+    for obj in live_surfaces():
+        mod = obj.modifiers.get(MODIFIER)
+        if mod is not None:
+            mod.show_viewport = False
+
+
+@persistent
+def on_frame_change_post(scene, *_args):
+    """Animation with the add-on: recolour non-native live surfaces for the scene camera."""
+    if scene.camera is None:
+        return
+    for obj in live_surfaces():
+        if obj.modifiers.get(MODIFIER) is not None or model_name(obj).startswith("gpu"):
+            continue
+        try:
+            recolour_camera(obj, scene.camera, scene)
+        except (KeyError, ValueError):
+            pass
+
+
+_HANDLERS = (("load_post", on_load_post), ("save_pre", on_save_pre),
+             ("save_post", on_save_post), ("frame_change_post", on_frame_change_post))
+
+
+def register() -> None:
+    for attr, fn in _HANDLERS:
+        lst = getattr(bpy.app.handlers, attr)
+        for h in list(lst):
+            if getattr(h, "__name__", "") == fn.__name__ and \
+                    getattr(h, "__module__", "") == fn.__module__:
+                lst.remove(h)
+        lst.append(fn)
+    if live_surfaces():
+        start_watcher()
+
+
+def unregister() -> None:
+    stop_watcher()
+    for attr, fn in _HANDLERS:
+        lst = getattr(bpy.app.handlers, attr)
+        for h in list(lst):
+            if h is fn or (getattr(h, "__name__", "") == fn.__name__ and
+                           getattr(h, "__module__", "") == fn.__module__):
+                lst.remove(h)
+    _models.clear()
+    _recolourers.clear()
+    _positions.clear()
+    _stats.clear()
+
+
+def handlers_installed() -> list[str]:
+    """Names of this module's handlers currently in ``bpy.app.handlers`` (for tests)."""
+    out = []
+    for attr, fn in _HANDLERS:
+        for h in getattr(bpy.app.handlers, attr):
+            if getattr(h, "__module__", "") == fn.__module__:
+                out.append(f"{attr}:{h.__name__}")
+    return out

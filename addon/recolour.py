@@ -1,0 +1,243 @@
+"""Fast recolouring of the surface for a view: the numpy hot path of the live preview.
+
+All numpy. A :class:`Recolourer` wraps a radiance model (``models.SHModel``,
+``pca.PCAModel``, ``interp.InterpModel`` or anything with ``evaluate(dirs)``) and returns the
+premultiplied RGBA of every vertex for one direction shared by all vertices (orthographic
+view) or one direction per vertex (perspective), exactly what ``model.evaluate`` returns, in
+less time:
+
+- SH, one direction: the basis ``Y(d)`` (K,) is evaluated once, then one matrix-vector
+  product with the coefficients laid out ``(K, V*C)`` (a copy made once; BLAS reads it
+  contiguously, 0.1 ms at 49 and 6.5 ms at 400 coefficients on 16k vertices here, against 9 ms
+  for the model's own ``(V, C, K)`` layout at 400). The copy is skipped above
+  ``TRANSPOSED_COPY_LIMIT`` bytes.
+- SH, per-vertex directions: the basis of every vertex (V, K) once, then a row-wise dot with
+  ``np.einsum('vck,vk->vc')`` (no (V, C, K) temporary).
+- Clustered PCA, one direction: every cluster's mean and basis projected onto ``Y(d)``
+  (Q x (M+1) x C numbers), then per vertex its cluster's projected mean plus ``M`` weights
+  dotted with its cluster's projected basis.
+- Interpolated, one direction: the containing triangle and weights are found once; each
+  vertex is a weighted sum of three stored samples.
+- Anything else (and PCA / interpolated with per-vertex directions) calls ``model.evaluate``.
+
+Directions (ARCHITECTURE.md) point from the surface towards the viewer, world space:
+perspective ``d_v = normalize(eye - p_v)``, orthographic ``d = `` the view's backward axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import sh
+
+#: Largest transposed coefficient copy (bytes) the SH fast path keeps for one direction.
+TRANSPOSED_COPY_LIMIT = 512 * 2 ** 20
+
+
+def normalize(v: np.ndarray) -> np.ndarray:
+    """Unit vectors along the last axis (zero vectors stay zero)."""
+    v = np.asarray(v, dtype=np.float64)
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def camera_directions(camera_to_world: np.ndarray, positions: np.ndarray | None,
+                      perspective: bool) -> np.ndarray:
+    """View directions of a camera (or viewport) for every vertex.
+
+    Parameters
+    ----------
+    camera_to_world : (4, 4) matrix of the camera (columns: right, up, backward, eye)
+    positions : (V, 3) world-space vertex positions (needed for perspective)
+    perspective : bool
+
+    Returns
+    -------
+    (V, 3) float64 ``normalize(eye - p_v)`` for perspective, else (3,) the backward axis.
+    """
+    m = np.asarray(camera_to_world, dtype=np.float64)
+    if not perspective:
+        return normalize(m[:3, 2])
+    eye = m[:3, 3]
+    return normalize(eye[None, :] - np.asarray(positions, dtype=np.float64))
+
+
+def view_directions(view_matrix: np.ndarray, positions: np.ndarray | None,
+                    perspective: bool) -> np.ndarray:
+    """Same as :func:`camera_directions` for a world-to-view matrix (``RegionView3D.view_matrix``)."""
+    return camera_directions(np.linalg.inv(np.asarray(view_matrix, np.float64)), positions,
+                             perspective)
+
+
+def sh_basis32(dirs: np.ndarray, L: int) -> np.ndarray:
+    """``sh.sh_basis`` as float32 (one direction (K,) or per-vertex (V, K))."""
+    return sh.sh_basis(dirs, L).astype(np.float32)
+
+
+class Recolourer:
+    """The fastest evaluation of ``model`` this module knows; same values as ``model.evaluate``.
+
+    Parameters
+    ----------
+    model : a radiance model (``kind`` 'sh', 'pca', 'interp', or any with ``evaluate``)
+
+    Attributes
+    ----------
+    n_vertices : int
+    name : the model's name
+    """
+
+    def __init__(self, model):
+        self.model = model
+        self.kind = getattr(model, "kind", "")
+        self.name = getattr(model, "name", type(model).__name__)
+        self._coeffs_t = None
+        if self.kind == "sh":
+            v, c, k = model.coeffs.shape
+            self.n_vertices, self.channels, self.K = v, c, k
+            self.order = sh.sh_order(k)
+            if v * c * k * 4 <= TRANSPOSED_COPY_LIMIT:
+                self._coeffs_t = np.ascontiguousarray(
+                    model.coeffs.reshape(v * c, k).T)  # (K, V*C)
+        elif self.kind == "pca":
+            self.n_vertices = len(model.weights)
+            self.channels = model.means.shape[1]
+            self.order = model.order
+            self._labels = model.labels.astype(np.intp)
+        elif self.kind == "interp":
+            self.n_vertices, _, self.channels = model.samples.shape
+        else:
+            self.n_vertices = int(getattr(model, "n_vertices"))
+
+    # ------------------------------------------------------------------ shared direction
+    def _sh_one(self, d: np.ndarray) -> np.ndarray:
+        y = sh_basis32(d, self.order)
+        if self._coeffs_t is not None:
+            return (y @ self._coeffs_t).reshape(self.n_vertices, self.channels)
+        return self.model.coeffs.reshape(-1, self.K) @ y
+
+    def _pca_one(self, d: np.ndarray) -> np.ndarray:
+        m = self.model
+        y = sh_basis32(d, self.order)
+        means = m.means @ y                      # (Q, C)
+        bases = m.bases @ y                      # (Q, M, C)
+        lab = self._labels
+        out = means[lab]
+        out += np.einsum("vm,vmc->vc", m.weights, bases[lab])
+        return out
+
+    def _interp_one(self, d: np.ndarray) -> np.ndarray:
+        m = self.model
+        tri, w = m.grid.locate(np.asarray(d, np.float64).reshape(1, 3))
+        ids = m.grid.triangles[tri[0]]
+        w = w[0].astype(np.float32)
+        s = m.samples
+        out = s[:, ids[0]] * w[0]
+        out += s[:, ids[1]] * w[1]
+        out += s[:, ids[2]] * w[2]
+        return out
+
+    # --------------------------------------------------------------- per-vertex directions
+    def _sh_per_vertex(self, d: np.ndarray) -> np.ndarray:
+        b = sh_basis32(d, self.order)
+        return np.einsum("vck,vk->vc", self.model.coeffs, b)
+
+    def colours(self, dirs: np.ndarray) -> np.ndarray:
+        """Premultiplied RGBA (V, C) float32 towards ``dirs`` (3,) or (V, 3) unit vectors."""
+        d = np.asarray(dirs, dtype=np.float64)
+        if d.shape != (3,) and d.shape != (self.n_vertices, 3):
+            raise ValueError(f"dirs must be (3,) or ({self.n_vertices}, 3), got {d.shape}")
+        if d.ndim == 1:
+            if self.kind == "sh":
+                return self._sh_one(d)
+            if self.kind == "pca":
+                return self._pca_one(d)
+            if self.kind == "interp":
+                return self._interp_one(d)
+        elif self.kind == "sh":
+            return self._sh_per_vertex(d)
+        return np.asarray(self.model.evaluate(d), dtype=np.float32)
+
+
+def rgba(colours: np.ndarray) -> np.ndarray:
+    """(V, 4) C-contiguous float32 from (V, C) colours (C = 3 gets alpha 1, C = 1 grey)."""
+    c = np.asarray(colours, dtype=np.float32)
+    if c.shape[1] == 4:
+        return np.ascontiguousarray(c)
+    out = np.ones((len(c), 4), np.float32)
+    out[:, :3] = c[:, :3] if c.shape[1] >= 3 else c[:, :1]
+    return out
+
+
+# ------------------------------------------------------------------ packed coefficients
+CHANNELS = "rgba"
+
+
+def packed_attribute_names(K: int, channels: int = 4, prefix: str | None = None) -> list[list[str]]:
+    """Names of the colour attributes holding SH coefficients, ``[channel][chunk]``.
+
+    Coefficients are packed channel-major, four per colour attribute:
+    ``<prefix>_<c><j>`` holds ``coeffs[:, c, 4j:4j+4]`` (zero-padded).
+    """
+    prefix = prefix or f"pvrt_sh{K}"
+    chunks = -(-K // 4)
+    return [[f"{prefix}_{CHANNELS[c]}{j:02d}" for j in range(chunks)] for c in range(channels)]
+
+
+def pack_coefficients(coeffs: np.ndarray) -> np.ndarray:
+    """(V, C, K) coefficients -> (C, chunks, V, 4) float32 for the packed attributes."""
+    v, c, k = coeffs.shape
+    chunks = -(-k // 4)
+    padded = np.zeros((v, c, chunks * 4), np.float32)
+    padded[:, :, :k] = coeffs
+    return np.ascontiguousarray(padded.reshape(v, c, chunks, 4).transpose(1, 2, 0, 3))
+
+
+#: Generic attributes a GPU (EEVEE / viewport) material can read (``GPU_MAX_ATTR``).
+GPU_MAX_ATTRIBUTES = 15
+
+
+def gpu_plan(K: int, channels: int = 4) -> dict:
+    """How the GPU per-pixel material fits ``K`` SH coefficients into 15 attributes.
+
+    RGB always uses all ``K`` coefficients (``ceil(K/4)`` attributes per channel); alpha
+    gets the attributes left over (at most ``ceil(K/4)``) and uses the first
+    ``4 * n`` coefficients: the SH basis is orthonormal, so dropping the last coefficients is
+    the L2-best truncation. 9 coefficients: 3+3+3+3 = 12 attributes, alpha complete.
+    16 coefficients: 4+4+4 = 12 for RGB, 3 for alpha (coefficients 0..11: bands 0-2 and 3 of
+    band 3's 7), 15 in all. Beyond that RGB alone does not fit.
+
+    Returns
+    -------
+    dict with ``ok`` (bool), ``rgb_chunks``, ``alpha_chunks``, ``alpha_coefficients``,
+    ``attributes`` (total), ``message`` (status text for the panel).
+    """
+    chunks = -(-K // 4)
+    rgb = 3 * chunks
+    if rgb > GPU_MAX_ATTRIBUTES:
+        return {"ok": False, "rgb_chunks": chunks, "alpha_chunks": 0, "alpha_coefficients": 0,
+                "attributes": rgb + chunks,
+                "message": f"GPU per-pixel mode cannot fit {K} SH coefficients: RGB alone needs "
+                           f"{rgb} colour attributes, GPU materials read at most "
+                           f"{GPU_MAX_ATTRIBUTES} (use 9 or 16, or the per-vertex SH mode)"}
+    alpha = min(chunks, GPU_MAX_ATTRIBUTES - rgb) if channels >= 4 else 0
+    alpha_k = min(K, 4 * alpha)
+    msg = f"GPU per-pixel SH{K}: {rgb + alpha} of {GPU_MAX_ATTRIBUTES} attributes"
+    if channels >= 4 and alpha_k < K:
+        msg += f", alpha from {alpha_k} of {K} coefficients"
+    return {"ok": True, "rgb_chunks": chunks, "alpha_chunks": alpha, "alpha_coefficients": alpha_k,
+            "attributes": rgb + alpha, "message": msg}
+
+
+def gpu_reference(coeffs: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """What the GPU material computes at ``dirs`` (N, 3) for vertex coefficients (N, C, K)."""
+    K = coeffs.shape[2]
+    plan = gpu_plan(K, coeffs.shape[1])
+    if not plan["ok"]:
+        raise ValueError(plan["message"])
+    b = sh_basis32(dirs, sh.sh_order(K))
+    out = np.einsum("vck,vk->vc", coeffs, b)
+    if coeffs.shape[1] >= 4:
+        ka = plan["alpha_coefficients"]
+        out[:, 3] = np.einsum("vk,vk->v", coeffs[:, 3, :ka], b[:, :ka])
+    return out

@@ -1,0 +1,155 @@
+"""The "Live preview" step of the sidebar: mode, order, on/off and the recolour rate.
+
+The state itself lives in ID properties of the surface object (see ``addon/live.py``); the
+property group ``Object.pvrt_preview`` only picks mode and order and forwards them.
+"""
+
+import bpy
+
+from ..addon import live
+from ..addon import scene as pvrt_scene
+
+MODES = (
+    ("SH", "Spherical Harmonics", "Per-vertex SH at a fitted order, recoloured by numpy; "
+                                  "native Geometry Nodes path for renders up to "
+                                  f"{live.NATIVE_MAX_K} coefficients"),
+    ("PCA", "Clustered PCA", "Clustered PCA weights over SH (recoloured by numpy)"),
+    ("INTERP", "Interpolated", "Every baked sample, interpolated between the nearest three"),
+    ("GPU", "GPU Per-Pixel SH", "SH basis evaluated per pixel in the material (9 or 16 "
+                                "coefficients: 15 GPU attributes at most)"),
+)
+
+_item_cache: list = []   # Blender needs the strings of dynamic enum items kept alive
+
+
+def _surface(context):
+    obj = context.object if context else None
+    if obj is not None and obj.get("pvrt_role") == "surface":
+        return obj
+    return pvrt_scene.find_object("surface", context.scene) if context else None
+
+
+def _names_for(obj, mode: str) -> list[tuple[str, str]]:
+    """(model name, label) of the fitted models a mode can show."""
+    names = list(live.models_of(obj))
+    if mode in ("SH", "GPU"):
+        sh = sorted((n for n in names if n.startswith("sh") and n[2:].isdigit()),
+                    key=lambda n: int(n[2:]))
+        prefix = "gpu" if mode == "GPU" else "sh"
+        return [(prefix + n[2:], f"{n[2:]} coefficients") for n in sh]
+    if mode == "PCA":
+        return [(n, n) for n in names if n.startswith("pca")]
+    return [(n, n) for n in names if n == "interp"]
+
+
+def _order_items(self, context):
+    obj = self.id_data
+    items = [(n, label, "") for n, label in _names_for(obj, self.mode)] or \
+        [("NONE", "Not fitted", "No fitted model for this mode")]
+    _item_cache[:] = items
+    return items
+
+
+def _apply(self, context):
+    obj = self.id_data
+    if self.order == "NONE" or not self.order:
+        obj["pvrt_live_status"] = f"no fitted model for mode {self.mode}"
+        return
+    if live.set_model(obj, self.order) and live.is_live(obj):
+        live._watch["last"].clear()
+        live.start_watcher()
+
+
+def _mode_update(self, context):
+    names = _names_for(self.id_data, self.mode)
+    if names:
+        try:
+            self.order = names[-1][0] if self.mode != "GPU" else names[0][0]
+        except TypeError:
+            pass
+    _apply(self, context)
+
+
+class PVRT_LiveProperties(bpy.types.PropertyGroup):
+    mode: bpy.props.EnumProperty(name="Mode", items=MODES, update=_mode_update)
+    order: bpy.props.EnumProperty(name="Order", items=_order_items, update=_apply,
+                                  description="Fitted model (SH: number of coefficients)")
+
+
+class PVRT_OT_live_toggle(bpy.types.Operator):
+    """Recolour the PVRT surface whenever the 3D view moves (on/off)"""
+
+    bl_idname = "pvrt.live_toggle"
+    bl_label = "Live Preview"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        return _surface(context) is not None
+
+    def execute(self, context):
+        obj = _surface(context)
+        on = not live.is_live(obj)
+        if on and not live.models_of(obj):
+            self.report({"WARNING"}, "Fit a model first (no model attached to the surface)")
+            return {"CANCELLED"}
+        live.set_live(obj, on)
+        return {"FINISHED"}
+
+
+def draw_live(layout, context) -> None:
+    """The "Live preview" box of the PVRT panel."""
+    box = layout.box()
+    box.label(text="Live Preview", icon="SHADING_RENDERED")
+    obj = _surface(context)
+    if obj is None:
+        box.label(text="No PVRT surface in the scene")
+        return
+    props = getattr(obj, "pvrt_preview", None)
+    if props is not None:
+        box.prop(props, "mode")
+        box.prop(props, "order")
+    on = live.is_live(obj)
+    box.operator(PVRT_OT_live_toggle.bl_idname, text="Stop" if on else "Start",
+                 icon="PAUSE" if on else "PLAY", depress=on)
+    col = box.column(align=True)
+    per_s, ms = live.rate(obj)
+    if ms:
+        col.label(text=f"Recolour {ms:.1f} ms, {per_s:.0f}/s now")
+    status = obj.get("pvrt_live_status", "")
+    if status:
+        col.label(text=str(status), icon="INFO")
+    mod = obj.modifiers.get(live.MODIFIER)
+    if mod is not None and mod.node_group is not None:
+        col.label(text=f"Renders: native SH{mod.node_group.get('pvrt_K', '?')} "
+                       "for the scene camera")
+    elif str(obj.get("pvrt_live_model", "")).startswith("gpu"):
+        col.label(text="Renders: per-pixel SH material")
+    else:
+        col.label(text="Renders: colours for the scene camera (add-on) or last colours")
+
+
+CLASSES = (PVRT_LiveProperties, PVRT_OT_live_toggle)
+
+
+def register_extra():
+    bpy.types.Object.pvrt_preview = bpy.props.PointerProperty(type=PVRT_LiveProperties)
+    live.register()
+
+
+def unregister_extra():
+    live.unregister()
+    del bpy.types.Object.pvrt_preview
+
+
+def register():
+    """Everything this module registers (the lead calls CLASSES + register_extra instead)."""
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    register_extra()
+
+
+def unregister():
+    unregister_extra()
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,338 @@
+"""Live recolour: numpy path, native GN path for the scene camera, watcher, handlers, GPU mode."""
+
+import os
+
+import bpy
+import numpy as np
+import pytest
+
+from pvrt.addon import live, recolour, sh
+from pvrt.addon.models import SHModel
+from pvrt.operators import live as ops_live
+from pvrt.shaders import display
+
+
+@pytest.fixture(autouse=True, scope="module")
+def registered():
+    """Register the live module unless the extension already does (before the lead adds it)."""
+    mine = not ops_live.PVRT_OT_live_toggle.is_registered
+    if mine:
+        ops_live.register()
+    yield
+    if mine:
+        ops_live.unregister()
+
+
+def _surface(subdivisions=2, location=(0.3, -0.2, 0.1), scale=(1.0, 1.5, 1.0)):
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=subdivisions, radius=1.0)
+    obj = bpy.context.object
+    obj.location, obj.scale = location, scale
+    obj["pvrt_role"] = "surface"
+    bpy.context.view_layer.update()
+    return obj
+
+
+def _sh_model(v, K, seed=0):
+    rng = np.random.default_rng(seed)
+    coeffs = rng.standard_normal((v, 4, K)).astype(np.float32) * 0.3
+    coeffs[:, :, 0] += 1.0
+    return SHModel(coeffs)
+
+
+def _camera(ortho=False, location=(4.0, -5.0, 3.0), rotation=(1.1, 0.0, 0.6)):
+    data = bpy.data.cameras.new("cam")
+    data.type = "ORTHO" if ortho else "PERSP"
+    cam = bpy.data.objects.new("cam", data)
+    bpy.context.scene.collection.objects.link(cam)
+    bpy.context.scene.camera = cam
+    cam.location, cam.rotation_euler = location, rotation
+    bpy.context.view_layer.update()
+    return cam
+
+
+def _world_positions(obj):
+    co = np.array([v.co for v in obj.data.vertices], np.float64)
+    m = np.array(obj.matrix_world)
+    return co @ m[:3, :3].T + m[:3, 3]
+
+
+def test_recolour_for_a_direction_equals_the_model():
+    obj = _surface()
+    model = _sh_model(len(obj.data.vertices), 49)
+    live.attach_model(obj, model)
+    assert live.set_model(obj, "sh49")
+    d = recolour.normalize([0.2, -0.7, 0.4])
+    live.recolour_direction(obj, d)
+    got = live.read_colours(obj)
+    want = model.evaluate(d)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    assert obj.data.attributes[live.ATTR].domain == "POINT"
+    assert obj.data.attributes[live.ATTR].data_type == "FLOAT_COLOR"
+    assert obj.data.materials[0].name.startswith(display.DISPLAY_MATERIAL)
+
+
+def test_perspective_gives_per_vertex_directions():
+    obj = _surface()
+    model = _sh_model(len(obj.data.vertices), 16, seed=1)
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh16")
+    cam = _camera(ortho=False)
+    live.recolour_camera(obj, cam)
+    persp = live.read_colours(obj)
+    pos = _world_positions(obj)
+    eye = np.array(cam.matrix_world.translation)
+    dirs = (eye - pos) / np.linalg.norm(eye - pos, axis=1, keepdims=True)
+    np.testing.assert_allclose(persp, model.evaluate(dirs), rtol=1e-5, atol=1e-5)
+    cam.data.type = "ORTHO"
+    live.recolour_camera(obj, cam)
+    ortho = live.read_colours(obj)
+    back = np.array(cam.matrix_world)[:3, 2]
+    np.testing.assert_allclose(ortho, model.evaluate(back / np.linalg.norm(back)),
+                               rtol=1e-5, atol=1e-5)
+    assert np.abs(persp - ortho).max() > 1e-2
+
+
+def test_view_matrix_directions():
+    pos = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    cam = np.eye(4)
+    cam[:3, 3] = (0.0, 0.0, 5.0)
+    vm = np.linalg.inv(cam)
+    np.testing.assert_allclose(recolour.view_directions(vm, None, False), [0, 0, 1])
+    d = recolour.view_directions(vm, pos, True)
+    np.testing.assert_allclose(d[1], np.array([-1.0, 0, 5]) / np.sqrt(26))
+
+
+def test_fast_paths_match_model_evaluate():
+    from pvrt.addon.interp import InterpModel
+    from pvrt.addon.pca import PCAModel
+    from pvrt.addon.directions import fibonacci_sphere
+    rng = np.random.default_rng(3)
+    v, K = 300, 25
+    dirs = recolour.normalize(rng.standard_normal((v, 3)))
+    one = dirs[0]
+    shm = _sh_model(v, K)
+    pca = PCAModel(rng.standard_normal((v, 4)), rng.integers(0, 5, v),
+                   rng.standard_normal((5, 4, K)), rng.standard_normal((5, 4, 4, K)))
+    interp = InterpModel(rng.random((v, 64, 4)), fibonacci_sphere(64))
+    for model in (shm, pca, interp):
+        r = recolour.Recolourer(model)
+        np.testing.assert_allclose(r.colours(one), model.evaluate(one), rtol=2e-4, atol=2e-4)
+        np.testing.assert_allclose(r.colours(dirs), model.evaluate(dirs), rtol=2e-4, atol=2e-4)
+        assert r.colours(one).dtype == np.float32
+
+
+def _keyframed_camera():
+    cam = _camera()
+    for frame, loc, rot in ((1, (4, -5, 3), (1.1, 0, 0.6)), (10, (-3, 2, 6), (0.3, 0.2, -2.0))):
+        cam.location, cam.rotation_euler = loc, rot
+        cam.keyframe_insert("location", frame=frame)
+        cam.keyframe_insert("rotation_euler", frame=frame)
+    return cam
+
+
+def test_native_path_follows_the_scene_camera_with_scripts_off():
+    prefs = bpy.context.preferences.filepaths
+    old = prefs.use_scripts_auto_execute
+    prefs.use_scripts_auto_execute = False
+    try:
+        obj = _surface()
+        model = _sh_model(len(obj.data.vertices), 16, seed=2)
+        live.attach_model(obj, model)
+        live.set_model(obj, "sh16")
+        mod = obj.modifiers[live.MODIFIER]
+        assert mod.show_viewport and mod.show_render      # not live: viewport shows native
+        drv = live.native_driver(obj)
+        assert drv is not None and drv.is_simple_expression
+        cam = _keyframed_camera()
+        scene = bpy.context.scene
+        for frame in (1, 4, 10):
+            for ctype in ("PERSP", "ORTHO"):
+                cam.data.type = ctype
+                scene.frame_set(frame)
+                got = live.read_colours(obj, evaluated=True)
+                dirs = recolour.camera_directions(np.array(cam.matrix_world),
+                                                  _world_positions(obj), ctype == "PERSP")
+                np.testing.assert_allclose(got, model.evaluate(dirs), rtol=1e-4, atol=1e-4)
+    finally:
+        prefs.use_scripts_auto_execute = old
+
+
+def test_non_native_modes_remove_the_modifier_and_say_so():
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 16))
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 121))
+    live.set_model(obj, "sh16")
+    assert live.MODIFIER in obj.modifiers
+    live.set_model(obj, "sh121")
+    assert live.MODIFIER not in obj.modifiers
+    assert "native path only up to" in obj["pvrt_live_status"]
+
+
+def test_watcher_recolours_only_on_change_and_backs_off():
+    obj = _surface(subdivisions=1)
+    model = _sh_model(len(obj.data.vertices), 9)
+    live.attach_model(obj, model)
+    assert live.watch_tick(views=[]) is None          # nothing live: timer stops
+    live.set_live(obj, True)
+    assert live.watcher_running()
+    cam = np.eye(4)
+    cam[:3, 3] = (0.0, -6.0, 0.0)
+    cam[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]    # looking along +Y
+    vm = np.linalg.inv(cam)
+
+    def views(m, persp=False):
+        return [((1, 2), (tuple(np.round(m, 7).ravel()), persp), m, persp)]
+
+    n0 = live._watch["recolours"]
+    assert live.watch_tick(views(vm)) == live.MIN_INTERVAL
+    assert live._watch["recolours"] == n0 + 1
+    np.testing.assert_allclose(live.read_colours(obj), model.evaluate(cam[:3, 2]),
+                               rtol=1e-5, atol=1e-5)
+    intervals = [live.watch_tick(views(vm)) for _ in range(20)]
+    assert live._watch["recolours"] == n0 + 1         # nothing moved: no recolour
+    assert all(b >= a for a, b in zip(intervals, intervals[1:]))
+    assert intervals[-1] == live.MAX_INTERVAL
+    cam[:3, 3] = (1.0, -6.0, 0.5)
+    assert live.watch_tick(views(np.linalg.inv(cam), True)) == live.MIN_INTERVAL
+    assert live._watch["recolours"] == n0 + 2
+    live.set_live(obj, False)
+    assert not live.watcher_running()
+
+
+def test_register_unregister_100_times_leaves_nothing_behind():
+    lead_registered = ops_live.PVRT_OT_live_toggle.is_registered
+    if lead_registered:
+        ops_live.unregister()
+    for _ in range(100):
+        ops_live.register()
+        ops_live.unregister()
+    assert live.handlers_installed() == []
+    assert not live.watcher_running()
+    assert not hasattr(bpy.types, "PVRT_OT_live_toggle")
+    assert not hasattr(bpy.types.Object, "pvrt_preview")
+    for cls in ops_live.CLASSES:
+        assert not cls.is_registered
+    ops_live.register()
+    assert sorted(live.handlers_installed()) == sorted(
+        f"{a}:{f.__name__}" for a, f in live._HANDLERS)
+    if not lead_registered:
+        # leave it as the module fixture expects (it unregisters at the end)
+        pass
+
+
+def test_gpu_mode_reports_the_attribute_limit():
+    obj = _surface(subdivisions=1)
+    v = len(obj.data.vertices)
+    for K in (9, 16, 49):
+        live.attach_model(obj, _sh_model(v, K))
+    assert not live.set_model(obj, "gpu49")
+    assert "cannot fit" in obj["pvrt_live_status"]
+    assert not any(m.name.startswith("PVRT GPU SH49") for m in bpy.data.materials)
+    for K, n_attr in ((9, 12), (16, 15)):
+        assert live.set_model(obj, f"gpu{K}")
+        mat = obj.data.materials[0]
+        names = {n.attribute_name for n in mat.node_tree.nodes if n.type == "ATTRIBUTE"}
+        assert len(names) == n_attr <= recolour.GPU_MAX_ATTRIBUTES
+        assert all(n in obj.data.attributes for n in names)
+    plan = recolour.gpu_plan(16)
+    assert plan["alpha_coefficients"] == 12 and "alpha from 12 of 16" in plan["message"]
+
+
+def test_gpu_reference_uses_the_packed_layout():
+    rng = np.random.default_rng(5)
+    coeffs = rng.standard_normal((7, 4, 16)).astype(np.float32)
+    packed = recolour.pack_coefficients(coeffs)
+    np.testing.assert_array_equal(packed[2, 1, 3], coeffs[3, 2, 4:8])
+    d = recolour.normalize(rng.standard_normal((7, 3)))
+    ref = recolour.gpu_reference(coeffs, d)
+    b = sh.sh_basis(d, 3)
+    np.testing.assert_allclose(ref[:, :3], np.einsum("vck,vk->vc", coeffs[:, :3], b),
+                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(ref[:, 3], (coeffs[:, 3, :12] * b[:, :12]).sum(1),
+                               rtol=1e-4, atol=1e-5)
+
+
+def test_node_basis_matches_numpy_basis():
+    """The unrolled Math-node basis (GN) equals sh.sh_basis, through the native group."""
+    obj = _surface(subdivisions=1, location=(0, 0, 0), scale=(1, 1, 1))
+    v = len(obj.data.vertices)
+    K = 49
+    eye = np.zeros((v, 4, K), np.float32)
+    for k in range(4):
+        eye[:, k, k] = 1.0          # channel c shows basis function c ... and below more
+    live.attach_model(obj, SHModel(eye))
+    live.set_model(obj, "sh49")
+    _camera(ortho=True, location=(0, 0, 0), rotation=(0.4, 0.3, 0.2))
+    got = live.read_colours(obj, evaluated=True)
+    back = np.array(bpy.context.scene.camera.matrix_world)[:3, 2]
+    np.testing.assert_allclose(got, np.tile(sh.sh_basis(back, 6)[:4], (v, 1)), atol=1e-5)
+    # all 49 functions: per-vertex directions of a perspective camera at the origin
+    rng = np.random.default_rng(0)
+    coeffs = rng.standard_normal((v, 4, K)).astype(np.float32)
+    live.attach_model(obj, SHModel(coeffs))
+    live.set_model(obj, "sh49")
+    bpy.context.scene.camera.data.type = "PERSP"
+    bpy.context.view_layer.update()
+    got = live.read_colours(obj, evaluated=True)
+    dirs = recolour.normalize(-_world_positions(obj))
+    np.testing.assert_allclose(got, SHModel(coeffs).evaluate(dirs), rtol=1e-4, atol=1e-4)
+
+
+def test_load_post_resumes_the_watcher(tmp_path):
+    obj = _surface(subdivisions=1)
+    model = _sh_model(len(obj.data.vertices), 16)
+    path = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    live.attach_model(obj, model, path=tmp_path / "scene_pvrt" / "fit" / "sh16.npz")
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 121, seed=4),
+                      path=tmp_path / "scene_pvrt" / "fit" / "sh121.npz")
+    live.set_model(obj, "sh16")
+    live.set_live(obj, True)
+    assert not obj.modifiers[live.MODIFIER].show_viewport
+    d = recolour.normalize([0.0, -1.0, 0.2])
+    live.recolour_direction(obj, d)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    assert not obj.modifiers[live.MODIFIER].show_viewport    # restored after saving
+    name = obj.name
+    live.stop_watcher()
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert not live.watcher_running()
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    obj = bpy.data.objects[name]
+    assert live.watcher_running()
+    assert not obj.modifiers[live.MODIFIER].show_viewport
+    assert set(live.models_of(obj)) == {"sh16", "sh121"}
+    live.recolour_direction(obj, d, name="sh121")
+    np.testing.assert_allclose(live.read_colours(obj),
+                               _sh_model(len(obj.data.vertices), 121, seed=4).evaluate(d),
+                               rtol=1e-5, atol=1e-5)
+    live.set_live(obj, False)
+    assert not live.watcher_running()
+
+
+def test_saved_file_shows_native_colours_without_the_addon(tmp_path):
+    """The file as saved: native modifier visible in the viewport, last colours in the mesh."""
+    obj = _surface(subdivisions=1)
+    model = _sh_model(len(obj.data.vertices), 16)
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh16")
+    live.set_live(obj, True)
+    cam = _camera()
+    path = tmp_path / "native.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    name, cam_name = obj.name, cam.name
+    live.stop_watcher()
+    bpy.ops.wm.read_homefile(use_empty=True)
+    # what a Blender without the add-on loads (no load_post of ours)
+    bpy.app.handlers.load_post.remove(live.on_load_post)
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+    finally:
+        bpy.app.handlers.load_post.append(live.on_load_post)
+    obj = bpy.data.objects[name]
+    assert obj.modifiers[live.MODIFIER].show_viewport
+    got = live.read_colours(obj, evaluated=True)
+    cam = bpy.data.objects[cam_name]
+    dirs = recolour.camera_directions(np.array(cam.matrix_world), _world_positions(obj), True)
+    np.testing.assert_allclose(got, model.evaluate(dirs), rtol=1e-4, atol=1e-4)
+    assert np.abs(live.read_colours(obj)).max() > 0           # last colours, not black
