@@ -7,8 +7,9 @@ minimise ::
 
 so that with all ``D`` (near uniform) directions baked the data term approximates the L2 norm
 on the sphere and ``lam`` is relative to it. Vertices with the same mask row share one
-matrix ``P = (w B_S^T B_S + lam I)^-1 w B_S^T`` (one Cholesky per distinct mask), and the fit
-of the group is one matrix product. The ridge keeps the coefficients bounded where a vertex
+matrix ``P = (w B_S^T B_S + lam I)^-1 w B_S^T`` (one K x K inverse per distinct mask; the
+matrix is symmetric positive definite for ``lam > 0``), and the fit of the group is one
+matrix product. The ridge keeps the coefficients bounded where a vertex
 has no data (the back hemisphere of ``directions.faced_mask``).
 """
 
@@ -60,7 +61,7 @@ def check_samples(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray) -> np.
             values.shape[1], 3):
         raise ValueError(f"values (V, D, C) {values.shape}, mask (V, D) {mask.shape} and "
                          f"dirs (D, 3) {np.shape(dirs)} do not match")
-    bad = mask & ~np.isfinite(values).all(axis=2)
+    bad = mask & ~np.isfinite(values @ np.ones(values.shape[2], values.dtype))
     if bad.any():
         v, d = np.argwhere(bad)[0]
         raise ValueError(f"refusing to fit: {int(bad.sum())} baked (vertex, direction) "
@@ -70,7 +71,7 @@ def check_samples(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray) -> np.
 
 
 def mask_groups(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distinct mask rows.
+    """Distinct mask rows (exact: a lexicographic sort of the rows packed into uint64 words).
 
     Parameters
     ----------
@@ -82,9 +83,15 @@ def mask_groups(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     inverse : (V,) int64, ``mask[v] == rows[inverse[v]]``
     """
     packed = np.packbits(mask, axis=1)
-    uniq, inverse = np.unique(packed, axis=0, return_inverse=True)
-    rows = np.unpackbits(uniq, axis=1, count=mask.shape[1]).astype(bool)
-    return rows, inverse.reshape(-1)
+    words = np.zeros((len(mask), -(-packed.shape[1] // 8) * 8), dtype=np.uint8)
+    words[:, :packed.shape[1]] = packed
+    words = words.view(np.uint64)
+    order = np.lexsort(words.T[::-1])
+    new = np.ones(len(mask), dtype=bool)
+    new[1:] = np.any(words[order[1:]] != words[order[:-1]], axis=1)
+    inverse = np.empty(len(mask), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return mask[order[new]], inverse
 
 
 def ridge_projector(basis: np.ndarray, row: np.ndarray, ridge: float):
@@ -106,18 +113,16 @@ def ridge_projector(basis: np.ndarray, row: np.ndarray, ridge: float):
     lam = max(ridge, UNDERDETERMINED_RIDGE) if n < k else ridge
     w = 4.0 * np.pi / len(basis)
     gram = w * (b.T @ b) + lam * np.eye(k)
-    chol = np.linalg.cholesky(gram)
-    p = np.linalg.solve(chol.T, np.linalg.solve(chol, w * b.T))
-    return p, lam
+    return np.linalg.inv(gram) @ (w * b.T), lam
 
 
 def _fit_group(values, idx, row, p, out):
-    """``out[idx] = (values[idx][:, row] . P^T)`` in chunks; ``out`` is (V, C, K)."""
-    p = p.astype(np.float32 if values.dtype == np.float32 else np.float64)
+    """``out[idx] = values[idx][:, row] . P^T`` in chunks; ``out`` is (V, C, K)."""
+    p = p.astype(out.dtype)
+    cols = np.flatnonzero(row)
     for start in range(0, len(idx), CHUNK):
         ci = idx[start:start + CHUNK]
-        vals = values[ci][:, row] if not row.all() else values[ci]
-        out[ci] = np.matmul(vals.transpose(0, 2, 1), p.T)
+        out[ci] = np.tensordot(values[ci[:, None], cols], p, axes=([1], [1]))
 
 
 def _fit_warnings(L, k, counts, group_sizes, lams):
@@ -145,7 +150,7 @@ def fit_sh(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, L: int,
     mask : (V, D) bool, True where baked
     dirs : (D, 3) unit directions
     L : int, SH order (``K = (L+1)**2`` coefficients)
-    ridge : float, ridge ``lam`` (module docstring)
+    ridge : float > 0, ridge ``lam`` (module docstring)
     window : None or ``'lanczos'``, sigma factors applied to the fitted coefficients
 
     Returns
@@ -157,10 +162,12 @@ def fit_sh(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, L: int,
     Raises
     ------
     ValueError
-        bad shapes, NaN/inf in a baked entry, or an unknown window.
+        bad shapes, NaN/inf in a baked entry, a ridge <= 0 or an unknown window.
     """
     if window not in (None, "lanczos"):
         raise ValueError(f"unknown window {window!r} (None or 'lanczos')")
+    if not ridge > 0:
+        raise ValueError(f"ridge must be positive, got {ridge}")
     values = np.asarray(values)
     mask = check_samples(values, mask, dirs)
     basis = sh.sh_basis(dirs, L)

@@ -179,8 +179,9 @@ class SHModel(Model):
         d = _as_dirs(dirs, self.n_vertices)
         basis = sh.sh_basis(d, self.order).astype(np.float32)
         if d.ndim == 1:
-            return self.coeffs @ basis
-        return (self.coeffs @ basis[:, :, None])[:, :, 0]
+            v, c, k = self.coeffs.shape
+            return (self.coeffs.reshape(v * c, k) @ basis).reshape(v, c)
+        return np.einsum("vck,vk->vc", self.coeffs, basis)
 
     def evaluate_set(self, dirs: np.ndarray) -> np.ndarray:
         """Radiance of every vertex towards each of ``dirs`` (H, 3); returns (V, H, C)."""

@@ -3,7 +3,8 @@
 All numpy. The radiance is first fitted with high-order SH (``fit.fit_sh``, default L = 19,
 400 coefficients), so directions a vertex never saw are already filled in by the ridge fit
 and every vertex is one vector ``x_v`` of ``C * K`` numbers. The vertices are clustered by
-k-means on ``x_v`` (k-means++ seeding, deterministic ``seed``); each cluster ``q`` keeps its
+k-means on ``x_v`` (k-means++ seeding, deterministic ``seed``; distances measured in the
+span of the first ``KMEANS_FEATURES`` global principal components, for speed); each cluster ``q`` keeps its
 mean ``mu_q`` and an orthonormal basis of ``M`` principal components ``U_q`` (rows), and each
 vertex keeps ``M`` weights ``w_v = U_q (x_v - mu_q)``, shared by all its channels (RGBA is
 one vector, so correlated channels cost nothing extra).
@@ -22,6 +23,9 @@ from .models import Model, _as_dirs
 
 DEFAULT_SH_ORDER = 19
 KMEANS_ITERATIONS = 50
+#: k-means runs on the projection of the centred vectors onto this many global principal
+#: components (exact distances when the vectors span no more dimensions).
+KMEANS_FEATURES = 64
 
 
 def kmeans(x: np.ndarray, k: int, seed: int = 0, iterations: int = KMEANS_ITERATIONS):
@@ -181,7 +185,9 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     coeffs = sh_model.coeffs.astype(np.float64)
     v, c, k = coeffs.shape
     x = coeffs.reshape(v, c * k)
-    labels = kmeans(x, n_clusters, seed)
+    centred = x - x.mean(axis=0)
+    features = centred @ principal_components(centred, min(KMEANS_FEATURES, c * k), seed).T
+    labels = kmeans(features, n_clusters, seed)
     weights = np.zeros((v, n_components))
     means = np.zeros((n_clusters, c * k))
     bases = np.zeros((n_clusters, n_components, c * k))

@@ -153,10 +153,14 @@ def test_vertex_with_no_baked_direction_is_said():
 
 def test_mask_groups_share_rows():
     rng = np.random.default_rng(3)
-    patterns = rng.random((4, 50)) < 0.5
-    mask = patterns[rng.integers(0, 4, size=200)]
+    patterns = rng.random((5, 150)) < 0.5
+    patterns[1] = patterns[0]
+    patterns[1, -1] = ~patterns[0, -1]
+    patterns[2] = patterns[0]
+    patterns[2, 70] = ~patterns[0, 70]
+    mask = patterns[rng.integers(0, 5, size=300)]
     rows, inverse = fit.mask_groups(mask)
-    assert len(rows) == 4
+    assert len(rows) == 5 and inverse.dtype == np.int64
     np.testing.assert_array_equal(rows[inverse], mask)
 
 
@@ -169,6 +173,8 @@ def test_lanczos_window_scales_each_band():
     np.testing.assert_allclose(windowed, plain * sigma, rtol=1e-5, atol=1e-7)
     with pytest.raises(ValueError, match="window"):
         fit.fit_sh(values, full_mask(2), DIRS, 5, window="hann")
+    with pytest.raises(ValueError, match="ridge"):
+        fit.fit_sh(values, full_mask(2), DIRS, 5, ridge=0.0)
 
 
 def test_evaluate_single_and_per_vertex_match_direct_sum():
