@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
 from . import fit
-from .models import Model, SHModel, _as_dirs
+from .models import Model, SHModel, check_dirs
 
 DEFAULT_FILL_ORDER = 6
 
@@ -137,7 +137,7 @@ class InterpModel(Model):
 
     def evaluate(self, dirs: np.ndarray) -> np.ndarray:
         """Radiance towards ``dirs`` (3,) or (V, 3); returns (V, C) float32."""
-        d = _as_dirs(dirs, self.n_vertices)
+        d = check_dirs(dirs, self.n_vertices)
         tri, w = self.grid.locate(d.reshape(-1, 3))
         ids = self.grid.triangles[tri]
         w = w.astype(np.float32)

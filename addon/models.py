@@ -145,7 +145,7 @@ def load_model(arrays: dict) -> Model:
     return _KINDS[kind].from_arrays(arrays)
 
 
-def _as_dirs(dirs: np.ndarray, n_vertices: int) -> np.ndarray:
+def check_dirs(dirs: np.ndarray, n_vertices: int) -> np.ndarray:
     """Validate ``dirs`` as (3,) or (V, 3); returns float64 of the same shape."""
     d = np.asarray(dirs, dtype=np.float64)
     if d.shape != (3,) and d.shape != (n_vertices, 3):
@@ -176,7 +176,7 @@ class SHModel(Model):
 
     def evaluate(self, dirs: np.ndarray) -> np.ndarray:
         """Radiance towards ``dirs`` (3,) or (V, 3); returns (V, C) float32."""
-        d = _as_dirs(dirs, self.n_vertices)
+        d = check_dirs(dirs, self.n_vertices)
         basis = sh.sh_basis(d, self.order).astype(np.float32)
         if d.ndim == 1:
             v, c, k = self.coeffs.shape

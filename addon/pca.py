@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import fit, sh
-from .models import Model, _as_dirs
+from .models import Model, check_dirs
 
 DEFAULT_SH_ORDER = 19
 KMEANS_ITERATIONS = 50
@@ -147,17 +147,18 @@ class PCAModel(Model):
 
     def evaluate(self, dirs: np.ndarray) -> np.ndarray:
         """Radiance towards ``dirs`` (3,) or (V, 3); returns (V, C) float32."""
-        d = _as_dirs(dirs, self.n_vertices)
+        d = check_dirs(dirs, self.n_vertices)
         basis = sh.sh_basis(d, self.order).astype(np.float32)
         out = np.empty((self.n_vertices, self.means.shape[1]), dtype=np.float32)
+        if d.ndim == 1:
+            means, bases = self.means @ basis, self.bases @ basis
+            for q, idx in enumerate(self.members):
+                out[idx] = means[q] + self.weights[idx] @ bases[q]
+            return out
         for q, idx in enumerate(self.members):
-            if d.ndim == 1:
-                out[idx] = self.means[q] @ basis + self.weights[idx] @ (self.bases[q] @ basis)
-            else:
-                b = basis[idx]
-                out[idx] = b @ self.means[q].T + np.einsum(
-                    "nm,nmc->nc", self.weights[idx],
-                    np.einsum("nk,mck->nmc", b, self.bases[q], optimize=True))
+            b = basis[idx]
+            bases = np.einsum("nk,mck->nmc", b, self.bases[q], optimize=True)
+            out[idx] = b @ self.means[q].T + np.einsum("nm,nmc->nc", self.weights[idx], bases)
         return out
 
 
