@@ -121,10 +121,10 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
     """Make ``model`` available to the live preview of ``obj``; returns its name.
 
     ``path``: write ``model.to_arrays()`` there (an .npz) and record it (relative to the
-    .blend when saved), so reopening the file finds it. SH models with at most
-    ``NATIVE_MAX_K`` coefficients (or ``store_attributes=True``) are also stored in the mesh
-    as packed colour attributes: the native GN path and the GPU material read those, and they
-    bring the model back without any file.
+    .blend when saved), so reopening the file finds it. The SH model shown natively or by the
+    GPU material (:func:`set_model`), or any SH model with ``store_attributes=True``, is also
+    stored in the mesh as packed colour attributes: the native GN path and the GPU material
+    read those, and they bring the model back without any file.
     """
     name = model.name
     models_of(obj)[name] = model
@@ -140,10 +140,8 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
     else:
         rec.setdefault(name, "")
     obj["pvrt_live_models"] = rec
-    if getattr(model, "kind", "") == "sh":
-        K = model.coeffs.shape[2]
-        if store_attributes or (store_attributes is None and K <= NATIVE_MAX_K):
-            write_packed_coefficients(obj, model.coeffs)
+    if store_attributes and getattr(model, "kind", "") == "sh":
+        write_packed_coefficients(obj, model.coeffs)
     return name
 
 
@@ -159,6 +157,16 @@ def write_packed_coefficients(obj, coeffs: np.ndarray, prefix: str | None = None
             attr.data.foreach_set("color", packed[ci, j].ravel())
     mesh.update()
     return names
+
+
+def remove_packed_coefficients(obj, keep=()) -> None:
+    """Remove packed coefficient attributes ``pvrt_sh<K>_*`` except those of orders ``keep``."""
+    mesh = obj.data
+    keep_prefixes = tuple(f"pvrt_sh{k}_" for k in keep)
+    for name in [a.name for a in mesh.attributes]:
+        if name.startswith("pvrt_sh") and "_" in name[7:] and name[7:].split("_")[0].isdigit() \
+                and not name.startswith(keep_prefixes):
+            mesh.attributes.remove(mesh.attributes[name])
 
 
 def rgba_coeffs(coeffs: np.ndarray) -> np.ndarray:
@@ -323,6 +331,7 @@ def set_model(obj, name: str) -> bool:
         if "sh" + name[3:] not in models_of(obj):
             obj["pvrt_live_status"] = f"GPU mode needs a fitted sh{K} model"
             return False
+        remove_packed_coefficients(obj, keep=(K,))
         write_packed_coefficients(obj, models_of(obj)["sh" + name[3:]].coeffs)
         mat, plan = display.build_gpu_material(K)
         _set_material(mesh, mat)
@@ -337,6 +346,8 @@ def set_model(obj, name: str) -> bool:
     _set_material(mesh, display.build_display_material())
     model = models_of(obj)[name]
     native_k = model.coeffs.shape[2] if getattr(model, "kind", "") == "sh" else None
+    remove_packed_coefficients(obj, keep=(native_k,) if native_k is not None and
+                               native_k <= NATIVE_MAX_K else ())
     if native_k is not None and native_k <= NATIVE_MAX_K:
         write_packed_coefficients(obj, model.coeffs)
         _set_native(obj, native_k)

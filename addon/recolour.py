@@ -18,7 +18,10 @@ less time:
   dotted with its cluster's projected basis.
 - Interpolated, one direction: the containing triangle and weights are found once; each
   vertex is a weighted sum of three stored samples.
-- Anything else (and PCA / interpolated with per-vertex directions) calls ``model.evaluate``.
+- PCA, per-vertex directions: per-vertex SH coefficients are rebuilt from the clusters once
+  (cached, ``V*C*K`` floats), then the SH per-vertex path.
+- SH per-vertex basis: :func:`sh_basis_rows`, float32, in place, (K, V).
+- Anything else (and interpolated with per-vertex directions) calls ``model.evaluate``.
 
 Directions (ARCHITECTURE.md) point from the surface towards the viewer, world space:
 perspective ``d_v = normalize(eye - p_v)``, orthographic ``d = `` the view's backward axis.
@@ -74,6 +77,63 @@ def sh_basis32(dirs: np.ndarray, L: int) -> np.ndarray:
     return sh.sh_basis(dirs, L).astype(np.float32)
 
 
+def _recurrence_constants(L):
+    """Per band ``l``: the ``a`` and ``a*b`` factors of ``sh._legendre_rows`` (float32 columns)."""
+    out = []
+    for l in range(L + 1):
+        m = np.arange(max(l - 1, 0), dtype=np.float64)
+        if l >= 2:
+            a = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
+            b = np.sqrt(((l - 1.0) ** 2 - m * m) / (4.0 * (l - 1.0) ** 2 - 1.0))
+        else:
+            a = b = np.zeros(0)
+        out.append((a.astype(np.float32)[:, None], (a * b).astype(np.float32)[:, None]))
+    return out
+
+def sh_basis_rows(d, L):
+    """Float32 SH basis of (V, 3) unit directions as rows, shape (K, V).
+
+    The recurrences of ``sh.sh_basis`` vectorised over ``m`` and written in place in float32:
+    about 15x faster than ``sh.sh_basis(...).astype(float32)`` on 16k directions (0.75 ms at
+    L = 6, 27 ms at L = 19 here), equal to it within 2e-5.
+    """
+    d = np.asarray(d, np.float32)
+    V = len(d)
+    x, y, z = (np.ascontiguousarray(d[:, i]) for i in range(3))
+    K = (L + 1) ** 2
+    out = np.empty((K, V), np.float32)
+    re = np.empty((L + 1, V), np.float32); im = np.empty((L + 1, V), np.float32)
+    re[0] = 1.0; im[0] = 0.0
+    tmp = np.empty(V, np.float32)
+    for m in range(1, L + 1):
+        np.multiply(x, re[m - 1], out=re[m]); np.multiply(y, im[m - 1], out=tmp); re[m] -= tmp
+        np.multiply(x, im[m - 1], out=im[m]); np.multiply(y, re[m - 1], out=tmp); im[m] += tmp
+    s2 = np.sqrt(2.0)
+    prev2 = np.zeros((L + 1, V), np.float32); prev1 = np.zeros((L + 1, V), np.float32)
+    cur = np.zeros((L + 1, V), np.float32)
+    sectoral = 0.5 / np.sqrt(np.pi)
+    consts = _recurrence_constants(L)
+    for l in range(L + 1):
+        if l >= 2:
+            a, ab = consts[l]
+            t = prev1[:l - 1] * z
+            t *= a
+            t -= ab * prev2[:l - 1]
+            cur[:l - 1] = t
+        if l >= 1:
+            np.multiply(z, np.float32(np.sqrt(2.0 * l + 1.0)) * prev1[l - 1], out=cur[l - 1])
+            sectoral *= np.sqrt((2.0 * l + 1.0) / (2.0 * l))
+        cur[l] = sectoral
+        c = l * l + l
+        out[c] = cur[0]
+        if l:
+            q = cur[1:l + 1] * np.float32(s2)
+            np.multiply(q, re[1:l + 1], out=out[c + 1:c + l + 1])
+            np.multiply(q, im[1:l + 1], out=out[c - l:c][::-1])
+        prev2, prev1, cur = prev1, cur, prev2
+    return out
+
+
 class Recolourer:
     """The fastest evaluation of ``model`` this module knows; same values as ``model.evaluate``.
 
@@ -92,6 +152,7 @@ class Recolourer:
         self.kind = getattr(model, "kind", "")
         self.name = getattr(model, "name", type(model).__name__)
         self._coeffs_t = None
+        self._pca_coeffs = None
         if self.kind == "sh":
             v, c, k = model.coeffs.shape
             self.n_vertices, self.channels, self.K = v, c, k
@@ -103,7 +164,12 @@ class Recolourer:
             self.n_vertices = len(model.weights)
             self.channels = model.means.shape[1]
             self.order = model.order
-            self._labels = model.labels.astype(np.intp)
+            labels = np.asarray(model.labels, dtype=np.intp)
+            # vertices sorted by cluster: each cluster is one contiguous (n, M) @ (M, C)
+            self._order = np.argsort(labels, kind="stable")
+            self._bounds = np.concatenate(
+                [[0], np.cumsum(np.bincount(labels, minlength=len(model.means)))])
+            self._weights_sorted = np.ascontiguousarray(model.weights[self._order])
         elif self.kind == "interp":
             self.n_vertices, _, self.channels = model.samples.shape
         else:
@@ -121,9 +187,15 @@ class Recolourer:
         y = sh_basis32(d, self.order)
         means = m.means @ y                      # (Q, C)
         bases = m.bases @ y                      # (Q, M, C)
-        lab = self._labels
-        out = means[lab]
-        out += np.einsum("vm,vmc->vc", m.weights, bases[lab])
+        ws = self._weights_sorted
+        sorted_out = np.empty((self.n_vertices, self.channels), np.float32)
+        for q in range(len(means)):
+            a, b = self._bounds[q], self._bounds[q + 1]
+            if b > a:
+                np.matmul(ws[a:b], bases[q], out=sorted_out[a:b])
+                sorted_out[a:b] += means[q]
+        out = np.empty_like(sorted_out)
+        out[self._order] = sorted_out
         return out
 
     def _interp_one(self, d: np.ndarray) -> np.ndarray:
@@ -138,9 +210,24 @@ class Recolourer:
         return out
 
     # --------------------------------------------------------------- per-vertex directions
-    def _sh_per_vertex(self, d: np.ndarray) -> np.ndarray:
-        b = sh_basis32(d, self.order)
-        return np.einsum("vck,vk->vc", self.model.coeffs, b)
+    def _sh_per_vertex(self, d: np.ndarray, coeffs=None) -> np.ndarray:
+        b = np.ascontiguousarray(sh_basis_rows(d, self.order).T)       # (V, K)
+        return np.einsum("vck,vk->vc", self.model.coeffs if coeffs is None else coeffs, b)
+
+    def _pca_per_vertex(self, d: np.ndarray) -> np.ndarray:
+        """Per-vertex SH coefficients rebuilt once from the clusters, then the SH path."""
+        if self._pca_coeffs is None:
+            m = self.model
+            v, c, k = len(m.weights), m.means.shape[1], m.means.shape[2]
+            if v * c * k * 4 > TRANSPOSED_COPY_LIMIT:
+                return np.asarray(m.evaluate(d), dtype=np.float32)
+            x = np.empty((v, c, k), np.float32)
+            for q in range(len(m.means)):
+                idx = m.members[q]
+                if len(idx):
+                    x[idx] = m.means[q] + np.einsum("nm,mck->nck", m.weights[idx], m.bases[q])
+            self._pca_coeffs = x
+        return self._sh_per_vertex(d, self._pca_coeffs)
 
     def colours(self, dirs: np.ndarray) -> np.ndarray:
         """Premultiplied RGBA (V, C) float32 towards ``dirs`` (3,) or (V, 3) unit vectors."""
@@ -156,6 +243,8 @@ class Recolourer:
                 return self._interp_one(d)
         elif self.kind == "sh":
             return self._sh_per_vertex(d)
+        elif self.kind == "pca":
+            return self._pca_per_vertex(d)
         return np.asarray(self.model.evaluate(d), dtype=np.float32)
 
 

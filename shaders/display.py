@@ -242,9 +242,15 @@ def build_gpu_material(K: int, channels: int = 4, prefix: str | None = None):
     plan = recolour.gpu_plan(K, channels)
     if not plan["ok"]:
         return None, plan
+    existing = bpy.data.materials.get(GPU_MATERIAL.format(K=K))
+    if existing is not None and existing.get("pvrt_role") == "gpu" and \
+            existing.get("pvrt_prefix", "") == (prefix or "") and \
+            existing.get("pvrt_attributes") == plan["attributes"]:
+        return existing, plan
     L = int(round(math.sqrt(K))) - 1
     names = recolour.packed_attribute_names(K, channels, prefix)
     mat = _new_material(GPU_MATERIAL.format(K=K))
+    mat["pvrt_prefix"] = prefix or ""
     nt = mat.node_tree
     geo = nt.nodes.new("ShaderNodeNewGeometry")
     geo.location = (-1600, 0)

@@ -336,3 +336,153 @@ def test_saved_file_shows_native_colours_without_the_addon(tmp_path):
     dirs = recolour.camera_directions(np.array(cam.matrix_world), _world_positions(obj), True)
     np.testing.assert_allclose(got, model.evaluate(dirs), rtol=1e-4, atol=1e-4)
     assert np.abs(live.read_colours(obj)).max() > 0           # last colours, not black
+
+
+def _render(tmp_path, name, size=24):
+    sc = bpy.context.scene
+    sc.render.engine = "CYCLES"
+    sc.cycles.device = "CPU"
+    sc.cycles.samples = 1
+    sc.cycles.use_denoising = False
+    sc.cycles.seed = 0
+    sc.render.resolution_x = sc.render.resolution_y = size
+    sc.render.resolution_percentage = 100
+    sc.render.film_transparent = True
+    sc.view_settings.view_transform = "Standard"
+    sc.render.image_settings.file_format = "OPEN_EXR"
+    sc.render.image_settings.color_depth = "32"
+    sc.render.filepath = str(tmp_path / f"{name}.exr")
+    bpy.ops.render.render(write_still=True)
+    img = bpy.data.images.load(str(tmp_path / f"{name}.exr"))
+    px = np.array(img.pixels[:], np.float32).reshape(size, size, 4)
+    bpy.data.images.remove(img)
+    return px
+
+
+def test_display_and_gpu_materials_render_the_colour_in_cycles(tmp_path):
+    """Premultiplied colour over the background, no double counting of the far side; the
+    per-pixel SH material equals the per-vertex colours for an orthographic view."""
+    obj = _surface(subdivisions=3, location=(0, 0, 0), scale=(1, 1, 1))
+    v = len(obj.data.vertices)
+    y00 = sh.sh_basis(np.array([0.0, 0.0, 1.0]), 0)[0]
+    coeffs = np.zeros((v, 4, 16), np.float32)
+    coeffs[:, :, 0] = np.array([0.3, 0.2, 0.1, 0.6]) / y00      # constant over directions
+    model = SHModel(coeffs)
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh16")
+    obj.modifiers[live.MODIFIER].show_render = False            # the Python colours
+    cam = _camera(ortho=True, location=(0.0, -5.0, 0.0), rotation=(np.pi / 2, 0, 0))
+    cam.data.ortho_scale = 2.5
+    live.recolour_camera(obj, cam)
+    px = _render(tmp_path, "display")
+    centre = px[9:15, 9:15].reshape(-1, 4)
+    np.testing.assert_allclose(centre, np.tile([0.3, 0.2, 0.1, 0.6], (len(centre), 1)),
+                               atol=2e-3)
+    assert np.abs(px[0, 0]).max() < 1e-6                         # background stays clear
+    # a view-dependent model: GPU material (per pixel) vs display material (per vertex)
+    rng = np.random.default_rng(7)
+    coeffs[:, :, 1:] = 0.05 * rng.standard_normal((v, 4, 15))
+    coeffs[:, 3, 12:] = 0.0            # the GPU material reads alpha from 12 coefficients
+    live.attach_model(obj, SHModel(coeffs))
+    live.set_model(obj, "sh16")
+    obj.modifiers[live.MODIFIER].show_render = False
+    live.recolour_camera(obj, cam)
+    per_vertex = _render(tmp_path, "vertex")
+    assert live.set_model(obj, "gpu16")
+    per_pixel = _render(tmp_path, "pixel")
+    inside = per_vertex[..., 3] > 0.3
+    assert inside.sum() > 100
+    np.testing.assert_allclose(per_pixel[inside], per_vertex[inside], atol=2e-3)
+
+
+def test_frame_change_recolours_non_native_modes_for_the_scene_camera():
+    obj = _surface(subdivisions=1)
+    model = _sh_model(len(obj.data.vertices), 121, seed=9)
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh121")
+    assert live.MODIFIER not in obj.modifiers
+    live.set_live(obj, True)
+    cam = _keyframed_camera()
+    for frame in (1, 7):
+        bpy.context.scene.frame_set(frame)
+        dirs = recolour.camera_directions(np.array(cam.matrix_world), _world_positions(obj),
+                                          True)
+        np.testing.assert_allclose(live.read_colours(obj), model.evaluate(dirs),
+                                   rtol=1e-5, atol=1e-5)
+    live.set_live(obj, False)
+
+
+def test_sidebar_properties_and_toggle_operator():
+    obj = _surface(subdivisions=1)
+    v = len(obj.data.vertices)
+    live.attach_model(obj, _sh_model(v, 9))
+    live.attach_model(obj, _sh_model(v, 49))
+    bpy.context.view_layer.objects.active = obj
+    props = obj.pvrt_preview
+    props.mode = "SH"
+    assert props.order == "sh49" and obj["pvrt_live_model"] == "sh49"
+    props.order = "sh9"
+    assert obj["pvrt_live_model"] == "sh9"
+    props.mode = "GPU"
+    assert obj["pvrt_live_model"] == "gpu9"
+    props.order = "gpu49"
+    assert obj["pvrt_live_model"] == "gpu9" and "cannot fit" in obj["pvrt_live_status"]
+    props.mode = "PCA"
+    assert "no fitted model" in obj["pvrt_live_status"]
+    assert bpy.ops.pvrt.live_toggle() == {"FINISHED"}
+    assert live.is_live(obj) and live.watcher_running()
+    assert bpy.ops.pvrt.live_toggle() == {"FINISHED"}
+    assert not live.is_live(obj) and not live.watcher_running()
+
+
+@pytest.mark.parametrize("L", [0, 1, 2, 3, 6, 12, 19])
+def test_float32_basis_rows_match_sh_basis(L):
+    rng = np.random.default_rng(L)
+    d = recolour.normalize(rng.standard_normal((200, 3)))
+    d[0] = (0.0, 0.0, 1.0)
+    d[1] = (0.0, 0.0, -1.0)
+    np.testing.assert_allclose(recolour.sh_basis_rows(d, L).T, sh.sh_basis(d, L), atol=3e-5)
+
+
+def test_animation_render_follows_the_camera_natively(tmp_path):
+    """``render(animation=True)`` with scripts off: every frame shows the native colour for
+    that frame's camera (model constant over vertices, orthographic: one colour inside)."""
+    prefs = bpy.context.preferences.filepaths
+    old = prefs.use_scripts_auto_execute
+    prefs.use_scripts_auto_execute = False
+    try:
+        obj = _surface(subdivisions=3, location=(0, 0, 0), scale=(1, 1, 1))
+        v = len(obj.data.vertices)
+        rng = np.random.default_rng(11)
+        one = 0.08 * rng.standard_normal((4, 9)).astype(np.float32)
+        one[:, 0] = np.array([0.3, 0.25, 0.2, 0.6]) / sh.sh_basis(np.zeros(3) + [0, 0, 1], 0)[0]
+        model = SHModel(np.tile(one, (v, 1, 1)))
+        live.attach_model(obj, model)
+        live.set_model(obj, "sh9")
+        live.write_colours(obj, np.zeros((v, 4), np.float32))   # stale colours: black
+        cam = _camera(ortho=True)
+        cam.data.ortho_scale = 2.5
+        sc = bpy.context.scene
+        for frame, rot in ((1, (np.pi / 2, 0, 0)), (2, (np.pi / 2, 0, 2.0))):
+            cam.rotation_euler = rot
+            from mathutils import Euler, Vector
+            cam.location = Euler(rot).to_matrix() @ Vector((0, 0, 5))
+            cam.keyframe_insert("location", frame=frame)
+            cam.keyframe_insert("rotation_euler", frame=frame)
+        sc.frame_start, sc.frame_end = 1, 2
+        _render(tmp_path, "setup")           # sets the render settings
+        sc.render.filepath = str(tmp_path / "anim_")
+        bpy.ops.render.render(animation=True)
+        seen = []
+        for frame in (1, 2):
+            sc.frame_set(frame)
+            back = np.array(cam.matrix_world)[:3, 2]
+            want = model.evaluate(back)[0]
+            img = bpy.data.images.load(str(tmp_path / f"anim_{frame:04d}.exr"))
+            px = np.array(img.pixels[:], np.float32).reshape(24, 24, 4)
+            np.testing.assert_allclose(px[9:15, 9:15].reshape(-1, 4),
+                                       np.tile(want, (36, 1)), atol=3e-3)
+            seen.append(want)
+        assert np.abs(seen[0] - seen[1]).max() > 0.02      # the colour did change
+    finally:
+        prefs.use_scripts_auto_execute = old
