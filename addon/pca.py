@@ -26,6 +26,8 @@ KMEANS_ITERATIONS = 50
 #: k-means runs on the projection of the centred vectors onto this many global principal
 #: components (exact distances when the vectors span no more dimensions).
 KMEANS_FEATURES = 64
+#: Rounds of CPCA reassignment after k-means (Sloan et al. 2003).
+REFINEMENTS = 3
 
 
 def kmeans(x: np.ndarray, k: int, seed: int = 0, iterations: int = KMEANS_ITERATIONS):
@@ -162,10 +164,42 @@ class PCAModel(Model):
         return out
 
 
+def cluster_pca(x: np.ndarray, labels: np.ndarray, n_clusters: int, m: int, seed: int = 0):
+    """Mean and ``m`` principal components of each cluster.
+
+    Parameters
+    ----------
+    x : (V, F) float64; labels : (V,) int in ``0..n_clusters-1``, every cluster non-empty
+
+    Returns
+    -------
+    means : (Q, F) float64; bases : (Q, m, F) float64, orthonormal rows (or zero)
+    """
+    means = np.stack([x[labels == q].mean(axis=0) for q in range(n_clusters)])
+    bases = np.stack([principal_components(x[labels == q] - means[q], m, seed)
+                      for q in range(n_clusters)])
+    return means, bases
+
+
+def reconstruction_errors(x: np.ndarray, means: np.ndarray, bases: np.ndarray) -> np.ndarray:
+    """Squared error of reconstructing every row of ``x`` in every cluster, (V, Q).
+
+    ``|x - mu_q|^2 - |U_q (x - mu_q)|^2`` for orthonormal ``U_q`` (rows of ``bases[q]``).
+    """
+    q, m, f = bases.shape
+    proj = (x @ bases.reshape(q * m, f).T).reshape(len(x), q, m)
+    proj -= np.einsum("qmf,qf->qm", bases, means)
+    return _sq_distances(x, means) - (proj ** 2).sum(axis=2)
+
+
 def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
             L: int = DEFAULT_SH_ORDER, ridge: float = fit.DEFAULT_RIDGE, seed: int = 0,
-            sh_model=None) -> PCAModel:
+            sh_model=None, refinements: int = REFINEMENTS) -> PCAModel:
     """Clustered PCA of baked radiance with budget ``pca(n_components, n_clusters)``.
+
+    k-means gives the first clusters; then, as in Sloan et al. 2003, each of up to
+    ``refinements`` rounds moves every vertex to the cluster whose mean and basis
+    reconstruct it best and recomputes the clusters' PCA.
 
     Parameters
     ----------
@@ -176,6 +210,7 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     seed : int, k-means++ seed
     sh_model : optional SHModel already fitted to these values (then ``L``, ``ridge``,
         ``values``, ``mask`` and ``dirs`` are not used)
+    refinements : int, reassignment rounds after k-means
 
     Returns
     -------
@@ -189,14 +224,17 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     centred = x - x.mean(axis=0)
     features = centred @ principal_components(centred, min(KMEANS_FEATURES, c * k), seed).T
     labels = kmeans(features, n_clusters, seed)
+    means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
+    for _ in range(refinements):
+        err = reconstruction_errors(x, means, bases)
+        new = _refill_empty(err.argmin(axis=1), err, n_clusters)
+        if np.array_equal(new, labels):
+            break
+        labels = new
+        means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
     weights = np.zeros((v, n_components))
-    means = np.zeros((n_clusters, c * k))
-    bases = np.zeros((n_clusters, n_components, c * k))
     for q in range(n_clusters):
         idx = np.flatnonzero(labels == q)
-        means[q] = x[idx].mean(axis=0)
-        centred = x[idx] - means[q]
-        bases[q] = principal_components(centred, n_components, seed)
-        weights[idx] = centred @ bases[q].T
+        weights[idx] = (x[idx] - means[q]) @ bases[q].T
     return PCAModel(weights, labels, means.reshape(n_clusters, c, k),
                     bases.reshape(n_clusters, n_components, c, k))

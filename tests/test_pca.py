@@ -103,3 +103,31 @@ def test_bytes_round_trip_and_quantisation():
     back = models.load_model(model.to_arrays())
     assert isinstance(back, pca.PCAModel)
     np.testing.assert_array_equal(back.evaluate(HELD[0]), model.evaluate(HELD[0]))
+
+
+def test_reconstruction_errors_match_direct_projection():
+    rng = np.random.default_rng(6)
+    x = rng.normal(size=(30, 12))
+    labels = np.arange(30) % 3
+    means, bases = pca.cluster_pca(x, labels, 3, 2)
+    err = pca.reconstruction_errors(x, means, bases)
+    for q in range(3):
+        r = x - means[q]
+        direct = ((r - r @ bases[q].T @ bases[q]) ** 2).sum(axis=1)
+        np.testing.assert_allclose(err[:, q], direct, atol=1e-10)
+
+
+def test_cpca_refinement_never_increases_the_coefficient_error():
+    rng = np.random.default_rng(7)
+    coeffs = rng.normal(size=(300, 2, 16)) * np.repeat(rng.random((3, 1, 16)), 100, axis=0)
+    high = models.SHModel(coeffs + rng.normal(scale=0.05, size=coeffs.shape))
+
+    def total_error(model):
+        rebuilt = model.means[model.labels] + np.einsum("vm,vmck->vck", model.weights,
+                                                        model.bases[model.labels])
+        return ((rebuilt - high.coeffs) ** 2).sum()
+
+    plain = pca.fit_pca(None, None, None, 2, 4, sh_model=high, refinements=0)
+    refined = pca.fit_pca(None, None, None, 2, 4, sh_model=high, refinements=3)
+    assert total_error(refined) < total_error(plain)
+    assert not np.array_equal(refined.labels, plain.labels)
