@@ -9,8 +9,9 @@ vertex:
   (a CPCA basis, quantisation scales) amortised over the vertices.
 - ``to_arrays()`` / ``Model.from_arrays(arrays)`` / ``load_model(arrays)``: a dict of arrays
   for an ``.npz``; ``arrays['kind']`` names the class.
-- ``quantized(bits)``: a copy whose per-vertex arrays went through :func:`quantize` and back,
-  so the loss of storing them in ``bits`` bits can be measured.
+- ``quantized(bits)``: a copy whose per-vertex arrays are stored quantised (:func:`quantize`,
+  saved as integers by ``to_arrays``) and evaluated dequantised, so the loss of storing
+  them in ``bits`` bits can be measured.
 - ``name``: ``'sh49'``, ``'pca49'``, ``'interp'``.
 """
 
@@ -38,12 +39,12 @@ def quantize(array: np.ndarray, bits: int = 16):
     """
     if bits not in (8, 16):
         raise ValueError(f"bits must be 8 or 16, got {bits}")
-    a = np.asarray(array, dtype=np.float64)
-    lo = a.min(axis=0)
-    span = a.max(axis=0) - lo
-    scale = np.where(span > 0, span / (2 ** bits - 1), 1.0)
-    q = np.rint((a - lo) / scale).astype(np.uint16 if bits == 16 else np.uint8)
-    return q, scale.astype(np.float32), lo.astype(np.float32)
+    a = np.asarray(array)
+    lo = a.min(axis=0).astype(np.float32)
+    span = a.max(axis=0).astype(np.float64) - lo
+    scale = np.where(span > 0, span / (2 ** bits - 1), 1.0).astype(np.float32)
+    q = np.clip(np.rint((a - lo) / scale), 0, 2 ** bits - 1)
+    return q.astype(np.uint16 if bits == 16 else np.uint8), scale, lo
 
 
 def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -70,7 +71,10 @@ class Model:
     per_vertex: tuple[str, ...] = ()
     indices: tuple[str, ...] = ()
     shared: tuple[str, ...] = ()
+    #: Bits of a quantised model's per-vertex arrays (None: float32).
     bits: int | None = None
+    #: Quantised per-vertex arrays, ``{field: (q, scale, offset)}``; empty unless quantised.
+    _packed: dict = {}
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
@@ -92,25 +96,42 @@ class Model:
         return np.stack([self.evaluate(d) for d in np.asarray(dirs, np.float64)], axis=1)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """Every stored array plus ``kind``; the arrays are the model's own (not copies)."""
+        """Every stored array plus ``kind``; the arrays are the model's own (not copies).
+
+        A :meth:`quantized` model stores each per-vertex array ``f`` as its integers ``f``
+        with ``f_scale`` and ``f_offset``, so the saved size matches :meth:`bytes_per_vertex`.
+        """
         out = {f: getattr(self, f) for f in self.per_vertex + self.indices + self.shared}
+        for f, (q, scale, offset) in self._packed.items():
+            out.update({f: q, f + "_scale": scale, f + "_offset": offset})
         out["kind"] = np.array(self.kind)
         return out
 
     @classmethod
-    def from_arrays(cls, arrays: dict) -> "Model":
+    def from_arrays(cls, arrays) -> "Model":
         """Rebuild from :meth:`to_arrays` output (e.g. an ``np.load``-ed ``.npz``)."""
-        fields = cls.per_vertex + cls.indices + cls.shared
-        return cls(**{f: np.asarray(arrays[f]) for f in fields})
+        fields = {f: np.asarray(arrays[f]) for f in cls.per_vertex + cls.indices + cls.shared}
+        packed = {f: (fields[f], np.asarray(arrays[f + "_scale"]),
+                      np.asarray(arrays[f + "_offset"]))
+                  for f in cls.per_vertex if f + "_scale" in arrays}
+        for f, triple in packed.items():
+            fields[f] = dequantize(*triple)
+        model = cls(**fields)
+        if packed:
+            model._packed = packed
+            model.bits = 8 * next(iter(packed.values()))[0].itemsize
+        return model
 
     def quantized(self, bits: int = 16) -> "Model":
-        """Copy whose per-vertex arrays were quantised to ``bits`` bits and dequantised."""
-        arrays = self.to_arrays()
+        """Copy whose per-vertex arrays are quantised to ``bits`` bits (evaluated dequantised).
+
+        Quantising an already quantised model starts again from its dequantised values.
+        """
+        arrays = {f: getattr(self, f) for f in self.per_vertex + self.indices + self.shared}
         for f in self.per_vertex:
-            arrays[f] = dequantize(*quantize(arrays[f], bits))
-        model = type(self).from_arrays(arrays)
-        model.bits = bits
-        return model
+            q, scale, offset = quantize(arrays[f], bits)
+            arrays.update({f: q, f + "_scale": scale, f + "_offset": offset})
+        return type(self).from_arrays(arrays)
 
     def bytes_per_vertex(self, dtype=None) -> float:
         """Bytes per vertex if the per-vertex arrays were stored as ``dtype``.

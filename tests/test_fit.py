@@ -216,6 +216,20 @@ def test_16_bit_quantisation_loses_under_a_tenth_of_a_db():
     assert model.bytes_per_vertex(np.float16) == 49 * 4 * 2
 
 
+def test_quantized_model_saves_its_integers(tmp_path):
+    model = fit.fit_sh(lobes(30), full_mask(30), DIRS, 6)
+    q8 = model.quantized(8)
+    np.savez(tmp_path / "f.npz", **model.to_arrays())
+    np.savez(tmp_path / "q.npz", **q8.to_arrays())
+    saved = np.load(tmp_path / "q.npz")
+    assert saved["coeffs"].dtype == np.uint8 and saved["coeffs_scale"].shape == (4, 49)
+    assert (tmp_path / "q.npz").stat().st_size < 0.4 * (tmp_path / "f.npz").stat().st_size
+    back = models.load_model(saved)
+    assert back.bits == 8 and back.bytes_per_vertex() == q8.bytes_per_vertex()
+    np.testing.assert_array_equal(back.evaluate(DIRS[9]), q8.evaluate(DIRS[9]))
+    np.testing.assert_allclose(back.quantized(8).coeffs, q8.coeffs, atol=1e-6)
+
+
 def test_quantize_inverse_is_within_half_a_step():
     a = np.random.default_rng(5).normal(size=(100, 6)) * [1, 10, 100, 0, 1e-3, 5]
     q, scale, offset = models.quantize(a, 8)
