@@ -60,12 +60,8 @@ def _uid(obj) -> int:
 
 
 def models_of(obj) -> dict[str, object]:
-    """Models attached to ``obj`` in this session (loading recorded .npz files if needed)."""
-    uid = _uid(obj)
-    if uid not in _models:
-        _models[uid] = {}
-        _reload_models(obj)
-    return _models[uid]
+    """Models of ``obj`` loaded (or attached) in this session, ``{name: model}``."""
+    return _models.setdefault(_uid(obj), {})
 
 
 def _record(obj) -> dict:
@@ -73,28 +69,39 @@ def _record(obj) -> dict:
     return {} if rec is None else {k: str(v) for k, v in rec.items()}
 
 
-def _reload_models(obj) -> list[str]:
-    """Load every recorded model file; SH models stored as packed attributes come back too."""
+def model_names(obj) -> list[str]:
+    """Every model the preview of ``obj`` knows: recorded in the file or attached now."""
+    names = list(_record(obj))
+    return names + [n for n in models_of(obj) if n not in names]
+
+
+def get_model(obj, name: str):
+    """Model ``name`` of ``obj``: in memory, else loaded from its recorded .npz, else (SH)
+    rebuilt from packed coefficient attributes. KeyError if none of these has it."""
+    loaded = models_of(obj)
+    if name in loaded:
+        return loaded[name]
     from .models import load_model
-    loaded, missing = [], []
-    for name, path in _record(obj).items():
-        if name in _models[_uid(obj)]:
-            continue
-        full = bpy.path.abspath(path) if path else ""
-        if full and os.path.isfile(full):
-            with np.load(full) as f:
-                _models[_uid(obj)][name] = load_model({k: f[k] for k in f.files})
-            loaded.append(name)
-            continue
-        model = _model_from_attributes(obj, name)
-        if model is not None:
-            _models[_uid(obj)][name] = model
-            loaded.append(name)
-        else:
-            missing.append(name)
-    if missing:
-        obj["pvrt_live_status"] = f"model file(s) not found: {', '.join(missing)}"
-    return loaded
+    path = _record(obj).get(name, "")
+    full = bpy.path.abspath(path) if path else ""
+    if full and os.path.isfile(full):
+        with np.load(full) as f:
+            loaded[name] = load_model({k: f[k] for k in f.files})
+        return loaded[name]
+    model = _model_from_attributes(obj, name)
+    if model is not None:
+        loaded[name] = model
+        return model
+    where = f"file {full} not found" if path else "not attached in this session"
+    raise KeyError(f"model {name!r} of {obj.name!r}: {where} (known: {model_names(obj)})")
+
+
+def has_model(obj, name: str) -> bool:
+    try:
+        get_model(obj, name)
+    except KeyError:
+        return False
+    return True
 
 
 def _model_from_attributes(obj, name: str):
@@ -117,14 +124,15 @@ def _model_from_attributes(obj, name: str):
 
 
 def attach_model(obj, model, path: str | os.PathLike | None = None,
-                 store_attributes: bool | None = None) -> str:
+                 store_attributes: bool | None = None, write: bool = True) -> str:
     """Make ``model`` available to the live preview of ``obj``; returns its name.
 
     ``path``: write ``model.to_arrays()`` there (an .npz) and record it (relative to the
     .blend when saved), so reopening the file finds it. The SH model shown natively or by the
     GPU material (:func:`set_model`), or any SH model with ``store_attributes=True``, is also
     stored in the mesh as packed colour attributes: the native GN path and the GPU material
-    read those, and they bring the model back without any file.
+    read those, and they bring the model back without any file. ``write=False``: ``path``
+    already holds this model (e.g. written by ``modes.save``); only record it.
     """
     name = model.name
     models_of(obj)[name] = model
@@ -133,9 +141,10 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
     if path is not None:
         path = os.fspath(path)
         os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
-        tmp = path + ".part.npz"
-        np.savez(tmp, **model.to_arrays())
-        os.replace(tmp, path)
+        if write:
+            tmp = path + ".part.npz"
+            np.savez(tmp, **model.to_arrays())
+            os.replace(tmp, path)
         rec[name] = bpy.path.relpath(path) if bpy.data.filepath else path
     else:
         rec.setdefault(name, "")
@@ -187,19 +196,14 @@ def recolourer(obj, name: str | None = None) -> recolour.Recolourer:
         name = "sh" + name[3:]
     key = (_uid(obj), name)
     if key not in _recolourers:
-        models = models_of(obj)
-        if name not in models:
-            raise KeyError(f"no model {name!r} attached to {obj.name!r} "
-                           f"(have {sorted(models)})")
-        _recolourers[key] = recolour.Recolourer(models[name])
+        _recolourers[key] = recolour.Recolourer(get_model(obj, name))
     return _recolourers[key]
 
 
 def model_name(obj) -> str:
     name = obj.get("pvrt_live_model", "")
     if not name:
-        models = models_of(obj)
-        name = next(iter(models), "")
+        name = next(iter(model_names(obj)), "")
     return str(name)
 
 
@@ -314,8 +318,8 @@ def rate(obj) -> tuple[float, float]:
 # ------------------------------------------------------------------ modes and status
 def available(obj) -> list[str]:
     """Model names the preview can show (``gpu9``/``gpu16`` where ``sh9``/``sh16`` exist)."""
-    names = list(models_of(obj))
-    names += ["gpu" + n[2:] for n in names if n.startswith("sh")]
+    names = model_names(obj)
+    names += ["gpu" + n[2:] for n in names if n.startswith("sh") and n[2:].isdigit()]
     return names
 
 
@@ -328,23 +332,26 @@ def set_model(obj, name: str) -> bool:
         if not plan["ok"]:
             obj["pvrt_live_status"] = plan["message"]
             return False
-        if "sh" + name[3:] not in models_of(obj):
+        if not has_model(obj, f"sh{K}"):
             obj["pvrt_live_status"] = f"GPU mode needs a fitted sh{K} model"
             return False
+        coeffs = get_model(obj, f"sh{K}").coeffs
         remove_packed_coefficients(obj, keep=(K,))
-        write_packed_coefficients(obj, models_of(obj)["sh" + name[3:]].coeffs)
+        write_packed_coefficients(obj, coeffs)
         mat, plan = display.build_gpu_material(K)
         _set_material(mesh, mat)
         obj["pvrt_live_model"] = name
         obj["pvrt_live_status"] = plan["message"]
         _set_native(obj, None)
         return True
-    if name not in models_of(obj):
-        obj["pvrt_live_status"] = f"no fitted model {name!r} (have {', '.join(available(obj))})"
+    try:
+        model = get_model(obj, name)
+    except KeyError as exc:
+        obj["pvrt_live_status"] = str(exc.args[0]) if name in model_names(obj) else \
+            f"no fitted model {name!r} (have {', '.join(available(obj))})"
         return False
     obj["pvrt_live_model"] = name
     _set_material(mesh, display.build_display_material())
-    model = models_of(obj)[name]
     native_k = model.coeffs.shape[2] if getattr(model, "kind", "") == "sh" else None
     remove_packed_coefficients(obj, keep=(native_k,) if native_k is not None and
                                native_k <= NATIVE_MAX_K else ())
@@ -447,8 +454,8 @@ def set_live(obj, on: bool) -> None:
     if mod is not None:
         mod.show_viewport = not on
     if on:
-        if not obj.get("pvrt_live_model") and models_of(obj):
-            set_model(obj, next(iter(models_of(obj))))
+        if not obj.get("pvrt_live_model") and model_names(obj):
+            set_model(obj, model_names(obj)[0])
         _watch["last"].clear()
         start_watcher()
     elif not live_surfaces():

@@ -282,19 +282,21 @@ def pack_coefficients(coeffs: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(padded.reshape(v, c, chunks, 4).transpose(1, 2, 0, 3))
 
 
-#: Generic attributes a GPU (EEVEE / viewport) material can read (``GPU_MAX_ATTR``).
-GPU_MAX_ATTRIBUTES = 15
+#: Generic attributes a GPU (EEVEE / viewport) material can read. Blender's ``GPU_MAX_ATTR``
+#: is 15, but EEVEE 5.0 refuses a material with 15 ("uses too many attributes", magenta);
+#: 14 render correctly (measured here, one colour attribute per Attribute node).
+GPU_MAX_ATTRIBUTES = 14
 
 
 def gpu_plan(K: int, channels: int = 4) -> dict:
-    """How the GPU per-pixel material fits ``K`` SH coefficients into 15 attributes.
+    """How the GPU per-pixel material fits ``K`` SH coefficients into ``GPU_MAX_ATTRIBUTES``.
 
     RGB always uses all ``K`` coefficients (``ceil(K/4)`` attributes per channel); alpha
     gets the attributes left over (at most ``ceil(K/4)``) and uses the first
     ``4 * n`` coefficients: the SH basis is orthonormal, so dropping the last coefficients is
-    the L2-best truncation. 9 coefficients: 3+3+3+3 = 12 attributes, alpha complete.
-    16 coefficients: 4+4+4 = 12 for RGB, 3 for alpha (coefficients 0..11: bands 0-2 and 3 of
-    band 3's 7), 15 in all. Beyond that RGB alone does not fit.
+    the L2-best truncation of a projection. 9 coefficients: 3+3+3+3 = 12 attributes, alpha
+    complete. 16 coefficients: 4+4+4 = 12 for RGB, 2 for alpha (coefficients 0..7: bands 0-1
+    and 4 of band 2's 5), 14 in all. Beyond that RGB alone does not fit.
 
     Returns
     -------

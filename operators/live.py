@@ -16,7 +16,7 @@ MODES = (
     ("PCA", "Clustered PCA", "Clustered PCA weights over SH (recoloured by numpy)"),
     ("INTERP", "Interpolated", "Every baked sample, interpolated between the nearest three"),
     ("GPU", "GPU Per-Pixel SH", "SH basis evaluated per pixel in the material (9 or 16 "
-                                "coefficients: 15 GPU attributes at most)"),
+                                "coefficients: 14 GPU attributes at most)"),
 )
 
 _item_cache: list = []   # Blender needs the strings of dynamic enum items kept alive
@@ -31,7 +31,7 @@ def _surface(context):
 
 def _names_for(obj, mode: str) -> list[tuple[str, str]]:
     """(model name, label) of the fitted models a mode can show."""
-    names = list(live.models_of(obj))
+    names = live.model_names(obj)
     if mode in ("SH", "GPU"):
         sh = sorted((n for n in names if n.startswith("sh") and n[2:].isdigit()),
                     key=lambda n: int(n[2:]))
@@ -90,7 +90,7 @@ class PVRT_OT_live_toggle(bpy.types.Operator):
     def execute(self, context):
         obj = _surface(context)
         on = not live.is_live(obj)
-        if on and not live.models_of(obj):
+        if on and not live.model_names(obj):
             self.report({"WARNING"}, "Fit a model first (no model attached to the surface)")
             return {"CANCELLED"}
         live.set_live(obj, on)

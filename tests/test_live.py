@@ -228,14 +228,14 @@ def test_gpu_mode_reports_the_attribute_limit():
     assert not live.set_model(obj, "gpu49")
     assert "cannot fit" in obj["pvrt_live_status"]
     assert not any(m.name.startswith("PVRT GPU SH49") for m in bpy.data.materials)
-    for K, n_attr in ((9, 12), (16, 15)):
+    for K, n_attr in ((9, 12), (16, 14)):
         assert live.set_model(obj, f"gpu{K}")
         mat = obj.data.materials[0]
         names = {n.attribute_name for n in mat.node_tree.nodes if n.type == "ATTRIBUTE"}
         assert len(names) == n_attr <= recolour.GPU_MAX_ATTRIBUTES
         assert all(n in obj.data.attributes for n in names)
     plan = recolour.gpu_plan(16)
-    assert plan["alpha_coefficients"] == 12 and "alpha from 12 of 16" in plan["message"]
+    assert plan["alpha_coefficients"] == 8 and "alpha from 8 of 16" in plan["message"]
 
 
 def test_gpu_reference_uses_the_packed_layout():
@@ -248,7 +248,7 @@ def test_gpu_reference_uses_the_packed_layout():
     b = sh.sh_basis(d, 3)
     np.testing.assert_allclose(ref[:, :3], np.einsum("vck,vk->vc", coeffs[:, :3], b),
                                rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(ref[:, 3], (coeffs[:, 3, :12] * b[:, :12]).sum(1),
+    np.testing.assert_allclose(ref[:, 3], (coeffs[:, 3, :8] * b[:, :8]).sum(1),
                                rtol=1e-4, atol=1e-5)
 
 
@@ -301,7 +301,8 @@ def test_load_post_resumes_the_watcher(tmp_path):
     obj = bpy.data.objects[name]
     assert live.watcher_running()
     assert not obj.modifiers[live.MODIFIER].show_viewport
-    assert set(live.models_of(obj)) == {"sh16", "sh121"}
+    assert set(live.model_names(obj)) == {"sh16", "sh121"}
+    assert live.models_of(obj) == {}                         # loaded lazily, when shown
     live.recolour_direction(obj, d, name="sh121")
     np.testing.assert_allclose(live.read_colours(obj),
                                _sh_model(len(obj.data.vertices), 121, seed=4).evaluate(d),
@@ -382,7 +383,7 @@ def test_display_and_gpu_materials_render_the_colour_in_cycles(tmp_path):
     # a view-dependent model: GPU material (per pixel) vs display material (per vertex)
     rng = np.random.default_rng(7)
     coeffs[:, :, 1:] = 0.05 * rng.standard_normal((v, 4, 15))
-    coeffs[:, 3, 12:] = 0.0            # the GPU material reads alpha from 12 coefficients
+    coeffs[:, 3, 8:] = 0.0             # the GPU material reads alpha from 8 coefficients
     live.attach_model(obj, SHModel(coeffs))
     live.set_model(obj, "sh16")
     obj.modifiers[live.MODIFIER].show_render = False
@@ -486,3 +487,30 @@ def test_animation_render_follows_the_camera_natively(tmp_path):
         assert np.abs(seen[0] - seen[1]).max() > 0.02      # the colour did change
     finally:
         prefs.use_scripts_auto_execute = old
+
+
+@pytest.mark.slow
+def test_eevee_renders_display_and_gpu16_materials(tmp_path):
+    """EEVEE (software EGL here, ~30 s of shader compilation): both materials render the
+    premultiplied colour; the GPU material's 14 attributes are within EEVEE's limit."""
+    obj = _surface(subdivisions=3, location=(0, 0, 0), scale=(1, 1, 1))
+    v = len(obj.data.vertices)
+    y00 = sh.sh_basis(np.array([0.0, 0.0, 1.0]), 0)[0]
+    coeffs = np.zeros((v, 4, 16), np.float32)
+    coeffs[:, :, 0] = np.array([0.3, 0.2, 0.1, 0.6]) / y00
+    live.attach_model(obj, SHModel(coeffs))
+    live.set_model(obj, "sh16")
+    obj.modifiers[live.MODIFIER].show_render = False
+    cam = _camera(ortho=True, location=(0.0, -5.0, 0.0), rotation=(np.pi / 2, 0, 0))
+    cam.data.ortho_scale = 2.5
+    live.recolour_camera(obj, cam)
+    for mode in ("display", "gpu16"):
+        if mode == "gpu16":
+            assert live.set_model(obj, "gpu16")
+        _render(tmp_path, "setup")
+        bpy.context.scene.render.engine = "BLENDER_EEVEE"
+        bpy.ops.render.render(write_still=True)
+        img = bpy.data.images.load(bpy.context.scene.render.filepath)
+        px = np.array(img.pixels[:], np.float32).reshape(24, 24, 4)
+        np.testing.assert_allclose(px[10:14, 10:14].reshape(-1, 4),
+                                   np.tile([0.3, 0.2, 0.1, 0.6], (16, 1)), atol=3e-3)
