@@ -49,6 +49,8 @@ class DirectionGrid:
     Attributes
     ----------
     triangles : (T, 3) int64, vertex indices of each spherical triangle
+    corner_inverse : (T, 3, 3) float64, inverse of each triangle's corner matrix (corners as
+        columns): ``corner_inverse[t] @ d`` are the unnormalised weights of ``d``
     candidates : (n_theta * n_phi, n_max) int64, triangles to test per grid cell
     """
 
@@ -60,7 +62,7 @@ class DirectionGrid:
                              "(every one a vertex of their convex hull)")
         self.triangles = hull.simplices.astype(np.int64)
         corners = self.dirs[self.triangles]
-        self._inverse = np.linalg.inv(corners.transpose(0, 2, 1))
+        self.corner_inverse = np.linalg.inv(corners.transpose(0, 2, 1))
         self.n_theta = int(np.ceil(np.sqrt(len(self.triangles))))
         self.n_phi = 2 * self.n_theta
         self.candidates = self._candidates(corners)
@@ -107,14 +109,15 @@ class DirectionGrid:
         """
         d = np.asarray(d, dtype=np.float64)
         cand = self.candidates[self.cell_of(d)]
-        w = np.einsum("nkij,nj->nki", self._inverse[cand], d)
+        w = np.einsum("nkij,nj->nki", self.corner_inverse[cand], d)
         best = w.min(axis=2).argmax(axis=1)
         w = np.clip(w[np.arange(len(d)), best], 0.0, None)
         return cand[np.arange(len(d)), best], w / w.sum(axis=1, keepdims=True)
 
 
 class InterpModel(Model):
-    """Every baked sample, linearly interpolated between the three nearest directions.
+    """Every baked sample, interpolated between the corners of the Delaunay triangle of
+    baked directions that contains the view direction.
 
     Parameters
     ----------

@@ -4,10 +4,11 @@ All numpy. The radiance is first fitted with high-order SH (``fit.fit_sh``, defa
 400 coefficients), so directions a vertex never saw are already filled in by the ridge fit
 and every vertex is one vector ``x_v`` of ``C * K`` numbers. The vertices are clustered by
 k-means on ``x_v`` (k-means++ seeding, deterministic ``seed``; distances measured in the
-span of the first ``KMEANS_FEATURES`` global principal components, for speed); each cluster ``q`` keeps its
-mean ``mu_q`` and an orthonormal basis of ``M`` principal components ``U_q`` (rows), and each
-vertex keeps ``M`` weights ``w_v = U_q (x_v - mu_q)``, shared by all its channels (RGBA is
-one vector, so correlated channels cost nothing extra).
+span of the first ``KMEANS_FEATURES`` global principal components, for speed), refined by
+Sloan's reassignment rounds; each cluster ``q`` keeps its mean ``mu_q`` and an orthonormal
+basis of ``M`` principal components ``U_q`` (rows), and each vertex keeps ``M`` weights
+``w_v = U_q (x_v - mu_q)``, shared by all its channels (RGBA is one vector, so correlated
+channels cost nothing extra).
 
 To evaluate towards ``d``: the SH basis ``Y(d)`` is computed once, every cluster's mean and
 basis are projected onto it (``Q x M x C`` numbers), then each vertex is ``M`` weights dotted
@@ -216,6 +217,8 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     -------
     PCAModel
     """
+    if not 1 <= n_clusters <= np.iinfo(np.uint16).max:
+        raise ValueError(f"clusters must be in 1..65535, got {n_clusters}")
     if sh_model is None:
         sh_model = fit.fit_sh(values, mask, dirs, L, ridge=ridge)
     coeffs = sh_model.coeffs.astype(np.float64)

@@ -15,7 +15,7 @@ def smooth(dirs, n_vertices=6):
 
 def brute_force(grid, d):
     """Weights of every triangle (N, T, 3) and the best-containing triangle (N,)."""
-    w = np.einsum("tij,nj->nti", grid._inverse, d)
+    w = np.einsum("tij,nj->nti", grid.corner_inverse, d)
     return w, w.min(axis=2).argmax(axis=1)
 
 

@@ -100,6 +100,8 @@ def test_bytes_round_trip_and_quantisation():
     ref = model.evaluate_set(HELD)
     assert metrics.psnr(q.evaluate_set(HELD), ref) > 70
     np.testing.assert_array_equal(q.labels, model.labels)
+    with pytest.raises(ValueError, match="clusters"):
+        pca.fit_pca(None, None, None, 4, 70000, sh_model=models.SHModel(np.zeros((5, 1, 4))))
     back = models.load_model(model.to_arrays())
     assert isinstance(back, pca.PCAModel)
     np.testing.assert_array_equal(back.evaluate(HELD[0]), model.evaluate(HELD[0]))
