@@ -26,6 +26,7 @@ COLOR_ATTRIBUTE = "pvrt_color"
 DISPLAY_MATERIAL = "PVRT Display"
 NATIVE_GROUP = "PVRT Native SH{K}"
 GPU_MATERIAL = "PVRT GPU SH{K}"
+NATIVE_VERSION = 2
 
 
 class NodeMath:
@@ -295,15 +296,17 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     Direction per vertex: ``normalize(camera_location - world_position)`` (perspective) or the
     camera's backward axis (input "Orthographic" = 1, driven from the scene camera's type).
     Camera from the Active Camera node, transforms from Object Info (world space), so nothing
-    in it needs Python. Coefficients come from the packed colour attributes of
+    in it needs Python. Without a scene camera it stores nothing (the last colours stay). Coefficients come from the packed colour attributes of
     :func:`recolour.packed_attribute_names`.
     """
     name = NATIVE_GROUP.format(K=K)
     ng = bpy.data.node_groups.get(name)
-    if ng is not None and ng.get("pvrt_prefix", "") == (prefix or ""):
+    if ng is not None and ng.get("pvrt_prefix", "") == (prefix or "") and \
+            ng.get("pvrt_version") == NATIVE_VERSION:
         return ng
     ng = bpy.data.node_groups.new(name, "GeometryNodeTree")
     ng["pvrt_prefix"] = prefix or ""
+    ng["pvrt_version"] = NATIVE_VERSION
     ng["pvrt_K"] = K
     iface = ng.interface
     iface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
@@ -380,6 +383,17 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     x_end = nm.x0 + 160 * (nm.count // 40 + 2)
     store.location = (x_end, 0)
     gout.location = (x_end + 200, 0)
+    # no scene camera (Object Info of nothing has scale 0): store nothing, keep the last colours
+    has_cam = n("ShaderNodeVectorMath")
+    has_cam.operation = "LENGTH"
+    has_cam.location = (-1440, -800)
+    links.new(cam_info.outputs["Scale"], has_cam.inputs[0])
+    has_cam_gt = n("ShaderNodeMath")
+    has_cam_gt.operation = "GREATER_THAN"
+    has_cam_gt.inputs[1].default_value = 0.0
+    has_cam_gt.location = (-1260, -800)
+    links.new(has_cam.outputs["Value"], has_cam_gt.inputs[0])
+    links.new(has_cam_gt.outputs[0], store.inputs["Selection"])
     links.new(gin.outputs["Geometry"], store.inputs["Geometry"])
     links.new(combine.outputs[0], store.inputs["Value"])
     links.new(store.outputs[0], gout.inputs[0])

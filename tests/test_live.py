@@ -514,3 +514,78 @@ def test_eevee_renders_display_and_gpu16_materials(tmp_path):
         px = np.array(img.pixels[:], np.float32).reshape(24, 24, 4)
         np.testing.assert_allclose(px[10:14, 10:14].reshape(-1, 4),
                                    np.tile([0.3, 0.2, 0.1, 0.6], (16, 1)), atol=3e-3)
+
+
+def test_native_path_without_a_scene_camera_keeps_the_last_colours():
+    obj = _surface(subdivisions=1)
+    v = len(obj.data.vertices)
+    live.attach_model(obj, _sh_model(v, 9))
+    live.set_model(obj, "sh9")
+    last = np.random.default_rng(1).random((v, 4)).astype(np.float32)
+    live.write_colours(obj, last)
+    assert bpy.context.scene.camera is None
+    np.testing.assert_allclose(live.read_colours(obj, evaluated=True), last)
+
+
+_FRESH_BLENDER = r"""
+import json, sys
+import bpy
+bpy.context.preferences.filepaths.use_scripts_auto_execute = False
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+assert not [a for a in bpy.context.preferences.addons.keys() if "pvrt" in a]
+sc = bpy.context.scene
+sc.render.filepath = sys.argv[2]
+bpy.ops.render.render(animation=True)
+cams = {}
+for f in range(sc.frame_start, sc.frame_end + 1):
+    sc.frame_set(f)
+    cams[f] = [list(r) for r in sc.camera.matrix_world]
+print("RESULT " + json.dumps(cams))
+"""
+
+
+def test_saved_file_renders_the_animation_in_a_blender_without_the_addon(tmp_path):
+    """The `blender -b file.blend -a` case: a fresh process, extension not installed, Auto
+    Run Python Scripts off: every frame shows the native colours for that frame's camera."""
+    import subprocess
+    import sys
+    obj = _surface(subdivisions=3, location=(0, 0, 0), scale=(1, 1, 1))
+    v = len(obj.data.vertices)
+    one = 0.08 * np.random.default_rng(12).standard_normal((4, 9)).astype(np.float32)
+    one[:, 0] = np.array([0.3, 0.25, 0.2, 0.6]) / sh.sh_basis(np.array([0.0, 0, 1]), 0)[0]
+    model = SHModel(np.tile(one, (v, 1, 1)))
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh9")
+    live.set_live(obj, True)
+    cam = _camera(ortho=True)
+    cam.data.ortho_scale = 2.5
+    from mathutils import Euler, Vector
+    for frame, rot in ((1, (np.pi / 2, 0, 0)), (2, (np.pi / 2, 0, 2.0)), (3, (0.3, 0, 1.0))):
+        cam.rotation_euler = rot
+        cam.location = Euler(rot).to_matrix() @ Vector((0, 0, 5))
+        cam.keyframe_insert("location", frame=frame)
+        cam.keyframe_insert("rotation_euler", frame=frame)
+    sc = bpy.context.scene
+    sc.frame_start, sc.frame_end = 1, 3
+    _render(tmp_path, "setup")
+    live.write_colours(obj, np.zeros((v, 4), np.float32))     # stale colours: black
+    path = tmp_path / "anim.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    live.set_live(obj, False)
+    env = dict(os.environ)
+    proc = subprocess.run([sys.executable, "-c", _FRESH_BLENDER, str(path),
+                           str(tmp_path / "fresh_")], capture_output=True, text=True,
+                          timeout=600, env=env, cwd=str(tmp_path))
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert proc.returncode == 0 and lines, proc.stdout[-2000:] + proc.stderr[-2000:]
+    import json
+    cams = json.loads(lines[-1][7:])
+    colours = []
+    for frame, m in cams.items():
+        want = model.evaluate(recolour.normalize(np.array(m)[:3, 2]))[0]
+        img = bpy.data.images.load(str(tmp_path / f"fresh_{int(frame):04d}.exr"))
+        px = np.array(img.pixels[:], np.float32).reshape(24, 24, 4)
+        np.testing.assert_allclose(px[10:14, 10:14].reshape(-1, 4), np.tile(want, (16, 1)),
+                                   atol=3e-3)
+        colours.append(want)
+    assert np.abs(colours[0] - colours[1]).max() > 0.02
