@@ -150,7 +150,7 @@ class InterpModel(Model):
         return np.einsum("vjc,vj->vc", self.samples[rows, ids], w)
 
 
-def fit_interp(values, mask, dirs, fill: SHModel | None = None,
+def fit_interpolated(values, mask, dirs, fill: SHModel | None = None,
                fill_order: int = DEFAULT_FILL_ORDER, ridge: float = fit.DEFAULT_RIDGE):
     """Interpolated model of baked radiance, unbaked entries filled by SH.
 

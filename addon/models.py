@@ -17,8 +17,6 @@ vertex:
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 
 from . import sh
@@ -166,37 +164,6 @@ def load_model(arrays: dict) -> Model:
     if kind not in _KINDS:
         raise ValueError(f"unknown model kind {kind!r}")
     return _KINDS[kind].from_arrays(arrays)
-
-
-_SPECS = (("sh", re.compile(r"sh(\d+)")), ("pca", re.compile(r"pca\((\d+),\s*(\d+)\)")),
-          ("interp", re.compile(r"interp")))
-
-
-def parse_spec(spec: str) -> tuple[str, tuple[int, ...]]:
-    """Parse a model budget: ``'sh49'`` (K coefficients), ``'pca(16, 32)'`` (M weights per
-    vertex, Q clusters) or ``'interp'``; returns ``(kind, numbers)``, ValueError otherwise."""
-    for kind, pattern in _SPECS:
-        match = pattern.fullmatch(spec.strip().lower())
-        if match:
-            return kind, tuple(int(g) for g in match.groups())
-    raise ValueError(f"unknown model spec {spec!r}: use 'sh<K>', 'pca(<M>, <clusters>)' "
-                     "or 'interp'")
-
-
-def fit_model(spec: str, values: np.ndarray, mask: np.ndarray, dirs: np.ndarray,
-              **options) -> Model:
-    """Fit the model named by ``spec`` (see :func:`parse_spec`) to baked radiance.
-
-    ``values, mask, dirs`` as ``fit.fit_sh``; ``options`` go to ``fit.fit_sh``,
-    ``pca.fit_pca`` or ``interp.fit_interp`` (e.g. ``ridge``).
-    """
-    from . import fit, interp, pca
-    kind, numbers = parse_spec(spec)
-    if kind == "sh":
-        return fit.fit_sh(values, mask, dirs, sh.sh_order(numbers[0]), **options)
-    if kind == "pca":
-        return pca.fit_pca(values, mask, dirs, *numbers, **options)
-    return interp.fit_interp(values, mask, dirs, **options)
 
 
 def check_dirs(dirs: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -270,18 +270,3 @@ def test_psnr_and_alpha_rmse_definition():
     with pytest.raises(ValueError):
         metrics.psnr(pred, truth, np.zeros((50, 40), bool))
 
-
-def test_model_specs():
-    assert models.parse_spec("sh49") == ("sh", (49,))
-    assert models.parse_spec(" PCA(16, 32)") == ("pca", (16, 32))
-    assert models.parse_spec("interp") == ("interp", ())
-    for bad in ("sh", "pca(16)", "sh49x", "interpolated"):
-        with pytest.raises(ValueError, match="model spec"):
-            models.parse_spec(bad)
-    values, mask = lobes(12), full_mask(12)
-    built = [models.fit_model(s, values, mask, DIRS, ridge=1e-2)
-             for s in ("sh16", "pca(3, 2)", "interp")]
-    assert [m.name for m in built] == ["sh16", "pca3", "interp"]
-    assert all(m.evaluate(DIRS[0]).shape == (12, 4) for m in built)
-    with pytest.raises(ValueError):
-        models.fit_model("sh50", values, mask, DIRS)

@@ -42,7 +42,7 @@ def test_grid_refuses_directions_that_do_not_surround_the_origin():
 
 def test_interpolation_is_exact_at_the_sample_directions():
     values = smooth(DIRS)
-    model = interp.fit_interp(values, np.ones(values.shape[:2], bool), DIRS)
+    model = interp.fit_interpolated(values, np.ones(values.shape[:2], bool), DIRS)
     for j in (0, 17, 199, 399):
         np.testing.assert_allclose(model.evaluate(DIRS[j]), values[:, j], rtol=1e-6)
     picks = np.array([5, 77, 123, 250, 301, 399])
@@ -52,7 +52,7 @@ def test_interpolation_is_exact_at_the_sample_directions():
 
 def test_single_and_per_vertex_match_direct_numpy():
     values = smooth(DIRS)
-    model = interp.fit_interp(values, np.ones(values.shape[:2], bool), DIRS)
+    model = interp.fit_interpolated(values, np.ones(values.shape[:2], bool), DIRS)
     d = directions.heldout_directions(6, seed=3)
     w, best = brute_force(model.grid, d)
     w = w[np.arange(6), best]
@@ -67,7 +67,7 @@ def test_single_and_per_vertex_match_direct_numpy():
 def test_smooth_signal_interpolates_well_between_samples():
     values = smooth(DIRS)
     held = directions.heldout_directions(500)
-    model = interp.fit_interp(values, np.ones(values.shape[:2], bool), DIRS)
+    model = interp.fit_interpolated(values, np.ones(values.shape[:2], bool), DIRS)
     assert metrics.psnr(model.evaluate_set(held), smooth(held)) > 35
 
 
@@ -77,11 +77,11 @@ def test_unbaked_entries_are_filled_from_the_sh_fit():
     holes = values.copy()
     holes[~mask] = np.nan
     sh_fill = fit.fit_sh(holes, mask, DIRS, 6)
-    model = interp.fit_interp(holes, mask, DIRS, fill=sh_fill)
+    model = interp.fit_interpolated(holes, mask, DIRS, fill=sh_fill)
     np.testing.assert_array_equal(model.samples[mask], values[mask].astype(np.float32))
     np.testing.assert_allclose(model.samples[~mask], sh_fill.evaluate_set(DIRS)[~mask],
                                rtol=1e-6)
-    default = interp.fit_interp(holes, mask, DIRS)
+    default = interp.fit_interpolated(holes, mask, DIRS)
     np.testing.assert_allclose(default.samples, model.samples, rtol=1e-6)
 
 
@@ -89,12 +89,12 @@ def test_nan_in_a_baked_entry_is_refused():
     values = smooth(DIRS)
     values[2, 10] = np.nan
     with pytest.raises(ValueError, match="NaN or infinite"):
-        interp.fit_interp(values, np.ones(values.shape[:2], bool), DIRS)
+        interp.fit_interpolated(values, np.ones(values.shape[:2], bool), DIRS)
 
 
 def test_bytes_round_trip_and_quantisation():
     values = smooth(DIRS)
-    model = interp.fit_interp(values, np.ones(values.shape[:2], bool), DIRS)
+    model = interp.fit_interpolated(values, np.ones(values.shape[:2], bool), DIRS)
     assert model.name == "interp"
     assert model.bytes_per_vertex() == pytest.approx(400 * 4 * 4 + 400 * 3 * 4 / 6)
     back = models.load_model(model.to_arrays())
