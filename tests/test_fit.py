@@ -269,4 +269,3 @@ def test_psnr_and_alpha_rmse_definition():
     assert metrics.psnr(np.full((3, 4), 0.1), np.zeros((3, 4))) == pytest.approx(20.0)
     with pytest.raises(ValueError):
         metrics.psnr(pred, truth, np.zeros((50, 40), bool))
-
