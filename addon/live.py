@@ -576,15 +576,22 @@ def on_save_post(*_args):
 
 
 @persistent
-def on_frame_change_post(scene, *_args):
-    """Animation with the add-on: recolour non-native live surfaces for the scene camera."""
+def on_frame_change_post(scene, depsgraph=None, *_args):
+    """Animation with the add-on: recolour non-native live surfaces for the scene camera.
+
+    The camera is read from ``depsgraph`` (a render's own depsgraph during an animation
+    render: the original object's matrix is not updated there).
+    """
     if scene.camera is None:
         return
+    camera = scene.camera
+    if depsgraph is not None:
+        camera = camera.evaluated_get(depsgraph)
     for obj in live_surfaces():
         if obj.modifiers.get(MODIFIER) is not None or model_name(obj).startswith("gpu"):
             continue
         try:
-            recolour_camera(obj, scene.camera, scene)
+            recolour_camera(obj, camera, scene)
         except (KeyError, ValueError):
             pass
 

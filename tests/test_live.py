@@ -589,3 +589,84 @@ def test_saved_file_renders_the_animation_in_a_blender_without_the_addon(tmp_pat
                                    atol=3e-3)
         colours.append(want)
     assert np.abs(colours[0] - colours[1]).max() > 0.02
+
+
+class _FakeLayout:
+    """Records what ``draw_live`` draws (UILayout cannot be made in background mode)."""
+
+    def __init__(self, log):
+        self.log = log
+
+    def box(self, **kw):
+        return self
+
+    column = row = box
+
+    def label(self, text="", icon="NONE"):
+        self.log.append(("label", text))
+
+    def prop(self, data, name, **kw):
+        assert hasattr(data, name), name
+        self.log.append(("prop", name))
+
+    def operator(self, idname, **kw):
+        mod, _, op = idname.partition(".")
+        assert hasattr(getattr(bpy.ops, mod), op), idname
+        self.log.append(("operator", kw.get("text", idname)))
+        return self
+
+
+def test_draw_live_shows_mode_order_toggle_and_rate():
+    import types
+    ctx = types.SimpleNamespace(object=None, scene=bpy.context.scene)
+    log = []
+    ops_live.draw_live(_FakeLayout(log), ctx)
+    assert ("label", "No PVRT surface in the scene") in log
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    obj.pvrt_preview.mode = "SH"
+    live.recolour_direction(obj, np.array([0.0, 0.0, 1.0]))
+    ctx.object = obj
+    log.clear()
+    ops_live.draw_live(_FakeLayout(log), ctx)
+    kinds = [k for k, _ in log]
+    assert kinds.count("prop") == 2 and ("operator", "Start") in log
+    assert any(k == "label" and "ms" in t and "/s" in t for k, t in log)
+    assert any(k == "label" and "native SH9" in t for k, t in log)
+
+
+def test_animation_render_of_a_non_native_mode_uses_the_frame_handler(tmp_path):
+    """With the add-on, modes beyond the native path are recoloured per frame by Python."""
+    obj = _surface(subdivisions=3, location=(0, 0, 0), scale=(1, 1, 1))
+    v = len(obj.data.vertices)
+    one = 0.05 * np.random.default_rng(13).standard_normal((4, 121)).astype(np.float32)
+    one[:, 0] = np.array([0.3, 0.25, 0.2, 0.6]) / sh.sh_basis(np.array([0.0, 0, 1]), 0)[0]
+    model = SHModel(np.tile(one, (v, 1, 1)))
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh121")
+    live.set_live(obj, True)
+    assert live.MODIFIER not in obj.modifiers
+    cam = _camera(ortho=True)
+    cam.data.ortho_scale = 2.5
+    from mathutils import Euler, Vector
+    for frame, rot in ((1, (np.pi / 2, 0, 0)), (2, (np.pi / 2, 0, 2.0))):
+        cam.rotation_euler = rot
+        cam.location = Euler(rot).to_matrix() @ Vector((0, 0, 5))
+        cam.keyframe_insert("location", frame=frame)
+        cam.keyframe_insert("rotation_euler", frame=frame)
+    sc = bpy.context.scene
+    sc.frame_start, sc.frame_end = 1, 2
+    _render(tmp_path, "setup")
+    sc.render.filepath = str(tmp_path / "py_")
+    bpy.ops.render.render(animation=True)
+    seen = []
+    for frame in (1, 2):
+        sc.frame_set(frame)
+        want = model.evaluate(recolour.normalize(np.array(cam.matrix_world)[:3, 2]))[0]
+        img = bpy.data.images.load(str(tmp_path / f"py_{frame:04d}.exr"))
+        px = np.array(img.pixels[:], np.float32).reshape(24, 24, 4)
+        np.testing.assert_allclose(px[10:14, 10:14].reshape(-1, 4), np.tile(want, (16, 1)),
+                                   atol=3e-3)
+        seen.append(want)
+    assert np.abs(seen[0] - seen[1]).max() > 0.02
+    live.set_live(obj, False)
