@@ -38,7 +38,7 @@ def parse_modes(text) -> list[str]:
 
 
 def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None = None):
-    """Fit one mode. ``bake`` has directions, mask, values and the held-out triplet."""
+    """Fit one mode from a ``bake_cache.BakeResult``."""
     m = _SPEC.match(spec)
     sh_cache = {} if sh_cache is None else sh_cache
     if m.group(2):
@@ -47,8 +47,8 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
             sh_cache[k] = fit.fit_sh(bake.values, bake.mask, bake.directions, sh.sh_order(k))
         return sh_cache[k]
     if spec == "sh:auto":
-        model, _ = fit.auto_order(bake.values, bake.mask, bake.directions, bake.heldout_values,
-                                  bake.heldout_mask, bake.heldout_directions, tolerance_db)
+        model, _ = fit.auto_order(bake.values, bake.mask, bake.directions, *_held(bake),
+                                  tolerance_db)
         return model
     if m.group(3):
         from . import pca
@@ -65,9 +65,18 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions)
 
 
+def _held(bake) -> tuple:
+    """(values (V, H, 4), mask (V, H), directions (H, 3)) of the bake's held-out part."""
+    if bake.heldout is None:
+        raise ValueError("the bake has no held-out directions to measure error on; bake again "
+                         "with held-out directions")
+    h = bake.heldout
+    return h.values, h.mask, h.directions
+
+
 def measure(model, bake) -> dict:
     """Held-out PSNR over faced directions, alpha RMSE, bytes per vertex, 16/8-bit losses."""
-    held = (bake.heldout_values, bake.heldout_mask, bake.heldout_directions)
+    held = _held(bake)
     pred = model.evaluate_set(held[2])
     row = {"name": model.name, "bytes_per_vertex": model.bytes_per_vertex(np.float32),
            "psnr": metrics.psnr(pred, held[0], held[1]),
@@ -109,19 +118,23 @@ def save(fit_dir, fitted: list[tuple], inputs_hash: str = "") -> Path:
     fit_dir = Path(fit_dir)
     fit_dir.mkdir(parents=True, exist_ok=True)
     for model, row in fitted:
-        tmp = fit_dir / f".{model.name}.tmp.npz"
+        tmp = fit_dir / f".{_file_stem(row['spec'])}.tmp.npz"
         np.savez(tmp, **model.to_arrays())
-        tmp.replace(fit_dir / f"{model.name}.npz")
+        tmp.replace(fit_dir / f"{_file_stem(row['spec'])}.npz")
     summary = {"inputs_hash": inputs_hash, "modes": [row for _, row in fitted]}
     (fit_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     return fit_dir / "summary.json"
 
 
-def load(fit_dir, name: str):
-    """The stored model ``name`` (e.g. ``sh49``)."""
-    path = Path(fit_dir) / f"{name}.npz"
+def _file_stem(spec: str) -> str:
+    return spec.replace(":", "_")
+
+
+def load(fit_dir, spec: str):
+    """The stored model of mode ``spec`` (e.g. ``sh49``, ``pca8x16``)."""
+    path = Path(fit_dir) / f"{_file_stem(spec)}.npz"
     if not path.exists():
-        raise ValueError(f"{path}: no fitted mode {name}; run ./pvrt fit first")
+        raise ValueError(f"{path}: no fitted mode {spec}; run ./pvrt fit first")
     with np.load(path) as arrays:
         return models.load_model(dict(arrays))
 

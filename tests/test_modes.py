@@ -1,0 +1,66 @@
+import numpy as np
+import pytest
+
+from pvrt.addon import bake_cache, directions, modes, sh
+
+
+def _synthetic_bake(n_vertices=120, n_dirs=300, n_held=40, order=3, seed=0):
+    rng = np.random.default_rng(seed)
+    normals = rng.normal(size=(n_vertices, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    coeffs = rng.normal(size=(n_vertices, 4, (order + 1) ** 2)) * 0.1
+    coeffs[:, :, 0] += 1.0
+
+    def part(dirs):
+        mask = directions.faced_mask(normals, dirs)
+        values = np.einsum("vck,dk->vdc", coeffs, sh.sh_basis(dirs, order)).astype(np.float32)
+        return mask, values[mask]
+
+    train = directions.fibonacci_sphere(n_dirs)
+    held = directions.heldout_directions(n_held)
+    mask, packed = part(train)
+    hmask, hpacked = part(held)
+    return bake_cache.BakeResult(train, mask, packed, 4, 0, "ray",
+                                 bake_cache.HeldOut(held, hmask, hpacked, 16))
+
+
+def test_parse_modes_refuses_unknown_and_non_square():
+    assert modes.parse_modes("sh49, pca8x4,interp") == ["sh49", "pca8x4", "interp"]
+    with pytest.raises(ValueError, match="unknown mode"):
+        modes.parse_modes("wavelet")
+    with pytest.raises(ValueError, match="square"):
+        modes.parse_modes("sh50")
+
+
+def test_fit_all_measures_every_mode_and_band_limited_signal_is_recovered():
+    bake = _synthetic_bake()
+    fitted = modes.fit_all("sh16,sh49,pca4x4,interp", bake)
+    rows = {row["spec"]: row for _, row in fitted}
+    assert set(rows) == {"sh16", "sh49", "pca4x4", "interp"}
+    assert rows["sh16"]["psnr"] > 40  # the signal is exactly order 3
+    assert rows["sh16"]["coefficients"] == 4 * 16
+    assert rows["sh16"]["bytes_per_vertex"] == 4 * 16 * 4
+    assert rows["sh16"]["psnr"] - rows["sh16"]["psnr_16bit"] < 0.1
+    for row in rows.values():
+        assert np.isfinite(row["alpha_rmse"]) and row["fit_seconds"] >= 0
+
+
+def test_save_and_load_round_trip(tmp_path):
+    bake = _synthetic_bake()
+    fitted = modes.fit_all(["sh9", "pca4x2", "pca4x4"], bake)
+    modes.save(tmp_path, fitted)
+    summary = modes.load_summary(tmp_path)
+    assert [m["spec"] for m in summary["modes"]] == ["sh9", "pca4x2", "pca4x4"]
+    for model, row in fitted:
+        again = modes.load(tmp_path, row["spec"])
+        d = np.array([0.0, 0.6, 0.8])
+        np.testing.assert_allclose(again.evaluate(d), model.evaluate(d), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="no fitted mode"):
+        modes.load(tmp_path, "sh400")
+
+
+def test_bake_without_heldout_is_refused():
+    bake = _synthetic_bake()
+    bake.heldout = None
+    with pytest.raises(ValueError, match="held-out"):
+        modes.fit_all("sh9", bake)
