@@ -162,12 +162,10 @@ def bench_native(obj, cam, orders, rng, V):
         pos = live.world_positions(obj)
         want = model.evaluate(recolour.camera_directions(np.array(cam.matrix_world), pos, True))
         out[f"sh{K}"] = {"ms": round(1e3 * sec, 2), "per_s": round(1.0 / sec, 1), "runs": n,
-                         "nodes": len(mod.node_group.nodes), "build_s": round(build, 2),
+                         "nodes": int(mod.node_group.get("pvrt_nodes", 0)), "build_s": round(build, 2),
                          "max_abs_diff_vs_numpy": float(np.abs(got - want).max())}
         live._set_native(obj, None)
-        for row in __import__("pvrt.addon.recolour", fromlist=["x"]).packed_attribute_names(K):
-            for name in row:
-                obj.data.attributes.remove(obj.data.attributes[name])
+        live.remove_packed_coefficients(obj)
         del live.models_of(obj)[model.name]
     return out
 

@@ -26,7 +26,7 @@ COLOR_ATTRIBUTE = "pvrt_color"
 DISPLAY_MATERIAL = "PVRT Display"
 NATIVE_GROUP = "PVRT Native SH{K}"
 GPU_MATERIAL = "PVRT GPU SH{K}"
-NATIVE_VERSION = 2
+NATIVE_VERSION = 3
 
 
 class NodeMath:
@@ -354,25 +354,27 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     norm.operation = "NORMALIZE"
     norm.location = (-900, -300)
     links.new(mix.outputs[1], norm.inputs[0])
-    sep = n("ShaderNodeSeparateXYZ")
-    sep.location = (-740, -300)
-    links.new(norm.outputs[0], sep.inputs[0])
-    nm = NodeMath(ng, -580, 400)
+    # the basis and the per-channel sums are node groups of their own: building one big tree
+    # is quadratic in its node count (every RNA edit re-runs the tree update)
     L = int(round(math.sqrt(K))) - 1
-    basis = sh_basis_nodes(nm, sep.outputs["X"], sep.outputs["Y"], sep.outputs["Z"], L)
+    basis_node = n("GeometryNodeGroup")
+    basis_node.node_tree = _basis_group(L)
+    basis_node.location = (-740, -300)
+    links.new(norm.outputs[0], basis_node.inputs[0])
+    sum_tree = _sum_group(K)
     names = recolour.packed_attribute_names(K, channels, prefix)
+    nm = NodeMath(ng, -400, 400)
     sums = []
     for c in range(channels):
-        comps = []
+        node = n("GeometryNodeGroup")
+        node.node_tree = sum_tree
+        node.location = (-400, 300 - 300 * c)
+        for k in range(K):
+            links.new(basis_node.outputs[k], node.inputs[k])
         for j, attr_name in enumerate(names[c]):
-            a = nm.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_COLOR")
-            a.inputs["Name"].default_value = attr_name
-            s = nm.node("FunctionNodeSeparateColor")
-            links.new(a.outputs["Attribute"], s.inputs[0])
-            comps += [s.outputs[i] for i in range(4)]
-        sums.append(_weighted_sum(nm, basis, comps[:K]))
-    while len(sums) < 4:
-        sums.append(1.0)
+            node.inputs[K + j].default_value = attr_name
+        sums.append(node.outputs[0])
+    nm.count = 80
     combine = nm.node("FunctionNodeCombineColor")
     for i in range(4):
         nm._set(combine.inputs[i], sums[i])
@@ -397,5 +399,68 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     links.new(gin.outputs["Geometry"], store.inputs["Geometry"])
     links.new(combine.outputs[0], store.inputs["Value"])
     links.new(store.outputs[0], gout.inputs[0])
-    ng["pvrt_nodes"] = len(ng.nodes)
+    ng["pvrt_nodes"] = len(ng.nodes) + len(basis_node.node_tree.nodes) + len(sum_tree.nodes)
+    return ng
+
+
+def _reuse(name: str):
+    ng = bpy.data.node_groups.get(name)
+    if ng is not None and ng.get("pvrt_version") == NATIVE_VERSION:
+        return ng
+    ng = bpy.data.node_groups.new(name, "GeometryNodeTree")
+    ng["pvrt_version"] = NATIVE_VERSION
+    ng["pvrt_new"] = True
+    return ng
+
+
+def _basis_group(L: int):
+    """GN group: unit vector "Direction" -> outputs ``Y<k>``, the ``(L+1)**2`` real SH."""
+    ng = _reuse(f"PVRT SH Basis L{L}")
+    if not ng.pop("pvrt_new", False):
+        return ng
+    K = (L + 1) ** 2
+    ng.interface.new_socket("Direction", in_out="INPUT", socket_type="NodeSocketVector")
+    for k in range(K):
+        ng.interface.new_socket(f"Y{k}", in_out="OUTPUT", socket_type="NodeSocketFloat")
+    gin = ng.nodes.new("NodeGroupInput")
+    gin.location = (-400, 0)
+    sep = ng.nodes.new("ShaderNodeSeparateXYZ")
+    sep.location = (-200, 0)
+    ng.links.new(gin.outputs[0], sep.inputs[0])
+    nm = NodeMath(ng, 0, 400)
+    basis = sh_basis_nodes(nm, sep.outputs["X"], sep.outputs["Y"], sep.outputs["Z"], L)
+    sockets = [nm.socket(b) for b in basis]
+    gout = ng.nodes.new("NodeGroupOutput")
+    gout.location = (160 * (nm.count // 40 + 2), 0)
+    for k, sock in enumerate(sockets):
+        ng.links.new(sock, gout.inputs[k])
+    return ng
+
+
+def _sum_group(K: int):
+    """GN group: ``sum_k Y<k> * c_k`` with ``c`` read from colour attributes named by the
+    string inputs ``N<j>`` (four coefficients each); output "Value"."""
+    ng = _reuse(f"PVRT SH Sum K{K}")
+    if not ng.pop("pvrt_new", False):
+        return ng
+    chunks = -(-K // 4)
+    for k in range(K):
+        ng.interface.new_socket(f"Y{k}", in_out="INPUT", socket_type="NodeSocketFloat")
+    for j in range(chunks):
+        ng.interface.new_socket(f"N{j}", in_out="INPUT", socket_type="NodeSocketString")
+    ng.interface.new_socket("Value", in_out="OUTPUT", socket_type="NodeSocketFloat")
+    gin = ng.nodes.new("NodeGroupInput")
+    gin.location = (-400, 0)
+    nm = NodeMath(ng, -200, 400)
+    comps = []
+    for j in range(chunks):
+        a = nm.node("GeometryNodeInputNamedAttribute", data_type="FLOAT_COLOR")
+        ng.links.new(gin.outputs[K + j], a.inputs["Name"])
+        sc = nm.node("FunctionNodeSeparateColor")
+        ng.links.new(a.outputs["Attribute"], sc.inputs[0])
+        comps += [sc.outputs[i] for i in range(4)]
+    total = _weighted_sum(nm, [gin.outputs[k] for k in range(K)], comps[:K])
+    gout = ng.nodes.new("NodeGroupOutput")
+    gout.location = (160 * (nm.count // 40 + 2), 0)
+    ng.links.new(nm.socket(total), gout.inputs[0])
     return ng
