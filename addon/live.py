@@ -41,8 +41,10 @@ from ..shaders import display
 
 ATTR = display.COLOR_ATTRIBUTE
 MODIFIER = "PVRT Native"
-#: Largest SH coefficient count of the native GN path (measured: bench_live.py 'native_*').
-NATIVE_MAX_K = 100
+#: Largest SH coefficient count of the native GN path. Measured on Neghip (16k vertices,
+#: bench_live.py "native_gn"): 6 ms per evaluation at 49, 15 ms at 100, 44 ms at 196 (2.6 s
+#: to build), 124 ms at 400 (27 s to build: not offered).
+NATIVE_MAX_K = 196
 MIN_INTERVAL = 1.0 / 100.0
 MAX_INTERVAL = 0.5
 BACKOFF = 1.5

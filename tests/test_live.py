@@ -160,10 +160,10 @@ def test_native_path_follows_the_scene_camera_with_scripts_off():
 def test_non_native_modes_remove_the_modifier_and_say_so():
     obj = _surface(subdivisions=1)
     live.attach_model(obj, _sh_model(len(obj.data.vertices), 16))
-    live.attach_model(obj, _sh_model(len(obj.data.vertices), 121))
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 225))
     live.set_model(obj, "sh16")
     assert live.MODIFIER in obj.modifiers
-    live.set_model(obj, "sh121")
+    live.set_model(obj, "sh225")
     assert live.MODIFIER not in obj.modifiers
     assert "native path only up to" in obj["pvrt_live_status"]
 
@@ -398,9 +398,9 @@ def test_display_and_gpu_materials_render_the_colour_in_cycles(tmp_path):
 
 def test_frame_change_recolours_non_native_modes_for_the_scene_camera():
     obj = _surface(subdivisions=1)
-    model = _sh_model(len(obj.data.vertices), 121, seed=9)
+    model = _sh_model(len(obj.data.vertices), 225, seed=9)
     live.attach_model(obj, model)
-    live.set_model(obj, "sh121")
+    live.set_model(obj, "sh225")
     assert live.MODIFIER not in obj.modifiers
     live.set_live(obj, True)
     cam = _keyframed_camera()
@@ -639,11 +639,11 @@ def test_animation_render_of_a_non_native_mode_uses_the_frame_handler(tmp_path):
     """With the add-on, modes beyond the native path are recoloured per frame by Python."""
     obj = _surface(subdivisions=3, location=(0, 0, 0), scale=(1, 1, 1))
     v = len(obj.data.vertices)
-    one = 0.05 * np.random.default_rng(13).standard_normal((4, 121)).astype(np.float32)
+    one = 0.02 * np.random.default_rng(13).standard_normal((4, 225)).astype(np.float32)
     one[:, 0] = np.array([0.3, 0.25, 0.2, 0.6]) / sh.sh_basis(np.array([0.0, 0, 1]), 0)[0]
     model = SHModel(np.tile(one, (v, 1, 1)))
     live.attach_model(obj, model)
-    live.set_model(obj, "sh121")
+    live.set_model(obj, "sh225")
     live.set_live(obj, True)
     assert live.MODIFIER not in obj.modifiers
     cam = _camera(ortho=True)
