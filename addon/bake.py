@@ -1,0 +1,622 @@
+"""The bake: exit radiance R[v, d] of every baked (vertex, direction) pair, rendered by Cycles.
+
+Two methods, one cache format (:mod:`.bake_cache`):
+
+``ray`` (default on CPU and OptiX)
+    A custom OSL camera (``shaders/bake_camera.osl``) whose pixel k traces ray k: origin
+    ``p_v + eps * d`` just outside the surface, direction ``-d``. Origins and directions go to
+    the camera as float EXR textures; one render traces a whole chunk of rays and nothing else.
+``ortho`` (reference; automatic on GPU back-ends without OSL)
+    One orthographic render per direction, reading the pixel under each vertex (bilinear);
+    a vertex is taken only where it is the front-most surface (numpy z-buffer of the mesh).
+
+Renders happen in a private scene that holds only the volume (the surface mesh is not in it),
+with a black world, transparent film, Standard view transform and 32-bit float EXR output.
+Every chunk has its own Cycles seed derived from ``seed``, so that a resumed bake gives the
+same numbers as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from . import bake_cache
+from .bake_cache import BakeCache, BakeCacheError, BakeResult, Part
+from .directions import DEFAULT_MARGIN, faced_mask
+from .scene import surface_arrays
+
+SHADER_PATH = Path(__file__).resolve().parent.parent / "shaders" / "bake_camera.osl"
+BAKE_SCENE = "PVRT Bake"
+
+#: Target work per ray-method render (rays x samples): amortises the first render's set-up
+#: (OSL compile, volume build, about 3-5 s here) while keeping a killed bake's loss small.
+CHUNK_WORK = 8_000_000
+MIN_CHUNK_RAYS = 16_384
+MAX_CHUNK_RAYS = 2_000_000
+#: Directions per ortho chunk (one render each).
+ORTHO_CHUNK_DIRECTIONS = 8
+#: Origin offset along d, as a fraction of the voxel size.
+EPS_VOXELS = 0.1
+METHODS = ("ray", "ortho")
+
+
+class BakeError(RuntimeError):
+    """The bake cannot run; ``str()`` is a one-line message for the user."""
+
+
+class BakeCancelled(BakeError):
+    """``cancel()`` returned True: finished chunks are kept, resume to finish."""
+
+    def __init__(self, message, stats):
+        super().__init__(message)
+        self.stats = stats
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def bundled_modules():
+    """Expose Blender's bundled modules (oslquery for the OSL camera, OpenImageIO)."""
+    bpy.utils.expose_bundled_modules()
+    import OpenImageIO  # noqa: F401
+    import oslquery  # noqa: F401
+
+
+def choose_method(method: str = "ray", scene=None) -> tuple[str, str, str]:
+    """(method, device, message) for the requested method on this machine's Cycles device.
+
+    Cycles runs OSL (the ray method's camera) only on the CPU and on OptiX; other GPU
+    back-ends (CUDA, HIP, Metal, oneAPI) bake with the ortho method instead.
+    """
+    if method not in METHODS:
+        raise BakeError(f"unknown bake method {method!r}; choose ray or ortho")
+    scene = scene or bpy.context.scene
+    device = getattr(scene.cycles, "device", "CPU")
+    try:
+        backend = bpy.context.preferences.addons["cycles"].preferences.compute_device_type
+    except KeyError:
+        backend = "NONE"
+    if device != "GPU" or backend == "NONE":
+        return method, "CPU", ""
+    if method == "ray" and backend != "OPTIX":
+        return "ortho", "GPU", (f"the ray method needs OSL, which Cycles runs only on the CPU "
+                                f"and OptiX; baking on the {backend} GPU with the ortho method")
+    return method, "GPU", ""
+
+
+def default_chunk_rays(samples: int) -> int:
+    return int(np.clip(CHUNK_WORK // max(int(samples), 1), MIN_CHUNK_RAYS, MAX_CHUNK_RAYS))
+
+
+def ray_layout(n: int) -> tuple[int, int]:
+    """Render size (W, H) for ``n`` rays: nearly square, at least 4 pixels high."""
+    w = max(1, math.ceil(math.sqrt(max(n, 1))))
+    h = max(4, math.ceil(max(n, 1) / w))
+    return w, h
+
+
+def voxel_size(volume_obj) -> float:
+    """World size of the volume's smallest voxel edge."""
+    grids = volume_obj.data.grids
+    grids.load()
+    m = np.array(volume_obj.matrix_world) @ np.array(grids[0].matrix_object)
+    return float(np.linalg.norm(m[:3, :3], axis=0).min())
+
+
+def _node_signature(tree) -> list:
+    out = []
+    for node in sorted(tree.nodes, key=lambda n: n.name):
+        item = [node.bl_idname, node.name]
+        for sock in node.inputs:
+            if not sock.is_linked and hasattr(sock, "default_value"):
+                v = sock.default_value
+                item.append(tuple(v) if hasattr(v, "__len__") and not isinstance(v, str) else v)
+        for attr in ("attribute_name", "clamp", "operation", "interpolation_type",
+                     "data_type", "blend_type"):
+            if hasattr(node, attr):
+                item.append((attr, str(getattr(node, attr))))
+        if node.bl_idname == "ShaderNodeValToRGB":
+            ramp = node.color_ramp
+            item.append(ramp.interpolation)
+            item.extend((round(e.position, 7), tuple(e.color)) for e in ramp.elements)
+        out.append(item)
+    out.extend(sorted((l.from_node.name, l.from_socket.identifier, l.to_node.name,
+                       l.to_socket.identifier) for l in tree.links))
+    return out
+
+
+def input_hashes(surface_obj, volume_obj, method: str, settings: dict) -> dict:
+    """Hashes of everything the bake's numbers depend on (the cache index's ``inputs``)."""
+    path = bpy.path.abspath(volume_obj.data.filepath)
+    try:
+        vdb = bake_cache.file_hash(path)
+    except OSError as exc:
+        raise BakeError(f"cannot read the volume file {path}: {exc.strerror}") from None
+    grids = volume_obj.data.grids
+    grids.load()
+    transform = np.array(volume_obj.matrix_world) @ np.array(grids[0].matrix_object)
+    mats = [m for m in volume_obj.data.materials if m is not None]
+    tf = bake_cache.array_hash(repr([_node_signature(m.node_tree) for m in mats
+                                     if m.node_tree is not None]))
+    pos, nrm = surface_arrays(surface_obj)
+    return {"volume": bake_cache.array_hash(vdb, transform.astype(np.float64)),
+            "tf": tf, "mesh": bake_cache.array_hash(pos, nrm), "method": method,
+            "renderer": bake_cache.array_hash(repr(sorted(settings.items()))),
+            "blender": bpy.app.version_string}
+
+
+# ----------------------------------------------------------------------------- renderer
+
+class _Renderer:
+    """A private scene with only the volume, a camera and a black world."""
+
+    def __init__(self, volume_obj, method: str, device: str, *, biased: bool,
+                 step_rate: float):
+        bundled_modules()
+        import OpenImageIO as oiio
+
+        self.oiio = oiio
+        self.tmp = Path(tempfile.mkdtemp(prefix="pvrt-bake-"))
+        self.count = 0
+        self.method = method
+        old = bpy.data.scenes.get(BAKE_SCENE)
+        if old is not None:
+            bpy.data.scenes.remove(old)
+        sc = self.scene = bpy.data.scenes.new(BAKE_SCENE)
+        sc.collection.objects.link(volume_obj)
+        world = self.world = bpy.data.worlds.new(BAKE_SCENE)
+        world.color = (0.0, 0.0, 0.0)
+        sc.world = world
+        sc.render.engine = "CYCLES"
+        cy = sc.cycles
+        cy.device = device
+        cy.shading_system = method == "ray"
+        cy.use_adaptive_sampling = False
+        cy.use_denoising = False
+        cy.use_light_tree = False
+        cy.max_bounces = 0
+        cy.volume_bounces = 0
+        cy.transparent_max_bounces = 0
+        cy.volume_biased = biased
+        cy.volume_step_rate = step_rate
+        cy.use_animated_seed = False
+        cy.pixel_filter_type = "BOX"
+        # ray: every sample of pixel k must stay inside pixel k (it picks texel k);
+        # ortho: the pixel is the average over its own square.
+        cy.filter_width = 0.01 if method == "ray" else 1.0
+        sc.render.film_transparent = True
+        sc.render.use_persistent_data = True
+        sc.render.resolution_percentage = 100
+        sc.render.use_border = False
+        sc.render.use_compositing = False
+        sc.render.use_sequencer = False
+        sc.view_settings.view_transform = "Standard"
+        sc.view_settings.look = "None"
+        sc.view_settings.exposure = 0.0
+        sc.view_settings.gamma = 1.0
+        fmt = sc.render.image_settings
+        fmt.file_format = "OPEN_EXR"
+        fmt.color_depth = "32"
+        fmt.color_mode = "RGBA"
+        fmt.exr_codec = "ZIP"
+        cam = self.camera_data = bpy.data.cameras.new(BAKE_SCENE)
+        cam.clip_start = 1e-6
+        cam.clip_end = 1e5
+        if method == "ray":
+            text = self.text = bpy.data.texts.new(BAKE_SCENE + " camera.osl")
+            text.from_string(SHADER_PATH.read_text())
+            cam.type = "CUSTOM"
+            cam.custom_mode = "INTERNAL"
+            cam.custom_shader = text
+            if "origins" not in cam.cycles_custom:
+                # the update callback runs for the context scene's engine only: compile here
+                from cycles import osl as cycles_osl
+
+                cycles_osl.update_custom_camera_shader(cam, _report)
+            if "origins" not in cam.cycles_custom:
+                raise BakeError("the OSL bake camera did not compile (oslquery missing?)")
+        else:
+            self.text = None
+            cam.type = "ORTHO"
+        self.camera = bpy.data.objects.new(BAKE_SCENE, cam)
+        # The ray camera sits inside the volume's box (unrotated, so camera space is world
+        # space minus its location with z negated): Cycles then gives every camera ray a
+        # volume stack found from the ray's own origin.
+        box = np.array(volume_obj.bound_box) @ np.array(volume_obj.matrix_world)[:3, :3].T \
+            + np.array(volume_obj.matrix_world)[:3, 3]
+        self.origin = 0.5 * (box.min(axis=0) + box.max(axis=0))
+        if method == "ray":
+            self.camera.location = self.origin.tolist()
+        sc.collection.objects.link(self.camera)
+        sc.camera = self.camera
+
+    def close(self):
+        for block, coll in ((self.scene, bpy.data.scenes), (self.camera, bpy.data.objects),
+                            (self.camera_data, bpy.data.cameras), (self.world, bpy.data.worlds),
+                            (self.text, bpy.data.texts)):
+            try:
+                if block is not None:
+                    coll.remove(block)
+            except (ReferenceError, RuntimeError):
+                pass
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def _write_exr(self, path: Path, rgba: np.ndarray):
+        oiio = self.oiio
+        h, w = rgba.shape[:2]
+        spec = oiio.ImageSpec(w, h, 4, "float")
+        spec.tile_width = spec.tile_height = 64
+        out = oiio.ImageOutput.create(str(path))
+        if out is None or not out.open(str(path), spec):
+            raise BakeError(f"cannot write {path}: {oiio.geterror()}")
+        out.write_image(np.ascontiguousarray(rgba, np.float32))
+        out.close()
+
+    def render(self, w: int, h: int, samples: int, seed: int) -> np.ndarray:
+        """Render the scene; (h, w, 4) float32, first row = top."""
+        sc = self.scene
+        sc.render.resolution_x, sc.render.resolution_y = int(w), int(h)
+        sc.cycles.samples = int(samples)
+        sc.cycles.seed = int(seed)
+        self.count += 1
+        path = self.tmp / f"render-{self.count:06d}.exr"
+        sc.render.filepath = str(path)
+        result = bpy.ops.render.render(write_still=True, scene=sc.name)
+        inp = self.oiio.ImageInput.open(str(path))
+        if "FINISHED" not in result or inp is None:
+            raise BakeError(f"Cycles render failed ({result}): {self.oiio.geterror()}")
+        img = inp.read_image("float")
+        inp.close()
+        path.unlink(missing_ok=True)
+        img = np.asarray(img, np.float32).reshape(h, w, -1)
+        if img.shape[2] != 4:
+            raise BakeError(f"the render has {img.shape[2]} channels, expected RGBA")
+        return img
+
+    def trace(self, origins: np.ndarray, directions: np.ndarray, samples: int,
+              seed: int) -> np.ndarray:
+        """Premultiplied RGBA (n, 4) of rays ``origins + t * directions``, world space."""
+        n = len(origins)
+        w, h = ray_layout(n)
+        org = np.zeros((h * w, 4), np.float32)
+        dirs = np.zeros((h * w, 4), np.float32)
+        org[:n, :3] = np.asarray(origins, np.float64) - self.origin
+        org[:n, 3] = 1.0
+        dirs[:n, :3] = directions
+        tag = f"{self.count + 1:06d}"
+        po, pd = self.tmp / f"origins-{tag}.exr", self.tmp / f"directions-{tag}.exr"
+        self._write_exr(po, org.reshape(h, w, 4))
+        self._write_exr(pd, dirs.reshape(h, w, 4))
+        cc = self.camera_data.cycles_custom
+        cc["origins"], cc["directions"] = str(po), str(pd)
+        cc["width"], cc["height"] = w, h
+        self.camera_data.update_tag()
+        try:
+            img = self.render(w, h, samples, seed)
+        finally:
+            po.unlink(missing_ok=True)
+            pd.unlink(missing_ok=True)
+        return img.reshape(-1, 4)[:n].copy()
+
+    def ortho(self, centre, d, scale: float, res: int, samples: int, seed: int,
+              distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """Orthographic render looking along -d; returns the image and the camera basis."""
+        e1, e2 = ortho_basis(d)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2] = e1, e2, d
+        m[:3, 3] = np.asarray(centre) + distance * np.asarray(d)
+        self.camera.matrix_world = _matrix(m)
+        self.camera_data.ortho_scale = scale
+        return self.render(res, res, samples, seed), np.stack([e1, e2, d])
+
+
+def _report(kind, message):
+    if "ERROR" in kind:
+        raise BakeError(f"OSL bake camera: {message}")
+
+
+def _matrix(m):
+    from mathutils import Matrix
+
+    return Matrix(m.tolist())
+
+
+def ortho_basis(d) -> tuple[np.ndarray, np.ndarray]:
+    """Right and up vectors of a camera looking along -d."""
+    d = np.asarray(d, np.float64)
+    up = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(up, d)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(d, e1)
+
+
+# ----------------------------------------------------------------------------- ortho helpers
+
+def _zbuffer(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, res: int) -> np.ndarray:
+    """Front-most depth (largest z) of the mesh at each pixel centre, -inf where empty.
+
+    ``xy`` are continuous pixel coordinates (pixel j's centre at j; y down from the top row).
+    """
+    zb = np.full(res * res, -np.inf)
+    tri = xy[faces]                              # (T, 3, 2)
+    tz = z[faces]                                # (T, 3)
+    lo = np.ceil(tri.min(axis=1) - 1e-9).astype(np.int64)
+    hi = np.floor(tri.max(axis=1) + 1e-9).astype(np.int64)
+    lo = np.clip(lo, 0, res - 1)
+    hi = np.clip(hi, 0, res - 1)
+    ext = (hi - lo).max(axis=1)
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    ok = np.abs(area) > 1e-12
+    for size in np.unique(ext[ok]):
+        sel = np.flatnonzero(ok & (ext == size))
+        for ox in range(size + 1):
+            for oy in range(size + 1):
+                px = lo[sel, 0] + ox
+                py = lo[sel, 1] + oy
+                inside = (px <= hi[sel, 0]) & (py <= hi[sel, 1])
+                s = sel[inside]
+                px, py = px[inside].astype(np.float64), py[inside].astype(np.float64)
+                aa, bb, cc, ar = a[s], b[s], c[s], area[s]
+                w0 = ((bb[:, 0] - px) * (cc[:, 1] - py) - (bb[:, 1] - py) * (cc[:, 0] - px)) / ar
+                w1 = ((cc[:, 0] - px) * (aa[:, 1] - py) - (cc[:, 1] - py) * (aa[:, 0] - px)) / ar
+                w2 = 1.0 - w0 - w1
+                hit = (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
+                if not hit.any():
+                    continue
+                depth = (w0 * tz[s, 0] + w1 * tz[s, 1] + w2 * tz[s, 2])[hit]
+                idx = (py[hit].astype(np.int64) * res + px[hit].astype(np.int64))
+                np.maximum.at(zb, idx, depth)
+    return zb.reshape(res, res)
+
+
+class _OrthoView:
+    """Projection of the surface for one direction: pixel positions and visibility."""
+
+    def __init__(self, pos, faces, centre, d, scale, res, tol):
+        e1, e2 = ortho_basis(d)
+        rel = pos - centre
+        u, v, z = rel @ e1, rel @ e2, rel @ d
+        x = (u / scale + 0.5) * res - 0.5
+        y = (0.5 - v / scale) * res - 0.5
+        self.xy = np.stack([x, y], axis=1)
+        zb = _zbuffer(self.xy, z, faces, res)
+        ix = np.clip(np.rint(x).astype(np.int64), 0, res - 1)
+        iy = np.clip(np.rint(y).astype(np.int64), 0, res - 1)
+        front = zb[iy, ix]
+        self.visible = (z >= front - tol) | ~np.isfinite(front)
+
+    def sample(self, img: np.ndarray, vids: np.ndarray) -> np.ndarray:
+        """Bilinear RGBA of ``img`` at the given vertices' projections."""
+        res = img.shape[0]
+        x = np.clip(self.xy[vids, 0], 0, res - 1)
+        y = np.clip(self.xy[vids, 1], 0, res - 1)
+        x0 = np.clip(np.floor(x).astype(np.int64), 0, res - 2)
+        y0 = np.clip(np.floor(y).astype(np.int64), 0, res - 2)
+        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+        return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x0 + 1]
+                + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1]
+                ).astype(np.float32)
+
+
+def _surface_faces(surface_obj) -> np.ndarray:
+    mesh = surface_obj.data
+    mesh.calc_loop_triangles()
+    tris = np.empty(3 * len(mesh.loop_triangles), np.int32)
+    mesh.loop_triangles.foreach_get("vertices", tris)
+    return tris.reshape(-1, 3)
+
+
+class _OrthoSetup:
+    def __init__(self, surface_obj, pos, voxel, pixel_voxels):
+        self.faces = _surface_faces(surface_obj)
+        self.centre = 0.5 * (pos.min(axis=0) + pos.max(axis=0))
+        radius = float(np.linalg.norm(pos - self.centre, axis=1).max())
+        self.scale = 2.0 * radius + 4.0 * voxel
+        self.res = max(4, int(math.ceil(self.scale / (pixel_voxels * voxel))))
+        self.distance = radius + 10.0 * voxel
+        self.tol = 1.0 * voxel
+        self.pos = pos
+
+    def view(self, d):
+        return _OrthoView(self.pos, self.faces, self.centre, d, self.scale, self.res, self.tol)
+
+    def visible_mask(self, directions) -> np.ndarray:
+        return np.stack([self.view(d).visible for d in directions], axis=1)
+
+
+# ----------------------------------------------------------------------------- the bake
+
+def _call_progress(progress, done, total, info):
+    if progress is None:
+        return
+    try:
+        params = inspect.signature(progress).parameters.values()
+        three = sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params) >= 3 \
+            or any(p.kind == p.VAR_POSITIONAL for p in params)
+    except (TypeError, ValueError):
+        three = False
+    if three:
+        progress(done, total, info)
+    else:
+        progress(done, total)
+
+
+def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ray",
+         cache_dir=None, resume: bool = False, seed: int = 0, chunk_rays: int | None = None,
+         margin: float = DEFAULT_MARGIN, progress=None, cancel=None, heldout=None,
+         heldout_samples: int | None = None, biased: bool = False, step_rate: float = 1.0,
+         ortho_pixel_voxels: float = 0.5, log=None) -> BakeResult:
+    """Bake R[v, d] for the surface's vertices and ``directions``; returns a BakeResult.
+
+    Parameters
+    ----------
+    surface_obj, volume_obj : the ``PVRT Surface`` mesh and ``PVRT Volume`` objects
+    directions : (D, 3) unit directions towards the viewer (e.g. ``fibonacci_sphere(N)``)
+    samples : Cycles samples per ray (or per pixel for ortho)
+    method : "ray" or "ortho"; "ray" falls back to "ortho" on GPU back-ends without OSL
+    cache_dir : the cache folder; default ``<blend stem>_pvrt/bake`` next to the saved .blend
+    resume : reuse the finished chunks of a cache whose inputs all match
+    seed : the bake's seed; each chunk's Cycles seed is derived from it
+    chunk_rays : rays per render (ray method); default from ``samples`` (about 8 M ray-samples)
+    margin : pairs with ``n . d > margin`` are baked
+    progress : ``progress(done, total)`` or ``progress(done, total, info)`` after every chunk;
+        info is a dict with part, chunk, chunks, rays_per_s, eta_s, elapsed_s, reused.
+        An exception raised here stops the bake (finished chunks stay in the cache).
+    cancel : ``cancel() -> bool`` checked before each chunk; True raises BakeCancelled
+    heldout : (H, 3) held-out directions, baked at ``heldout_samples`` (default 4 x samples,
+        at least 16) with an independent seed, for the fit's error measurement
+    biased : Cycles' ray-marched volumes instead of null scattering (far less noise per
+        sample, slower per sample)
+    log : callable(str) for one-line messages (stale cache, method fallback); default print
+
+    Raises BakeError (bad inputs, render failure), BakeCacheError (cache not writable),
+    BakeCancelled.
+    """
+    log = log or print
+    if int(samples) < 1:
+        raise BakeError("samples must be at least 1")
+    if surface_obj is None or volume_obj is None:
+        raise BakeError("the scene needs a PVRT Surface and a PVRT Volume (import a volume first)")
+    directions = np.asarray(directions, np.float64).reshape(-1, 3)
+    if not len(directions):
+        raise BakeError("no directions to bake")
+    method, device, note = choose_method(method, bpy.context.scene)
+    if note:
+        log(note)
+    if cache_dir is None:
+        if not bpy.data.filepath:
+            raise BakeError("save the .blend first (the bake cache lives next to it) or give "
+                            "cache_dir")
+        cache_dir = bake_cache.default_cache_dir(bpy.data.filepath)
+    cache_dir = Path(cache_dir)
+
+    pos, nrm = surface_arrays(surface_obj)
+    voxel = voxel_size(volume_obj)
+    eps = EPS_VOXELS * voxel
+    ortho = _OrthoSetup(surface_obj, pos, voxel, ortho_pixel_voxels) if method == "ortho" else None
+
+    specs = [("main", directions, int(samples), int(seed))]
+    if heldout is not None and len(heldout):
+        hs = int(heldout_samples or max(16, 4 * int(samples)))
+        specs.append(("heldout", np.asarray(heldout, np.float64).reshape(-1, 3), hs, int(seed)))
+    parts = []
+    for name, dirs, spp, sd in specs:
+        mask = faced_mask(nrm, dirs, margin)
+        if method == "ray":
+            bounds = bake_cache.ray_bounds(int(mask.sum()), chunk_rays or default_chunk_rays(spp))
+            parts.append(Part(name, dirs, mask, spp, sd, "rays", bounds))
+        else:
+            mask &= ortho.visible_mask(dirs)
+            bounds = bake_cache.direction_bounds(len(dirs), ORTHO_CHUNK_DIRECTIONS)
+            parts.append(Part(name, dirs, mask, spp, sd, "directions", bounds))
+    settings = {"eps_voxels": EPS_VOXELS, "margin": float(margin), "biased": bool(biased),
+                "step_rate": float(step_rate), "device": device}
+    if method == "ortho":
+        settings.update(ortho_res=ortho.res, ortho_scale=round(ortho.scale, 9))
+    inputs = input_hashes(surface_obj, volume_obj, method, settings)
+    cache = BakeCache(cache_dir, inputs, parts)
+    status = cache.open(resume=resume)
+    if status in ("stale", "resumed") or resume:
+        log(cache.message)
+
+    total = sum(p.n_rays for p in parts)
+    todo = [(p, i) for p in parts for i in range(p.n_chunks)]
+    done_sets = {p.name: set(cache.done_chunks(p.name)) for p in parts}
+    reused = sum(len(s) for s in done_sets.values())
+    done = sum(p.chunk_size(i) for p, i in todo if i in done_sets[p.name])
+    work_left = sum(p.chunk_size(i) * p.samples for p, i in todo if i not in done_sets[p.name])
+    t0 = time.perf_counter()
+    rendered = work_done = 0
+    chunk_seconds = []
+    renderer = None
+    try:
+        for part, i in todo:
+            if i in done_sets[part.name]:
+                continue
+            if cancel is not None and cancel():
+                raise BakeCancelled(f"bake cancelled after {done} of {total} rays; finished "
+                                    "chunks are kept, resume to finish",
+                                    {"rays_done": done, "rays": total})
+            if renderer is None:
+                renderer = _Renderer(volume_obj, method, device, biased=biased,
+                                     step_rate=step_rate)
+            tc = time.perf_counter()
+            v, d = part.chunk_pairs(i)
+            seed_i = part.chunk_seed(i)
+            if method == "ray":
+                dirs = part.directions[d]
+                values = renderer.trace(pos[v] + eps * dirs, -dirs, part.samples, seed_i)
+            else:
+                values = np.empty((len(v), 4), np.float32)
+                lo, hi = int(part.bounds[i]), int(part.bounds[i + 1])
+                for k in range(lo, hi):
+                    sel = d == k
+                    if not sel.any():
+                        continue
+                    dk = part.directions[k]
+                    img, _ = renderer.ortho(ortho.centre, dk, ortho.scale, ortho.res,
+                                            part.samples, (seed_i + k) & 0x7FFFFFFF,
+                                            ortho.distance)
+                    values[sel] = ortho.view(dk).sample(img, v[sel])
+            cache.write_chunk(part.name, i, values)
+            chunk_seconds.append(time.perf_counter() - tc)
+            n = len(v)
+            done += n
+            rendered += n
+            work_done += n * part.samples
+            elapsed = time.perf_counter() - t0
+            rate = rendered / elapsed if elapsed > 0 else 0.0
+            work_rate = work_done / elapsed if elapsed > 0 else 0.0
+            eta = (work_left - work_done) / work_rate if work_rate > 0 else float("nan")
+            _call_progress(progress, done, total, {
+                "part": part.name, "chunk": i + 1, "chunks": part.n_chunks, "rays_done": done,
+                "rays": total, "rays_per_s": rate, "eta_s": eta, "elapsed_s": elapsed,
+                "reused": reused, "samples": part.samples})
+    finally:
+        if renderer is not None:
+            renderer.close()
+    seconds = time.perf_counter() - t0
+    result = bake_cache.load_result(cache_dir)
+    result.stats.update({
+        "rays": total, "rays_rendered": rendered, "samples": int(samples),
+        "seconds": seconds, "rays_per_s": rendered / seconds if rendered and seconds else 0.0,
+        "chunks": sum(p.n_chunks for p in parts), "chunks_reused": reused,
+        "chunk_seconds": chunk_seconds, "method": method, "device": device,
+        "status": status, "message": cache.message, "cache": str(cache_dir),
+        "heldout_rays": parts[1].n_rays if len(parts) > 1 else 0,
+        "heldout_samples": parts[1].samples if len(parts) > 1 else 0,
+        "vertices": len(pos), "directions": len(directions), "eps": eps})
+    if note:
+        result.stats["note"] = note
+    return result
+
+
+def bake_scene(scene=None, **kwargs) -> BakeResult:
+    """``bake`` on the scene's PVRT Surface and PVRT Volume (for the CLI and the sidebar)."""
+    from .scene import find_object
+
+    scene = scene or bpy.context.scene
+    return bake(find_object("surface", scene), find_object("volume", scene), **kwargs)
+
+
+def trace_rays(volume_obj, origins, directions, samples: int, seed: int = 0, *,
+               biased: bool = False, step_rate: float = 1.0) -> np.ndarray:
+    """Premultiplied RGBA (n, 4) of arbitrary world-space rays through ``volume_obj``.
+
+    One render with the OSL bake camera, no cache: for tests and benchmarks.
+    """
+    renderer = _Renderer(volume_obj, "ray", "CPU", biased=biased, step_rate=step_rate)
+    try:
+        d = np.asarray(directions, np.float64)
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        return renderer.trace(np.asarray(origins, np.float64), d, samples, seed)
+    finally:
+        renderer.close()

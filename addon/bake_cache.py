@@ -1,0 +1,505 @@
+"""The bake cache: chunked, hashed and resumable, on disk next to the .blend (numpy only).
+
+Layout of ``<blend stem>_pvrt/bake/``::
+
+    index.json            format, the inputs' hashes, every part's layout (written atomically)
+    main.directions.npy   (D, 3) float64, the directions of part "main"
+    main.mask.npy         (V, D) bool, which (vertex, direction) pairs are baked
+    main.00000.npy        (n, 4) float32 premultiplied RGBA of the rays of chunk 0
+    ...
+    heldout.*             the same for the held-out part (higher sample count), if any
+
+Rays are numbered in the canonical order ``np.flatnonzero(mask.ravel())`` (vertex-major).
+A chunk is either a contiguous range of rays (``kind="rays"``, the ray method) or every ray
+of a contiguous range of directions (``kind="directions"``, the orthographic reference),
+stored in canonical order. Every file is written to a temporary name and renamed into place
+(``os.replace``), so a bake killed at any moment (SIGKILL included) loses at most the chunk in
+flight, and a finished chunk is never half written.
+
+Any input that differs from the index (volume, transfer function, mesh, directions, samples,
+method, seed, chunk layout, renderer settings, Blender version) makes the cache *stale*: the
+next bake says so and starts over; chunks of different inputs are never mixed.
+OS errors (read-only folder, disk full) become :class:`BakeCacheError` with a one-line
+message, raised before anything already in the cache is removed.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = 1
+INDEX = "index.json"
+PART_NAMES = ("main", "heldout")
+
+
+class BakeCacheError(RuntimeError):
+    """The cache cannot be read or written; ``str()`` is a one-line message for the user."""
+
+
+# ----------------------------------------------------------------------------- hashing
+
+def array_hash(*arrays) -> str:
+    """SHA-256 (hex, 16 chars) of arrays' dtypes, shapes and bytes, and of plain values."""
+    h = hashlib.sha256()
+    for a in arrays:
+        if isinstance(a, (str, bytes, int, float, bool)) or a is None:
+            h.update(repr(a).encode())
+            continue
+        a = np.ascontiguousarray(a)
+        h.update(str(a.dtype).encode())
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def file_hash(path) -> str:
+    """SHA-256 (hex, 16 chars) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def default_cache_dir(blend_path) -> Path:
+    """``<folder>/<blend stem>_pvrt/bake`` for a saved .blend file."""
+    p = Path(blend_path)
+    return p.parent / f"{p.stem}_pvrt" / "bake"
+
+
+# ----------------------------------------------------------------------------- layout
+
+@dataclass
+class Part:
+    """One set of rays baked at one sample count: "main" or "heldout".
+
+    ``bounds`` are chunk boundaries: ray offsets (kind "rays") or direction indices (kind
+    "directions"), increasing, from 0 to the number of rays or directions.
+    """
+
+    name: str
+    directions: np.ndarray
+    mask: np.ndarray
+    samples: int
+    seed: int
+    kind: str = "rays"
+    bounds: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.name not in PART_NAMES:
+            raise ValueError(f"part name must be one of {PART_NAMES}")
+        self.directions = np.asarray(self.directions, np.float64).reshape(-1, 3)
+        self.mask = np.asarray(self.mask, bool)
+        if self.mask.ndim != 2 or self.mask.shape[1] != len(self.directions):
+            raise ValueError(f"mask {self.mask.shape} does not match {len(self.directions)} "
+                             "directions")
+        if self.kind not in ("rays", "directions"):
+            raise ValueError("kind must be 'rays' or 'directions'")
+        if self.bounds is None:
+            self.bounds = np.array([0, self.n_rays if self.kind == "rays" else self.n_directions])
+        self.bounds = np.asarray(self.bounds, np.int64)
+        end = self.n_rays if self.kind == "rays" else self.n_directions
+        if self.bounds[0] != 0 or self.bounds[-1] != end or np.any(np.diff(self.bounds) < 0):
+            raise ValueError(f"chunk bounds must increase from 0 to {end}")
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.mask.shape[0])
+
+    @property
+    def n_directions(self) -> int:
+        return int(self.mask.shape[1])
+
+    @property
+    def n_rays(self) -> int:
+        return int(np.count_nonzero(self.mask))
+
+    @property
+    def n_chunks(self) -> int:
+        return len(self.bounds) - 1
+
+    def spec(self) -> dict:
+        """What identifies this part's results (goes into the index)."""
+        return {"directions": array_hash(self.directions), "mask": array_hash(self.mask),
+                "samples": int(self.samples), "seed": int(self.seed), "kind": self.kind,
+                "bounds": [int(b) for b in self.bounds], "n_vertices": self.n_vertices,
+                "n_directions": self.n_directions, "n_rays": self.n_rays,
+                "n_chunks": self.n_chunks}
+
+    def _row_starts(self) -> np.ndarray:
+        """(V + 1,) offset of each vertex's first ray in canonical order (cached)."""
+        if getattr(self, "_starts", None) is None:
+            self._starts = np.concatenate([[0], np.cumsum(np.count_nonzero(self.mask, axis=1))])
+        return self._starts
+
+    def chunk_pairs(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(vertex, direction) indices of chunk ``i``'s rays, in canonical order."""
+        lo, hi = int(self.bounds[i]), int(self.bounds[i + 1])
+        if self.kind == "rays":
+            starts = self._row_starts()
+            v0 = int(np.searchsorted(starts, lo, side="right")) - 1
+            v1 = int(np.searchsorted(starts, hi, side="left"))
+            v, d = np.nonzero(self.mask[v0:v1])
+            a = lo - int(starts[v0])
+            return v[a:a + hi - lo] + v0, d[a:a + hi - lo]
+        v, d = np.nonzero(self.mask[:, lo:hi])
+        return v, d + lo
+
+    def chunk_size(self, i: int) -> int:
+        lo, hi = int(self.bounds[i]), int(self.bounds[i + 1])
+        if self.kind == "rays":
+            return hi - lo
+        return int(np.count_nonzero(self.mask[:, lo:hi]))
+
+    def chunk_seed(self, i: int) -> int:
+        """The Cycles seed of chunk ``i``: fixed by the bake seed, the part and the chunk."""
+        salt = PART_NAMES.index(self.name)
+        h = hashlib.sha256(f"{self.seed}:{salt}:{i}".encode()).digest()
+        return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
+
+
+def ray_bounds(n_rays: int, chunk_rays: int) -> np.ndarray:
+    """Chunk boundaries for ``n_rays`` rays in chunks of at most ``chunk_rays``, evenly sized."""
+    n_chunks = max(1, -(-n_rays // max(int(chunk_rays), 1)))
+    return np.linspace(0, n_rays, n_chunks + 1).round().astype(np.int64)
+
+
+def direction_bounds(n_directions: int, per_chunk: int) -> np.ndarray:
+    """Chunk boundaries over directions, ``per_chunk`` directions per chunk."""
+    b = list(range(0, n_directions, max(int(per_chunk), 1))) + [n_directions]
+    return np.array(b, np.int64)
+
+
+# ----------------------------------------------------------------------------- results
+
+@dataclass
+class HeldOut:
+    """Held-out directions baked at a higher sample count, for the fit's error measurement."""
+
+    directions: np.ndarray
+    mask: np.ndarray
+    packed: np.ndarray
+    samples: int
+
+    @property
+    def values(self) -> np.ndarray:
+        return _dense(self.mask, self.packed)
+
+
+@dataclass
+class BakeResult:
+    """A finished bake.
+
+    Attributes
+    ----------
+    directions : (D, 3) float64, unit, from the surface towards the viewer
+    mask : (V, D) bool, the baked (vertex, direction) pairs
+    packed : (n, 4) float32, premultiplied RGBA of the baked pairs in canonical order
+        ``np.flatnonzero(mask.ravel())``
+    values : (V, D, 4) float32 (property, built on first use), zeros where not baked
+    heldout : HeldOut or None
+    samples, seed, method : the bake's settings
+    cache_dir : Path
+    stats : dict  rays, seconds, rays_per_s, chunks, chunks_reused, status, ...
+    """
+
+    directions: np.ndarray
+    mask: np.ndarray
+    packed: np.ndarray
+    samples: int
+    seed: int
+    method: str
+    heldout: HeldOut | None = None
+    cache_dir: Path | None = None
+    stats: dict = field(default_factory=dict)
+    _values: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def values(self) -> np.ndarray:
+        if self._values is None:
+            self._values = _dense(self.mask, self.packed)
+        return self._values
+
+    def vertex_block(self, v0: int, v1: int) -> np.ndarray:
+        """Dense (v1 - v0, D, 4) values of vertices ``v0:v1`` (for fits in batches)."""
+        counts = np.count_nonzero(self.mask, axis=1)
+        start = int(counts[:v0].sum())
+        stop = start + int(counts[v0:v1].sum())
+        return _dense(self.mask[v0:v1], self.packed[start:stop])
+
+
+def _dense(mask: np.ndarray, packed: np.ndarray) -> np.ndarray:
+    out = np.zeros(mask.shape + (4,), np.float32)
+    out[mask] = packed
+    return out
+
+
+# ----------------------------------------------------------------------------- the cache
+
+def _os_message(exc: OSError, path: Path, doing: str) -> str:
+    reason = exc.strerror or str(exc)
+    hint = ""
+    if exc.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        hint = " (the folder is read-only: choose another cache folder or fix its permissions)"
+    elif exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        hint = " (the disk is full: free some space)"
+    return f"cannot {doing} the bake cache in {path}: {reason}{hint}"
+
+
+class BakeCache:
+    """The cache folder of one bake: its index, its parts and their chunks.
+
+    Parameters
+    ----------
+    path : folder, created if needed
+    inputs : dict of str -> str  hashes and settings shared by all parts (volume, tf, mesh,
+        method, renderer, blender ...)
+    parts : list of Part
+    """
+
+    def __init__(self, path, inputs: dict, parts: list[Part]):
+        self.path = Path(path)
+        self.inputs = {str(k): str(v) for k, v in inputs.items()}
+        self.parts = {p.name: p for p in parts}
+        self.status = None        # "new", "resumed", "restarted", "stale"
+        self.message = ""
+
+    # -- identity
+    def key(self) -> dict:
+        return {"format": FORMAT, "inputs": self.inputs,
+                "parts": {name: part.spec() for name, part in self.parts.items()}}
+
+    def read_index(self) -> dict | None:
+        try:
+            with open(self.path / INDEX) as f:
+                return json.load(f)
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError):
+            return {}          # unreadable or corrupt: treat as stale
+
+    def differences(self, index: dict) -> list[str]:
+        """Human-readable differences between ``index`` and this bake's key."""
+        if not index:
+            return ["the index is missing or unreadable"]
+        key = self.key()
+        diffs = []
+        if index.get("format") != key["format"]:
+            diffs.append(f"cache format {index.get('format')} -> {key['format']}")
+        old_in = index.get("inputs", {})
+        for k in sorted(set(old_in) | set(key["inputs"])):
+            if old_in.get(k) != key["inputs"].get(k):
+                diffs.append(f"{k} changed")
+        old_parts = index.get("parts", {})
+        for name in sorted(set(old_parts) | set(key["parts"])):
+            a, b = old_parts.get(name), key["parts"].get(name)
+            if a is None or b is None:
+                diffs.append(f"part {name} {'added' if a is None else 'removed'}")
+                continue
+            for k in sorted(set(a) | set(b)):
+                if a.get(k) != b.get(k):
+                    if k in ("samples", "seed", "n_rays", "n_chunks", "kind"):
+                        diffs.append(f"{name} {k} {a.get(k)} -> {b.get(k)}")
+                    else:
+                        diffs.append(f"{name} {k} changed")
+        return diffs
+
+    # -- opening
+    def open(self, resume: bool = False) -> str:
+        """Prepare the folder for baking; returns and records the status.
+
+        ``resume`` and an index with the same key: finished chunks are reused ("resumed").
+        Same key without ``resume``: start over ("restarted"). A different key: the cache
+        is stale, start over ("stale"; ``message`` says what changed).
+        """
+        index = self.read_index()
+        if index is not None and not self.differences(index):
+            if resume:
+                self.status = "resumed"
+                done = sum(len(self.done_chunks(n)) for n in self.parts)
+                total = sum(p.n_chunks for p in self.parts.values())
+                self.message = f"resuming the bake in {self.path}: {done} of {total} chunks done"
+                if done < total:
+                    self._check_writable()
+                self._remove_tmp()
+                return self.status
+            self.status = "restarted"
+            self.message = f"starting the bake over in {self.path} (resume not requested)"
+        elif index is not None:
+            self.status = "stale"
+            self.message = (f"the bake cache in {self.path} is stale ("
+                            + "; ".join(self.differences(index)[:6]) + "): starting over")
+        else:
+            self.status = "new"
+            self.message = f"new bake cache in {self.path}"
+        self._check_writable()
+        self._clear()
+        self._write_layout()
+        return self.status
+
+    def _check_writable(self):
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            probe = self.path / f".probe-{os.getpid()}"
+            with open(probe, "wb") as f:
+                f.write(b"0" * 4096)
+                f.flush()
+                os.fsync(f.fileno())
+            probe.unlink()
+        except OSError as exc:
+            raise BakeCacheError(_os_message(exc, self.path, "write")) from None
+
+    def _clear(self):
+        try:
+            (self.path / INDEX).unlink(missing_ok=True)
+            for f in self.path.iterdir():
+                if f.name.split(".")[0] in PART_NAMES or f.name.startswith(".tmp-"):
+                    f.unlink()
+        except OSError as exc:
+            raise BakeCacheError(_os_message(exc, self.path, "clear")) from None
+
+    def _remove_tmp(self):
+        try:
+            for f in self.path.glob(".tmp-*"):
+                f.unlink()
+        except OSError:
+            pass
+
+    def _write_layout(self):
+        for name, part in self.parts.items():
+            self._save(f"{name}.directions.npy", part.directions)
+            self._save(f"{name}.mask.npy", part.mask)
+        index = self.key()
+        index["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        self._atomic_write(INDEX, json.dumps(index, indent=1).encode())
+
+    # -- files
+    def _atomic_write(self, name: str, data: bytes):
+        tmp = self.path / f".tmp-{os.getpid()}-{name}"
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path / name)
+        except OSError as exc:
+            try:
+                tmp.unlink(missing_ok=True)
+            except OSError:
+                pass
+            raise BakeCacheError(_os_message(exc, self.path, "write")) from None
+
+    def _save(self, name: str, array: np.ndarray):
+        import io
+
+        buf = io.BytesIO()
+        np.save(buf, np.ascontiguousarray(array))
+        self._atomic_write(name, buf.getvalue())
+
+    @staticmethod
+    def chunk_name(part: str, i: int) -> str:
+        return f"{part}.{i:05d}.npy"
+
+    def done_chunks(self, part: str) -> list[int]:
+        """Indices of the finished chunks of ``part`` whose files are complete."""
+        p = self.parts[part]
+        done = []
+        for i in range(p.n_chunks):
+            f = self.path / self.chunk_name(part, i)
+            if f.is_file() and self._chunk_ok(f, p.chunk_size(i)):
+                done.append(i)
+        return done
+
+    @staticmethod
+    def _chunk_ok(f: Path, n: int) -> bool:
+        try:
+            a = np.load(f, mmap_mode="r")
+            return a.shape == (n, 4) and a.dtype == np.float32
+        except (OSError, ValueError):
+            return False
+
+    def write_chunk(self, part: str, i: int, values: np.ndarray):
+        """Store chunk ``i`` of ``part``: (n, 4) float32 RGBA in canonical order."""
+        p = self.parts[part]
+        values = np.asarray(values, np.float32)
+        if values.shape != (p.chunk_size(i), 4):
+            raise ValueError(f"chunk {i} of {part}: expected {(p.chunk_size(i), 4)}, "
+                             f"got {values.shape}")
+        self._save(self.chunk_name(part, i), values)
+
+    def read_chunk(self, part: str, i: int) -> np.ndarray:
+        return np.load(self.path / self.chunk_name(part, i))
+
+    def complete(self) -> bool:
+        return all(len(self.done_chunks(n)) == p.n_chunks for n, p in self.parts.items())
+
+    def assemble(self, part: str) -> np.ndarray:
+        """(n_rays, 4) float32 of a finished part, in canonical order."""
+        return _assemble(self.path, self.parts[part])
+
+
+def _assemble(path: Path, part: Part) -> np.ndarray:
+    out = np.empty((part.n_rays, 4), np.float32)
+    if part.kind == "rays":
+        for i in range(part.n_chunks):
+            out[part.bounds[i]:part.bounds[i + 1]] = np.load(path / BakeCache.chunk_name(part.name, i))
+        return out
+    # chunks over direction ranges: scatter each into canonical (vertex-major) order
+    starts = part._row_starts()
+    for i in range(part.n_chunks):
+        lo, hi = int(part.bounds[i]), int(part.bounds[i + 1])
+        before = np.count_nonzero(part.mask[:, :lo], axis=1)
+        within = np.cumsum(part.mask[:, lo:hi], axis=1) - 1
+        v, d = np.nonzero(part.mask[:, lo:hi])
+        out[starts[v] + before[v] + within[v, d]] = np.load(
+            path / BakeCache.chunk_name(part.name, i))
+    return out
+
+
+def load_result(path, *, stats: dict | None = None) -> BakeResult:
+    """Load a finished bake from its cache folder (no inputs needed).
+
+    Raises BakeCacheError if the folder has no index or a chunk is missing.
+    """
+    path = Path(path)
+    try:
+        with open(path / INDEX) as f:
+            index = json.load(f)
+    except (OSError, ValueError) as exc:
+        raise BakeCacheError(f"no finished bake in {path}: {exc}") from None
+    parts = {}
+    for name, spec in index.get("parts", {}).items():
+        try:
+            directions = np.load(path / f"{name}.directions.npy")
+            mask = np.load(path / f"{name}.mask.npy")
+            bounds = _bounds_from_spec(spec, mask)
+            part = Part(name, directions, mask, spec["samples"], spec["seed"], spec["kind"],
+                        bounds)
+            if part.spec() != spec:
+                raise ValueError("the index does not match the stored arrays")
+            parts[name] = (part, _assemble(path, part))
+        except (OSError, ValueError, KeyError) as exc:
+            raise BakeCacheError(f"the bake in {path} is incomplete or damaged ({name}: "
+                                 f"{exc}); bake again with resume") from None
+    if "main" not in parts:
+        raise BakeCacheError(f"no main part in the bake in {path}")
+    main, packed = parts["main"]
+    heldout = None
+    if "heldout" in parts:
+        h, hp = parts["heldout"]
+        heldout = HeldOut(h.directions, h.mask, hp, h.samples)
+    return BakeResult(main.directions, main.mask, packed, main.samples, main.seed,
+                      index.get("inputs", {}).get("method", ""), heldout, path,
+                      dict(stats or {}))
+
+
+def _bounds_from_spec(spec: dict, mask: np.ndarray) -> np.ndarray:
+    return np.asarray(spec["bounds"], np.int64)

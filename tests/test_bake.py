@@ -1,0 +1,228 @@
+"""The bake (issue 3): OSL ray camera, ortho reference, chunked resumable cache."""
+
+import errno
+import os
+
+import bpy
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from pvrt.addon import bake, bake_cache, directions, isosurface, scene, transfer, volume
+
+
+def _setup(tmp_path, n=24, max_vertices=150):
+    vol = volume.phantom(n)
+    tf = transfer.preset_for(vol, "electron_density")
+    vobj = scene.create_volume_object(vol, tf, tmp_path / "volume.vdb")
+    surf = isosurface.extract_isosurface(vol, tf.lowest_visible_value() + 1.0,
+                                         max_vertices=max_vertices)
+    sobj = scene.create_surface_object(surf)
+    return vol, tf, vobj, sobj
+
+
+def _integrate(vol, tf, origins, dirs, step=0.002, length=4.0):
+    """Emission-absorption along rays in numpy (trilinear density, midpoint rule)."""
+    inv = np.linalg.inv(vol.world_matrix())
+    t = np.arange(0.0, length, step) + step / 2
+    pts = origins[:, None, :] + t[None, :, None] * dirs[:, None, :]
+    idx = pts @ inv[:3, :3].T + inv[:3, 3]
+    val = ndimage.map_coordinates(vol.data, idx.reshape(-1, 3).T, order=1, mode="constant",
+                                  cval=float(vol.data.min())).reshape(pts.shape[:2])
+    rgba = tf.rgba(val)
+    sigma = rgba[..., 3] * tf.density_scale
+    emit = rgba[..., :3] * (rgba[..., 3] * tf.emission_scale)[..., None]
+    tau = np.cumsum(sigma, axis=1) * step
+    trans = np.exp(-(tau - sigma * step / 2))
+    rgb = (emit * trans[..., None]).sum(axis=1) * step
+    return np.concatenate([rgb, 1.0 - np.exp(-tau[:, -1:])], axis=1)
+
+
+def test_osl_camera_traces_known_rays(tmp_path):
+    vol, tf, vobj, _ = _setup(tmp_path)
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(40, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    origins = rng.uniform(-0.4, 0.4, (40, 3)) + 1.8 * d     # outside, aimed inwards
+    origins = np.vstack([[[3.0, 0, 0], [3.0, 5.0, 0], [0.3, -0.3, -3.0]], origins])
+    dirs = np.vstack([[[-1.0, 0, 0], [-1.0, 0, 0], [0, 0, 1.0]], -d])
+    got = bake.trace_rays(vobj, origins, dirs, samples=64, seed=1)
+    assert got.shape == (43, 4) and got.dtype == np.float32
+    assert got[1, 3] == 0.0 and np.all(got[1, :3] == 0.0)          # misses the volume
+    assert got[0, 3] > 0.3                                           # through the centre
+    truth = _integrate(vol, tf, origins, dirs)
+    # a z sign or row-order error would scramble these; noise at 64 spp is a few percent
+    for c in range(4):
+        assert np.corrcoef(got[:, c], truth[:, c])[0, 1] > 0.9
+    assert np.abs(got[:, 3] - truth[:, 3]).mean() < 0.06
+
+
+def test_ray_and_ortho_agree_within_noise(tmp_path):
+    _, _, vobj, sobj = _setup(tmp_path)
+    dirs = directions.fibonacci_sphere(12)
+    ray0 = bake.bake(sobj, vobj, dirs, 16, cache_dir=tmp_path / "ray0", seed=0)
+    ray1 = bake.bake(sobj, vobj, dirs, 16, cache_dir=tmp_path / "ray1", seed=1)
+    ortho = bake.bake(sobj, vobj, dirs, 16, method="ortho", cache_dir=tmp_path / "ortho")
+    assert ray0.stats["method"] == "ray" and ortho.stats["method"] == "ortho"
+    # ortho takes only the front-most vertices, a subset of the faced pairs
+    assert not np.any(ortho.mask & ~ray0.mask)
+    m = ortho.mask
+    assert m.sum() > 0.6 * ray0.mask.sum()
+    a, b, c = ray0.values[m], ray1.values[m], ortho.values[m]
+    noise = np.sqrt(np.mean((a - b) ** 2, axis=0))            # sqrt(2) x per-bake noise
+    diff = np.sqrt(np.mean((a - c) ** 2, axis=0))
+    assert np.all(diff < 1.5 * noise), (diff, noise)
+    assert np.all(np.abs(a.mean(0) - c.mean(0)) < 0.03)
+    # stored and reloaded
+    again = bake_cache.load_result(tmp_path / "ray0")
+    np.testing.assert_array_equal(again.directions, dirs)
+    np.testing.assert_array_equal(again.mask, ray0.mask)
+    np.testing.assert_array_equal(again.values, ray0.values)
+    _, nrm = scene.surface_arrays(sobj)
+    np.testing.assert_array_equal(ray0.mask, directions.faced_mask(nrm, dirs))
+    assert np.all(ray0.values[~ray0.mask] == 0)
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_killed_bake_resumes_identically(tmp_path):
+    _, _, vobj, sobj = _setup(tmp_path)
+    dirs = directions.fibonacci_sphere(10)
+    held = directions.heldout_directions(4)
+    kw = dict(seed=7, chunk_rays=300, heldout=held, heldout_samples=4)
+    full = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "full", **kw)
+    assert full.stats["chunks"] >= 3
+
+    def kill_after_first(done, total):
+        raise _Killed()
+
+    with pytest.raises(_Killed):
+        bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "killed", progress=kill_after_first,
+                  **kw)
+    # a chunk that was in flight when the process died leaves only a temporary file
+    (tmp_path / "killed" / ".tmp-999-main.00002.npy").write_bytes(b"partial")
+    events = []
+    resumed = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "killed", resume=True,
+                        progress=lambda done, total, info: events.append(info), **kw)
+    assert resumed.stats["status"] == "resumed"
+    assert resumed.stats["chunks_reused"] == 1
+    assert resumed.stats["rays_rendered"] < full.stats["rays_rendered"]
+    np.testing.assert_array_equal(resumed.packed, full.packed)
+    np.testing.assert_array_equal(resumed.heldout.values, full.heldout.values)
+    assert resumed.heldout.samples == 4
+    assert not list((tmp_path / "killed").glob(".tmp-*"))
+    assert events[-1]["rays_done"] == events[-1]["rays"] == full.stats["rays"]
+    assert all(e["rays_per_s"] > 0 and "eta_s" in e for e in events)
+
+
+def test_changed_input_marks_cache_stale(tmp_path):
+    _, _, vobj, sobj = _setup(tmp_path)
+    dirs = directions.fibonacci_sphere(6)
+    msgs = []
+    first = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", log=msgs.append)
+    again = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", resume=True,
+                      log=msgs.append)
+    assert again.stats["status"] == "resumed" and again.stats["rays_rendered"] == 0
+    np.testing.assert_array_equal(again.packed, first.packed)
+    more = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "c", resume=True, log=msgs.append)
+    assert more.stats["status"] == "stale" and "samples 1 -> 2" in msgs[-1]
+    assert more.samples == 2 and more.stats["rays_rendered"] == more.stats["rays"]
+    ramp = vobj.data.materials[0].node_tree.nodes["Transfer Function"].color_ramp
+    ramp.elements[-1].color = (0.0, 1.0, 0.0, 1.0)
+    tf_changed = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "c", resume=True,
+                           log=msgs.append)
+    assert tf_changed.stats["status"] == "stale" and "tf changed" in msgs[-1]
+
+
+def _failing_open(err):
+    real_open = open
+
+    def fake(path, mode="r", *args, **kwargs):
+        if any(ch in mode for ch in "wax+"):
+            raise OSError(err, os.strerror(err), str(path))
+        return real_open(path, mode, *args, **kwargs)
+    return fake
+
+
+def test_read_only_or_full_cache_gives_clear_error_and_keeps_cache(tmp_path, monkeypatch):
+    _, _, vobj, sobj = _setup(tmp_path)
+    dirs = directions.fibonacci_sphere(6)
+    cache = tmp_path / "c"
+    first = bake.bake(sobj, vobj, dirs, 1, cache_dir=cache)
+    before = {p.name: p.read_bytes() for p in cache.iterdir()}
+    if os.geteuid() == 0:          # root ignores permissions: fail the writes instead
+        monkeypatch.setattr(bake_cache, "open", _failing_open(errno.EROFS), raising=False)
+    else:
+        os.chmod(cache, 0o555)
+    try:
+        with pytest.raises(bake_cache.BakeCacheError) as info:
+            bake.bake(sobj, vobj, dirs, 2, cache_dir=cache)      # stale: would start over
+    finally:
+        os.chmod(cache, 0o755)
+        monkeypatch.undo()
+    msg = str(info.value)
+    assert "\n" not in msg and "read-only" in msg and str(cache) in msg
+    assert {p.name: p.read_bytes() for p in cache.iterdir()} == before
+    np.testing.assert_array_equal(bake_cache.load_result(cache).packed, first.packed)
+
+    # disk full while writing the second chunk: the first stays, resume finishes
+    calls = {"n": 0}
+    real_save = bake_cache.BakeCache.write_chunk
+
+    def full_after_one(self, part, i, values):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            monkeypatch.setattr(bake_cache, "open", _failing_open(errno.ENOSPC), raising=False)
+        return real_save(self, part, i, values)
+
+    monkeypatch.setattr(bake_cache.BakeCache, "write_chunk", full_after_one)
+    with pytest.raises(bake_cache.BakeCacheError, match="disk is full"):
+        bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "d", chunk_rays=200)
+    monkeypatch.undo()
+    left = sorted(p.name for p in (tmp_path / "d").glob("main.0*.npy"))
+    assert left == ["main.00000.npy"]
+    done = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "d", chunk_rays=200, resume=True)
+    assert done.stats["chunks_reused"] == 1 and done.mask.sum() == done.stats["rays"]
+
+
+def test_cache_layouts_numpy_only(tmp_path):
+    rng = np.random.default_rng(0)
+    v, d = 40, 25
+    mask = rng.random((v, d)) < 0.5
+    dirs = directions.fibonacci_sphere(d)
+    truth = np.zeros((v, d, 4), np.float32)
+    truth[mask] = rng.random((int(mask.sum()), 4))
+    for kind, bounds in (("rays", bake_cache.ray_bounds(int(mask.sum()), 77)),
+                         ("directions", bake_cache.direction_bounds(d, 6))):
+        part = bake_cache.Part("main", dirs, mask, 4, 0, kind, bounds)
+        cache = bake_cache.BakeCache(tmp_path / kind, {"x": "1"}, [part])
+        assert cache.open() == "new"
+        for i in range(part.n_chunks):
+            vv, dd = part.chunk_pairs(i)
+            cache.write_chunk("main", i, truth[vv, dd])
+        res = bake_cache.load_result(tmp_path / kind)
+        np.testing.assert_array_equal(res.values, truth)
+        np.testing.assert_array_equal(res.vertex_block(5, 17), truth[5:17])
+        assert len({part.chunk_seed(i) for i in range(part.n_chunks)}) == part.n_chunks
+
+
+def test_gpu_without_osl_falls_back_to_ortho(monkeypatch):
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    scene_ = bpy.context.scene
+    scene_.render.engine = "CYCLES"
+    scene_.cycles.device = "GPU"
+    try:
+        prefs.compute_device_type = "CUDA"
+    except TypeError:
+        pytest.skip("this Cycles build has no CUDA back-end to select")
+    try:
+        assert prefs.compute_device_type == "CUDA"
+        method, device, note = bake.choose_method("ray", scene_)
+        assert method == "ortho" and "ortho" in note and "CUDA" in note
+        prefs.compute_device_type = "OPTIX"
+        assert bake.choose_method("ray", scene_)[0] == "ray"
+    finally:
+        prefs.compute_device_type = "NONE"
+    assert bake.choose_method("ray", scene_) == ("ray", "CPU", "")
