@@ -126,7 +126,8 @@ def _model_from_attributes(obj, name: str):
 
 
 def attach_model(obj, model, path: str | os.PathLike | None = None,
-                 store_attributes: bool | None = None, write: bool = True) -> str:
+                 store_attributes: bool | None = None, write: bool = True,
+                 name: str | None = None) -> str:
     """Make ``model`` available to the live preview of ``obj``; returns its name.
 
     ``path``: write ``model.to_arrays()`` there (an .npz) and record it (relative to the
@@ -134,9 +135,11 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
     GPU material (:func:`set_model`), or any SH model with ``store_attributes=True``, is also
     stored in the mesh as packed colour attributes: the native GN path and the GPU material
     read those, and they bring the model back without any file. ``write=False``: ``path``
-    already holds this model (e.g. written by ``modes.save``); only record it.
+    already holds this model (e.g. written by ``modes.save``); only record it. ``name``:
+    the key to show it by (default ``model.name``; e.g. the mode spec ``pca49x16`` when two
+    budgets share a model name). SH names must stay ``sh<K>``.
     """
-    name = model.name
+    name = name or model.name
     models_of(obj)[name] = model
     _recolourers.pop((_uid(obj), name), None)
     rec = _record(obj)

@@ -218,7 +218,7 @@ def main(argv=None):
     result = {"bench": "live", "dataset": dataset, "vertices": V,
               "faces": len(obj.data.polygons), "threads": os.cpu_count()}
     result["recolour"] = bench_recolours(obj, cam, seconds, rng, V)
-    orders = (9, 16, 49, 100) if args.quick else (9, 16, 49, 100, 196)
+    orders = (9, 16, 49, 100) if args.quick else (9, 16, 49, 100, 196, 400)
     result["native_gn"] = bench_native(obj, cam, orders, rng, V)
     if not args.no_cycles:
         result["cycles_volume_render_s"] = bench_cycles(vol, tf, args.samples, args.size)
