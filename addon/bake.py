@@ -36,8 +36,9 @@ from .scene import surface_arrays
 SHADER_PATH = Path(__file__).resolve().parent.parent / "shaders" / "bake_camera.osl"
 BAKE_SCENE = "PVRT Bake"
 
-#: Target work per ray-method render (rays x samples): amortises the first render's set-up
-#: (OSL compile, volume build, about 3-5 s here) while keeping a killed bake's loss small.
+#: Target work per ray-method render (rays x samples): amortises each render's set-up
+#: (scene sync, OSL compile, volume build: about 3-5 s here) while keeping a killed bake's
+#: loss small (2 M rays at 4 spp is about 13 s of sampling).
 CHUNK_WORK = 8_000_000
 MIN_CHUNK_RAYS = 16_384
 MAX_CHUNK_RAYS = 2_000_000
@@ -158,7 +159,7 @@ class _Renderer:
     """A private scene with only the volume, a camera and a black world."""
 
     def __init__(self, volume_obj, method: str, device: str, *, biased: bool,
-                 step_rate: float):
+                 step_rate: float, persistent: bool = False):
         bundled_modules()
         import OpenImageIO as oiio
 
@@ -192,7 +193,11 @@ class _Renderer:
         # ortho: the pixel is the average over its own square.
         cy.filter_width = 0.01 if method == "ray" else 1.0
         sc.render.film_transparent = True
-        sc.render.use_persistent_data = True
+        # Persistent data saves the per-render scene sync (about 3-5 s here), but then a
+        # render's noise depends on what the session rendered before: a resumed bake would
+        # not repeat an uninterrupted one. Off by default; each render is then a pure
+        # function of its rays, samples and seed.
+        sc.render.use_persistent_data = bool(persistent)
         sc.render.resolution_percentage = 100
         sc.render.use_border = False
         sc.render.use_compositing = False
@@ -236,6 +241,12 @@ class _Renderer:
             self.camera.location = self.origin.tolist()
         sc.collection.objects.link(self.camera)
         sc.camera = self.camera
+
+    def alive(self) -> bool:
+        try:
+            return self.scene.name == BAKE_SCENE and self.tmp.is_dir()
+        except ReferenceError:
+            return False
 
     def close(self):
         for block, coll in ((self.scene, bpy.data.scenes), (self.camera, bpy.data.objects),
@@ -315,6 +326,29 @@ class _Renderer:
         self.camera.matrix_world = _matrix(m)
         self.camera_data.ortho_scale = scale
         return self.render(res, res, samples, seed), np.stack([e1, e2, d])
+
+
+_session = None     # (key, _Renderer) kept between bakes with keep_renderer=True
+
+
+def _renderer_for(key, volume_obj, method, device, biased, step_rate, persistent):
+    """The kept renderer if it was built for the same inputs, else a new one."""
+    global _session
+    if _session is not None and _session[0] == key and _session[1].alive():
+        return _session[1]
+    release_renderer()
+    renderer = _Renderer(volume_obj, method, device, biased=biased, step_rate=step_rate,
+                         persistent=persistent)
+    _session = (key, renderer)
+    return renderer
+
+
+def release_renderer():
+    """Free the render scene (and Cycles' persistent data) kept by ``keep_renderer=True``."""
+    global _session
+    if _session is not None:
+        _session[1].close()
+        _session = None
 
 
 def _report(kind, message):
@@ -453,7 +487,8 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
          cache_dir=None, resume: bool = False, seed: int = 0, chunk_rays: int | None = None,
          margin: float = DEFAULT_MARGIN, progress=None, cancel=None, heldout=None,
          heldout_samples: int | None = None, biased: bool = False, step_rate: float = 1.0,
-         ortho_pixel_voxels: float = 0.5, log=None) -> BakeResult:
+         ortho_pixel_voxels: float = 0.5, vertices=None, keep_renderer: bool = False,
+         persistent: bool = False, log=None) -> BakeResult:
     """Bake R[v, d] for the surface's vertices and ``directions``; returns a BakeResult.
 
     Parameters
@@ -473,8 +508,16 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
     cancel : ``cancel() -> bool`` checked before each chunk; True raises BakeCancelled
     heldout : (H, 3) held-out directions, baked at ``heldout_samples`` (default 4 x samples,
         at least 16) with an independent seed, for the fit's error measurement
+    vertices : optional indices of the vertices to bake (the others get no rays; the whole
+        mesh still occludes in the ortho method), for benchmarks and previews
     biased : Cycles' ray-marched volumes instead of null scattering (far less noise per
         sample, slower per sample)
+    persistent : Cycles persistent data between renders: saves the scene sync of every
+        render after the first (matters for ortho, one render per direction), but the noise
+        then depends on the session's history, so a resumed bake is not bit-identical
+    keep_renderer : keep the render scene and Cycles' persistent data for the next bake of
+        the same volume, TF and settings (saves the first render's set-up); free it with
+        ``release_renderer()``
     log : callable(str) for one-line messages (stale cache, method fallback); default print
 
     Raises BakeError (bad inputs, render failure), BakeCacheError (cache not writable),
@@ -508,8 +551,14 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         hs = int(heldout_samples or max(16, 4 * int(samples)))
         specs.append(("heldout", np.asarray(heldout, np.float64).reshape(-1, 3), hs, int(seed)))
     parts = []
+    keep = None
+    if vertices is not None:
+        keep = np.zeros(len(pos), bool)
+        keep[np.asarray(vertices, np.int64)] = True
     for name, dirs, spp, sd in specs:
         mask = faced_mask(nrm, dirs, margin)
+        if keep is not None:
+            mask &= keep[:, None]
         if method == "ray":
             bounds = bake_cache.ray_bounds(int(mask.sum()), chunk_rays or default_chunk_rays(spp))
             parts.append(Part(name, dirs, mask, spp, sd, "rays", bounds))
@@ -518,7 +567,7 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
             bounds = bake_cache.direction_bounds(len(dirs), ORTHO_CHUNK_DIRECTIONS)
             parts.append(Part(name, dirs, mask, spp, sd, "directions", bounds))
     settings = {"eps_voxels": EPS_VOXELS, "margin": float(margin), "biased": bool(biased),
-                "step_rate": float(step_rate), "device": device}
+                "step_rate": float(step_rate), "device": device, "persistent": bool(persistent)}
     if method == "ortho":
         settings.update(ortho_res=ortho.res, ortho_scale=round(ortho.scale, 9))
     inputs = input_hashes(surface_obj, volume_obj, method, settings)
@@ -546,8 +595,10 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
                                     "chunks are kept, resume to finish",
                                     {"rays_done": done, "rays": total})
             if renderer is None:
-                renderer = _Renderer(volume_obj, method, device, biased=biased,
-                                     step_rate=step_rate)
+                key = (volume_obj.as_pointer(), inputs["volume"], inputs["tf"],
+                       inputs["renderer"], method, bool(persistent))
+                renderer = _renderer_for(key, volume_obj, method, device, biased, step_rate,
+                                         persistent)
             tc = time.perf_counter()
             v, d = part.chunk_pairs(i)
             seed_i = part.chunk_seed(i)
@@ -581,8 +632,8 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
                 "rays": total, "rays_per_s": rate, "eta_s": eta, "elapsed_s": elapsed,
                 "reused": reused, "samples": part.samples})
     finally:
-        if renderer is not None:
-            renderer.close()
+        if not keep_renderer:
+            release_renderer()
     seconds = time.perf_counter() - t0
     result = bake_cache.load_result(cache_dir)
     result.stats.update({

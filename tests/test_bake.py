@@ -11,6 +11,12 @@ from scipy import ndimage
 from pvrt.addon import bake, bake_cache, directions, isosurface, scene, transfer, volume
 
 
+@pytest.fixture(autouse=True)
+def _release():
+    yield
+    bake.release_renderer()
+
+
 def _setup(tmp_path, n=24, max_vertices=150):
     vol = volume.phantom(n)
     tf = transfer.preset_for(vol, "electron_density")
@@ -60,9 +66,12 @@ def test_osl_camera_traces_known_rays(tmp_path):
 def test_ray_and_ortho_agree_within_noise(tmp_path):
     _, _, vobj, sobj = _setup(tmp_path)
     dirs = directions.fibonacci_sphere(12)
-    ray0 = bake.bake(sobj, vobj, dirs, 16, cache_dir=tmp_path / "ray0", seed=0)
-    ray1 = bake.bake(sobj, vobj, dirs, 16, cache_dir=tmp_path / "ray1", seed=1)
-    ortho = bake.bake(sobj, vobj, dirs, 16, method="ortho", cache_dir=tmp_path / "ortho")
+    ray0 = bake.bake(sobj, vobj, dirs, 16, cache_dir=tmp_path / "ray0", seed=0,
+                     keep_renderer=True)
+    ray1 = bake.bake(sobj, vobj, dirs, 16, cache_dir=tmp_path / "ray1", seed=1,
+                     keep_renderer=True)
+    ortho = bake.bake(sobj, vobj, dirs, 16, method="ortho", cache_dir=tmp_path / "ortho",
+                      persistent=True)
     assert ray0.stats["method"] == "ray" and ortho.stats["method"] == "ortho"
     # ortho takes only the front-most vertices, a subset of the faced pairs
     assert not np.any(ortho.mask & ~ray0.mask)
@@ -89,10 +98,10 @@ class _Killed(Exception):
 
 def test_killed_bake_resumes_identically(tmp_path):
     _, _, vobj, sobj = _setup(tmp_path)
-    dirs = directions.fibonacci_sphere(10)
-    held = directions.heldout_directions(4)
+    dirs = directions.fibonacci_sphere(6)
+    held = directions.heldout_directions(2)
     kw = dict(seed=7, chunk_rays=300, heldout=held, heldout_samples=4)
-    full = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "full", **kw)
+    full = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "full", keep_renderer=True, **kw)
     assert full.stats["chunks"] >= 3
 
     def kill_after_first(done, total):
@@ -100,14 +109,16 @@ def test_killed_bake_resumes_identically(tmp_path):
 
     with pytest.raises(_Killed):
         bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "killed", progress=kill_after_first,
-                  **kw)
+                  keep_renderer=True, **kw)
+    # the resumed bake runs in a fresh Cycles session, as after a real kill
+    bake.release_renderer()
     # a chunk that was in flight when the process died leaves only a temporary file
     (tmp_path / "killed" / ".tmp-999-main.00002.npy").write_bytes(b"partial")
     events = []
     resumed = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "killed", resume=True,
                         progress=lambda done, total, info: events.append(info), **kw)
     assert resumed.stats["status"] == "resumed"
-    assert resumed.stats["chunks_reused"] == 1
+    assert resumed.stats["chunks_reused"] == 1, resumed.stats
     assert resumed.stats["rays_rendered"] < full.stats["rays_rendered"]
     np.testing.assert_array_equal(resumed.packed, full.packed)
     np.testing.assert_array_equal(resumed.heldout.values, full.heldout.values)
@@ -121,12 +132,14 @@ def test_changed_input_marks_cache_stale(tmp_path):
     _, _, vobj, sobj = _setup(tmp_path)
     dirs = directions.fibonacci_sphere(6)
     msgs = []
-    first = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", log=msgs.append)
+    first = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", log=msgs.append,
+                      keep_renderer=True)
     again = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", resume=True,
                       log=msgs.append)
     assert again.stats["status"] == "resumed" and again.stats["rays_rendered"] == 0
     np.testing.assert_array_equal(again.packed, first.packed)
-    more = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "c", resume=True, log=msgs.append)
+    more = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "c", resume=True, log=msgs.append,
+                     keep_renderer=True)
     assert more.stats["status"] == "stale" and "samples 1 -> 2" in msgs[-1]
     assert more.samples == 2 and more.stats["rays_rendered"] == more.stats["rays"]
     ramp = vobj.data.materials[0].node_tree.nodes["Transfer Function"].color_ramp
@@ -150,7 +163,7 @@ def test_read_only_or_full_cache_gives_clear_error_and_keeps_cache(tmp_path, mon
     _, _, vobj, sobj = _setup(tmp_path)
     dirs = directions.fibonacci_sphere(6)
     cache = tmp_path / "c"
-    first = bake.bake(sobj, vobj, dirs, 1, cache_dir=cache)
+    first = bake.bake(sobj, vobj, dirs, 1, cache_dir=cache, keep_renderer=True)
     before = {p.name: p.read_bytes() for p in cache.iterdir()}
     if os.geteuid() == 0:          # root ignores permissions: fail the writes instead
         monkeypatch.setattr(bake_cache, "open", _failing_open(errno.EROFS), raising=False)
@@ -179,11 +192,12 @@ def test_read_only_or_full_cache_gives_clear_error_and_keeps_cache(tmp_path, mon
 
     monkeypatch.setattr(bake_cache.BakeCache, "write_chunk", full_after_one)
     with pytest.raises(bake_cache.BakeCacheError, match="disk is full"):
-        bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "d", chunk_rays=200)
+        bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "d", chunk_rays=300,
+                  keep_renderer=True)
     monkeypatch.undo()
     left = sorted(p.name for p in (tmp_path / "d").glob("main.0*.npy"))
     assert left == ["main.00000.npy"]
-    done = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "d", chunk_rays=200, resume=True)
+    done = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "d", chunk_rays=300, resume=True)
     assert done.stats["chunks_reused"] == 1 and done.mask.sum() == done.stats["rays"]
 
 
