@@ -82,6 +82,84 @@ def cmd_import(args) -> dict:
             "seconds": round(time.perf_counter() - started, 3)}
 
 
+def _open(blend: str):
+    import bpy
+
+    path = Path(blend)
+    if not path.is_file():
+        raise CliError(f"{blend}: no such .blend file")
+    bpy.ops.wm.open_mainfile(filepath=str(path.resolve()))
+    return path.resolve()
+
+
+def _surface(path):
+    from . import scene
+
+    obj = scene.find_object("surface")
+    if obj is None:
+        raise CliError(f"{path}: has no PVRT surface; run ./pvrt import first")
+    return obj
+
+
+def mode_specs(sh_arg: str, pca_args, interpolated: bool) -> list[str]:
+    """Mode specs from the fit command's options (see ``modes``)."""
+    specs = []
+    for item in filter(None, (sh_arg or "").split(",")):
+        specs.append("sh:auto" if item.strip() == "auto" else f"sh{int(item)}")
+    for budget in pca_args:
+        m, _, q = budget.partition(",")
+        specs.append(f"pca{int(m)}" + (f"x{int(q)}" if q else ""))
+    if interpolated:
+        specs.append("interp")
+    if not specs:
+        raise CliError("nothing to fit: give --sh, --pca or --interpolated")
+    return specs
+
+
+def _progress_line(kind: str, done, total, extra=None):
+    record = {"progress": kind, "done": done, "total": total, **(extra or {})}
+    print("PVRT-PROGRESS " + json.dumps(record, default=float), file=sys.stderr, flush=True)
+
+
+def cmd_fit(args) -> dict:
+    from . import pipeline
+
+    path = _open(args.blend)
+    surface = _surface(path)
+    specs = mode_specs(args.sh, args.pca, args.interpolated)
+    started = time.perf_counter()
+    rows = pipeline.fit_surface(
+        surface, path, specs, tolerance_db=args.tolerance,
+        progress=lambda i, n, row: _progress_line("fit", i, n, {"mode": row["spec"],
+                                                                 "psnr": row["psnr"]}))
+    _save(path)
+    return {"blend": str(path), "modes": rows, "seconds": round(time.perf_counter() - started, 3)}
+
+
+def cmd_report(args) -> dict:
+    from . import modes, pipeline
+
+    path = Path(args.blend).resolve()
+    summary = modes.load_summary(pipeline.fit_dir(path))
+    rows = [{k: row.get(k) for k in ("spec", "name", "coefficients", "bytes_per_vertex",
+                                     "bytes_per_vertex_16bit", "bytes_per_vertex_8bit", "psnr",
+                                     "psnr_16bit", "psnr_8bit", "alpha_rmse", "fit_seconds")}
+            for row in summary["modes"]]
+    out = {"blend": str(path), "modes": rows}
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1, default=float))
+        out["json"] = args.json
+    if args.output:
+        from . import report
+
+        out["html"] = str(report.write_report(args.output, {
+            "title": f"PVRT report: {path.name}", "command": " ".join(sys.argv),
+            "rows": [{"mode": r["spec"], "bytes_per_vertex": r["bytes_per_vertex"],
+                      "fit_s": r["fit_seconds"], "psnr_vertex": r["psnr"]} for r in rows]}))
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pvrt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -100,13 +178,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-component-voxels", type=int, default=27)
     _add_raw_options(p)
     p.set_defaults(func=cmd_import)
-    for extra in _EXTRA_COMMANDS:
-        extra(sub)
+
+    p = sub.add_parser("fit", help="fit SH / clustered PCA / interpolated modes to the bake")
+    p.add_argument("blend")
+    p.add_argument("--sh", default="49,100,196,400",
+                   help="SH coefficient counts, comma separated, or 'auto'")
+    p.add_argument("--tolerance", type=float, default=30.0,
+                   help="with --sh auto: the held-out PSNR (dB) to meet")
+    p.add_argument("--pca", action="append", default=[],
+                   help="clustered PCA budget M[,CLUSTERS]; may repeat")
+    p.add_argument("--interpolated", action="store_true", help="also the interpolated mode")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("report", help="the measured modes as JSON and an HTML report")
+    p.add_argument("blend")
+    p.add_argument("--json", help="write the per-mode figures here")
+    p.add_argument("-o", "--output", help="write the HTML report into this folder")
+    p.set_defaults(func=cmd_report)
     return parser
-
-
-#: Functions that add subcommands (bake, fit, report, run, render) to the parser.
-_EXTRA_COMMANDS = []
 
 
 def main(argv=None) -> int:

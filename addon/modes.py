@@ -118,21 +118,21 @@ def save(fit_dir, fitted: list[tuple], inputs_hash: str = "") -> Path:
     fit_dir = Path(fit_dir)
     fit_dir.mkdir(parents=True, exist_ok=True)
     for model, row in fitted:
-        tmp = fit_dir / f".{_file_stem(row['spec'])}.tmp.npz"
+        tmp = fit_dir / f".{file_stem(row['spec'])}.tmp.npz"
         np.savez(tmp, **model.to_arrays())
-        tmp.replace(fit_dir / f"{_file_stem(row['spec'])}.npz")
+        tmp.replace(fit_dir / f"{file_stem(row['spec'])}.npz")
     summary = {"inputs_hash": inputs_hash, "modes": [row for _, row in fitted]}
     (fit_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     return fit_dir / "summary.json"
 
 
-def _file_stem(spec: str) -> str:
+def file_stem(spec: str) -> str:
     return spec.replace(":", "_")
 
 
 def load(fit_dir, spec: str):
     """The stored model of mode ``spec`` (e.g. ``sh49``, ``pca8x16``)."""
-    path = Path(fit_dir) / f"{_file_stem(spec)}.npz"
+    path = Path(fit_dir) / f"{file_stem(spec)}.npz"
     if not path.exists():
         raise ValueError(f"{path}: no fitted mode {spec}; run ./pvrt fit first")
     with np.load(path) as arrays:

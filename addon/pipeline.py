@@ -63,3 +63,32 @@ def import_volume(vol: volume_mod.Volume, *, preset: str | None, iso: float | No
     surf_obj["pvrt_source"] = vol.source
     surf_obj["pvrt_scene_scale"] = vol.scene_scale
     return Imported(vol_obj, surf_obj, level, dict(surface.stats))
+
+
+def bake_dir(blend_path) -> Path:
+    return cache_dir_for(blend_path) / "bake"
+
+
+def fit_dir(blend_path) -> Path:
+    return cache_dir_for(blend_path) / "fit"
+
+
+def fit_surface(surface_obj, blend_path, specs, *, tolerance_db: float = 30.0,
+                progress=None) -> list[dict]:
+    """Fit ``specs`` from the surface's finished bake, store them and attach them to the
+    live preview (the first spec is shown). Returns the measured rows."""
+    from . import bake_cache, live, modes
+
+    result = bake_cache.load_result(bake_dir(blend_path))
+    n_vertices = len(surface_obj.data.vertices)
+    if result.mask.shape[0] != n_vertices:
+        raise ValueError(f"{bake_dir(blend_path)}: the bake has {result.mask.shape[0]} vertices "
+                         f"but the surface has {n_vertices}; bake again")
+    fitted = modes.fit_all(specs, result, tolerance_db, progress=progress)
+    out = fit_dir(blend_path)
+    modes.save(out, fitted, inputs_hash=str(result.stats.get("inputs_hash", "")))
+    for model, row in fitted:
+        live.attach_model(surface_obj, model, path=out / f"{modes.file_stem(row['spec'])}.npz",
+                          write=False, name=row["spec"])
+    live.set_model(surface_obj, fitted[0][1]["spec"])
+    return [row for _, row in fitted]
