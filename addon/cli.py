@@ -1,13 +1,15 @@
 """Command-line front end: ``./pvrt SUBCOMMAND ...`` and ``blender -b --command pvrt ...``.
 
 Every subcommand prints one JSON object as its last stdout line. Bad input exits with code 2
-and a one-line message on stderr that names the file and the problem.
+and a one-line message on stderr that names the file and the problem (``PVRT_DEBUG=1`` shows
+the traceback instead). Progress goes to stderr as ``PVRT-PROGRESS {json}`` lines.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -121,6 +123,45 @@ def _progress_line(kind: str, done, total, extra=None):
     print("PVRT-PROGRESS " + json.dumps(record, default=float), file=sys.stderr, flush=True)
 
 
+def _bake_progress(done, total, info):
+    extra = {k: info.get(k) for k in ("part", "chunk", "chunks", "rays_per_s", "eta_s")}
+    _progress_line("bake", done, total, extra)
+
+
+def bake_blend(path, *, directions: int, samples: int, heldout: int, heldout_samples=None,
+               method: str = "ray", resume: bool = False, seed: int = 0,
+               progress=_bake_progress) -> dict:
+    """Bake the open .blend's surface into its cache; returns the bake's figures."""
+    from . import bake, directions as dirs, pipeline
+
+    if directions < 1 or samples < 1:
+        raise CliError("--directions and --samples must be at least 1")
+    result = bake.bake_scene(
+        directions=dirs.fibonacci_sphere(directions), samples=samples, method=method,
+        cache_dir=pipeline.bake_dir(path), resume=resume, seed=seed,
+        heldout=dirs.heldout_directions(heldout) if heldout else None,
+        heldout_samples=heldout_samples, progress=progress,
+        log=lambda message: print(f"pvrt bake: {message}", file=sys.stderr))
+    st = result.stats
+    return {key: st.get(key) for key in (
+        "rays", "rays_rendered", "samples", "seconds", "rays_per_s", "chunks", "chunks_reused",
+        "method", "device", "status", "cache", "heldout_rays", "heldout_samples", "vertices",
+        "directions")}
+
+
+def cmd_bake(args) -> dict:
+    from . import bake
+
+    path = _open(args.blend)
+    _surface(path)
+    try:
+        return bake_blend(path, directions=args.directions, samples=args.samples,
+                          heldout=args.heldout, heldout_samples=args.heldout_samples,
+                          method=args.method, resume=args.resume, seed=args.seed)
+    except bake.BakeError as exc:
+        raise CliError(f"{path}: {exc}") from None
+
+
 def cmd_fit(args) -> dict:
     from . import pipeline
 
@@ -134,6 +175,30 @@ def cmd_fit(args) -> dict:
                                                                  "psnr": row["psnr"]}))
     _save(path)
     return {"blend": str(path), "modes": rows, "seconds": round(time.perf_counter() - started, 3)}
+
+
+def _vector(text: str, what: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 3 or not any(values):
+        raise CliError(f"{what} must be three numbers X,Y,Z, not all zero: {text!r}")
+    return values
+
+
+def cmd_render(args) -> dict:
+    from . import render_compare, scene
+
+    d = _vector(args.camera_direction, "--camera-direction")
+    path = _open(args.blend)
+    surface = _surface(path)
+    result = render_compare.compare_view(surface, scene.find_object("volume"), d,
+                                         mode=args.mode, samples=args.samples,
+                                         resolution=args.resolution)
+    image = render_compare.save_side_by_side(result, args.output)
+    return {"image": str(image), **{k: v for k, v in result.items()
+                                    if k not in ("volume", "mesh")}}
 
 
 def cmd_report(args) -> dict:
@@ -179,6 +244,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_raw_options(p)
     p.set_defaults(func=cmd_import)
 
+    p = sub.add_parser("bake", help="bake exit radiance with Cycles into the bake cache")
+    p.add_argument("blend")
+    p.add_argument("--directions", type=int, default=1000)
+    p.add_argument("--samples", type=int, default=4)
+    p.add_argument("--heldout", type=int, default=64, help="held-out directions (0: none)")
+    p.add_argument("--heldout-samples", type=int, help="default: 4 x samples, at least 16")
+    p.add_argument("--method", choices=["ray", "ortho"], default="ray")
+    p.add_argument("--resume", action="store_true", help="reuse finished chunks")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_bake)
+
     p = sub.add_parser("fit", help="fit SH / clustered PCA / interpolated modes to the bake")
     p.add_argument("blend")
     p.add_argument("--sh", default="49,100,196,400",
@@ -189,6 +265,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clustered PCA budget M[,CLUSTERS]; may repeat")
     p.add_argument("--interpolated", action="store_true", help="also the interpolated mode")
     p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("render", help="the recoloured mesh beside the Cycles volume render")
+    p.add_argument("blend")
+    p.add_argument("--camera-direction", required=True,
+                   help="X,Y,Z: from the object towards the camera")
+    p.add_argument("--mode", help="a fitted mode (default: the one shown)")
+    p.add_argument("--samples", type=int, default=64, help="volume render samples")
+    p.add_argument("--resolution", type=int, default=512)
+    p.add_argument("-o", "--output", required=True, help="the side-by-side PNG")
+    p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("report", help="the measured modes as JSON and an HTML report")
     p.add_argument("blend")
@@ -203,7 +289,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         result = args.func(args)
-    except (CliError, ValueError, OSError) as exc:
+    except (CliError, ValueError, OSError, RuntimeError) as exc:
+        if os.environ.get("PVRT_DEBUG"):
+            raise
         message = " ".join(str(exc).split()) or type(exc).__name__
         print(f"pvrt {args.command}: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
