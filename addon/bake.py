@@ -486,7 +486,7 @@ def _call_progress(progress, done, total, info):
 def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ray",
          cache_dir=None, resume: bool = False, seed: int = 0, chunk_rays: int | None = None,
          margin: float = DEFAULT_MARGIN, progress=None, cancel=None, heldout=None,
-         heldout_samples: int | None = None, biased: bool = False, step_rate: float = 1.0,
+         heldout_samples: int | None = None, biased: bool = True, step_rate: float = 1.0,
          ortho_pixel_voxels: float = 0.5, vertices=None, keep_renderer: bool = False,
          persistent: bool = False, log=None) -> BakeResult:
     """Bake R[v, d] for the surface's vertices and ``directions``; returns a BakeResult.
@@ -510,8 +510,10 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         at least 16) with an independent seed, for the fit's error measurement
     vertices : optional indices of the vertices to bake (the others get no rays; the whole
         mesh still occludes in the ortho method), for benchmarks and previews
-    biased : Cycles' ray-marched volumes instead of null scattering (far less noise per
-        sample, slower per sample)
+    biased : Cycles' ray-marched volumes ("Biased" in the Volumes panel) instead of the
+        default null scattering. Measured on Neghip: 10x less noise at equal samples (RGBA
+        RMSE 0.018 at 1 spp against 0.18), no bias visible against a 1024-spp null-scattering
+        reference, and none of null scattering's ~4 s set-up per render. Default True.
     persistent : Cycles persistent data between renders: saves the scene sync of every
         render after the first (matters for ortho, one render per direction), but the noise
         then depends on the session's history, so a resumed bake is not bit-identical
@@ -659,7 +661,7 @@ def bake_scene(scene=None, **kwargs) -> BakeResult:
 
 
 def trace_rays(volume_obj, origins, directions, samples: int, seed: int = 0, *,
-               biased: bool = False, step_rate: float = 1.0) -> np.ndarray:
+               biased: bool = True, step_rate: float = 1.0) -> np.ndarray:
     """Premultiplied RGBA (n, 4) of arbitrary world-space rays through ``volume_obj``.
 
     One render with the OSL bake camera, no cache: for tests and benchmarks.

@@ -52,7 +52,7 @@ def test_osl_camera_traces_known_rays(tmp_path):
     origins = rng.uniform(-0.4, 0.4, (40, 3)) + 1.8 * d     # outside, aimed inwards
     origins = np.vstack([[[3.0, 0, 0], [3.0, 5.0, 0], [0.3, -0.3, -3.0]], origins])
     dirs = np.vstack([[[-1.0, 0, 0], [-1.0, 0, 0], [0, 0, 1.0]], -d])
-    got = bake.trace_rays(vobj, origins, dirs, samples=64, seed=1)
+    got = bake.trace_rays(vobj, origins, dirs, samples=64, seed=1, biased=False)
     assert got.shape == (43, 4) and got.dtype == np.float32
     assert got[1, 3] == 0.0 and np.all(got[1, :3] == 0.0)          # misses the volume
     assert got[0, 3] > 0.3                                           # through the centre
@@ -61,17 +61,25 @@ def test_osl_camera_traces_known_rays(tmp_path):
     for c in range(4):
         assert np.corrcoef(got[:, c], truth[:, c])[0, 1] > 0.9
     assert np.abs(got[:, 3] - truth[:, 3]).mean() < 0.06
+    # the default, ray-marched ("biased") volumes: the same numbers with far less noise
+    marched = bake.trace_rays(vobj, origins, dirs, samples=4, seed=1)
+    assert marched[1, 3] == 0.0
+    for c in range(4):
+        assert np.corrcoef(marched[:, c], truth[:, c])[0, 1] > 0.95
+    assert np.abs(marched[:, 3] - truth[:, 3]).mean() < 0.06
 
 
 def test_ray_and_ortho_agree_within_noise(tmp_path):
     _, _, vobj, sobj = _setup(tmp_path)
     dirs = directions.fibonacci_sphere(12)
+    # null scattering: noise large enough to hide ortho's resampling (checked at that noise)
+    kw = dict(biased=False)
     ray0 = bake.bake(sobj, vobj, dirs, 16, cache_dir=tmp_path / "ray0", seed=0,
-                     keep_renderer=True)
+                     keep_renderer=True, **kw)
     ray1 = bake.bake(sobj, vobj, dirs, 16, cache_dir=tmp_path / "ray1", seed=1,
-                     keep_renderer=True)
+                     keep_renderer=True, **kw)
     ortho = bake.bake(sobj, vobj, dirs, 16, method="ortho", cache_dir=tmp_path / "ortho",
-                      persistent=True)
+                      persistent=True, **kw)
     assert ray0.stats["method"] == "ray" and ortho.stats["method"] == "ortho"
     # ortho takes only the front-most vertices, a subset of the faced pairs
     assert not np.any(ortho.mask & ~ray0.mask)
@@ -96,11 +104,15 @@ class _Killed(Exception):
     pass
 
 
-def test_killed_bake_resumes_identically(tmp_path):
+@pytest.mark.parametrize("biased", [
+    pytest.param(True, id="ray-marched"),
+    # null scattering pays ~4 s of set-up per render (6 renders here): slow
+    pytest.param(False, id="null-scattering", marks=pytest.mark.slow)])
+def test_killed_bake_resumes_identically(tmp_path, biased):
     _, _, vobj, sobj = _setup(tmp_path)
     dirs = directions.fibonacci_sphere(6)
     held = directions.heldout_directions(2)
-    kw = dict(seed=7, chunk_rays=300, heldout=held, heldout_samples=4)
+    kw = dict(seed=7, chunk_rays=300, heldout=held, heldout_samples=4, biased=biased)
     full = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "full", keep_renderer=True, **kw)
     assert full.stats["chunks"] >= 3
 
@@ -147,6 +159,8 @@ def test_changed_input_marks_cache_stale(tmp_path):
     tf_changed = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "c", resume=True,
                            log=msgs.append)
     assert tf_changed.stats["status"] == "stale" and "tf changed" in msgs[-1]
+    with pytest.raises(bake.BakeCancelled):
+        bake.bake(sobj, vobj, dirs, 3, cache_dir=tmp_path / "c", cancel=lambda: True)
 
 
 def _failing_open(err):
