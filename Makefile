@@ -16,6 +16,7 @@ $(STAMP): requirements.txt requirements-dev.txt
 
 demo: $(STAMP)
 	./pvrt run phantom -o $(OUT)/demo.blend
+	@echo "The .blend: $(OUT)/demo.blend  The report: $(OUT)/demo_report/index.html"
 
 test: $(STAMP)
 	$(PY) -m pytest tests -q

@@ -201,6 +201,20 @@ def cmd_render(args) -> dict:
                                     if k not in ("volume", "mesh")}}
 
 
+def cmd_run(args) -> dict:
+    from . import main_job
+
+    out = Path(args.output)
+    if out.suffix != ".blend":
+        raise CliError(f"{out}: the output must be a .blend file")
+    return main_job.run_job(
+        args.file, out, preset=args.preset, iso=args.iso, max_vertices=args.max_vertices,
+        min_component_voxels=args.min_component_voxels, n_directions=args.directions,
+        samples=args.samples, n_heldout=args.heldout,
+        modes=args.modes or main_job.DEFAULT_MODES, report_dir=args.report,
+        resolution=args.resolution, image_views=args.views, raw_options=_raw_options(args))
+
+
 def cmd_report(args) -> dict:
     from . import modes, pipeline
 
@@ -275,6 +289,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, default=512)
     p.add_argument("-o", "--output", required=True, help="the side-by-side PNG")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("run", help="import, bake, fit, live setup and report in one go")
+    p.add_argument("file", help="a scan file or folder, or 'phantom[:N]'")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--preset")
+    p.add_argument("--iso", type=float)
+    p.add_argument("--max-vertices", type=int)
+    p.add_argument("--min-component-voxels", type=int, default=27)
+    p.add_argument("--directions", type=int, default=1000)
+    p.add_argument("--samples", type=int, default=4)
+    p.add_argument("--heldout", type=int, default=64)
+    p.add_argument("--modes", default=None, help="e.g. sh49,sh400,pca49x32,interp")
+    p.add_argument("--report", help="report folder (default OUT_report next to OUT)")
+    p.add_argument("--resolution", type=int, default=512, help="comparison image size")
+    p.add_argument("--views", type=int, default=2, help="held-out views for image PSNR")
+    _add_raw_options(p)
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("report", help="the measured modes as JSON and an HTML report")
     p.add_argument("blend")

@@ -130,8 +130,13 @@ def image_mask(volume_img: np.ndarray, mesh_img: np.ndarray, threshold: float = 
 
 
 def compare_view(surface_obj, volume_obj, d, *, mode: str | None = None, samples: int = 64,
-                 mesh_samples: int = 16, resolution: int = 512, seed: int = 0) -> dict:
-    """Both renders of direction ``d`` (towards the viewer), their difference and PSNR."""
+                 mesh_samples: int = 16, resolution: int = 512, seed: int = 0,
+                 volume_render=None) -> dict:
+    """Both renders of direction ``d`` (towards the viewer), their difference and PSNR.
+
+    ``volume_render``: a ``(image, seconds)`` pair from :func:`render_volume` of the same
+    view, to compare several modes against one volume render.
+    """
     d = np.asarray(d, np.float64)
     d = d / np.linalg.norm(d)
     if mode is not None and not live.set_model(surface_obj, mode):
@@ -139,8 +144,8 @@ def compare_view(surface_obj, volume_obj, d, *, mode: str | None = None, samples
     started = time.perf_counter()
     live.recolour_direction(surface_obj, d, name=mode)
     recolour_seconds = time.perf_counter() - started
-    volume_img, volume_s = render_volume(volume_obj, d, samples=samples, resolution=resolution,
-                                         seed=seed)
+    volume_img, volume_s = volume_render or render_volume(
+        volume_obj, d, samples=samples, resolution=resolution, seed=seed)
     mesh_img, mesh_s = render_mesh(surface_obj, volume_obj, d, samples=mesh_samples,
                                    resolution=resolution)
     covered = image_mask(volume_img, mesh_img)

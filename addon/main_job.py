@@ -1,0 +1,160 @@
+"""The main job: scan -> isosurface -> bake -> fit -> live setup -> report, resumable.
+
+``run_job`` is what ``./pvrt run``, ``blender -b --command pvrt run`` and the sidebar's
+background bake all execute. Run again after an interruption it reuses the imported .blend
+(when the import settings match) and every finished bake chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from . import directions as dirs_mod, live, pipeline, render_compare, scene
+
+DEFAULT_MODES = "sh49,sh100,sh196,sh400,pca16x32,pca49x32,interp"
+
+
+def _log(message: str):
+    import sys
+
+    print(f"pvrt run: {message}", file=sys.stderr, flush=True)
+
+
+def import_key(source, preset, iso, max_vertices, min_component_voxels) -> str:
+    return json.dumps([str(source), preset, iso, max_vertices, min_component_voxels])
+
+
+def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
+                   min_component_voxels: int = 27, raw_options=None) -> bool:
+    """Open ``out`` if it was imported from the same input with the same settings, else
+    import afresh and save it there. Returns True when the existing file was reused."""
+    key = import_key(Path(source).resolve() if Path(source).exists() else source, preset,
+                     iso, max_vertices, min_component_voxels)
+    if out.exists():
+        bpy.ops.wm.open_mainfile(filepath=str(out))
+        surf = scene.find_object("surface")
+        if surf is not None and surf.get("pvrt_import_key") == key:
+            return True
+        _log(f"{out} was made from other inputs: importing again")
+    vol = pipeline.load_volume(source, **(raw_options or {}))
+    bpy.ops.wm.read_homefile(use_empty=True)
+    imported = pipeline.import_volume(vol, preset=preset, iso=iso, max_vertices=max_vertices,
+                                      min_component_voxels=min_component_voxels,
+                                      vdb_path=pipeline.cache_dir_for(out) / "volume.vdb")
+    imported.surface_object["pvrt_import_key"] = key
+    save(out)
+    return False
+
+
+def save(out: Path):
+    out.parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(out.resolve()), relative_remap=True)
+
+
+def recolour_rate(surface, name: str, perspective: bool = False, repeats: int = 30) -> float:
+    """Recolours per second of mode ``name`` (evaluate + write + mesh update), median-based."""
+    rng = np.random.default_rng(0)
+    views = rng.normal(size=(repeats + 3, 3))
+    views /= np.linalg.norm(views, axis=1, keepdims=True)
+    pos = live.world_positions(surface)
+    times = []
+    for v in views:
+        d = v if not perspective else v * 5.0 - pos
+        if perspective:
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+        t0 = time.perf_counter()
+        live.recolour_direction(surface, d, name=name)
+        times.append(time.perf_counter() - t0)
+    return float(1.0 / np.median(times[3:]))
+
+
+def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
+                  views, resolution: int, samples: int, out_dir: Path) -> tuple[list, list]:
+    """Table 1 rows (one per mode plus Cycles) and the comparison images written."""
+    table, images = [], []
+    volume_seconds = []
+    for i, d in enumerate(views):
+        volume_render = render_compare.render_volume(volume, d, samples=samples,
+                                                     resolution=resolution, seed=i)
+        volume_seconds.append(volume_render[1])
+        for row in rows:
+            if not live.set_model(surface, row["spec"]):
+                continue
+            result = render_compare.compare_view(surface, volume, d, mode=row["spec"],
+                                                 resolution=resolution,
+                                                 volume_render=volume_render)
+            row.setdefault("image_psnrs", []).append(result["psnr"])
+            if i == 0:
+                path = out_dir / f"view0_{row['spec'].replace(':', '_')}.png"
+                render_compare.save_side_by_side(result, path)
+                images.append((f"{row['spec']}: Cycles volume | recoloured mesh | |diff| x4",
+                               path.name))
+    cycles_s = float(np.median(volume_seconds)) if volume_seconds else None
+    table.append({"mode": "cycles", "bytes_per_vertex": None,
+                  "recolours_per_s": 1.0 / cycles_s if cycles_s else None,
+                  "render_s": cycles_s, "bake_s": None, "fit_s": None,
+                  "psnr_vertex": None, "psnr_image": None})
+    for row in rows:
+        live.set_model(surface, row["spec"])
+        table.append({
+            "mode": row["spec"], "bytes_per_vertex": row["bytes_per_vertex_16bit"],
+            "bytes_per_vertex_float32": row["bytes_per_vertex"],
+            "recolours_per_s": recolour_rate(surface, row["spec"]),
+            "recolours_per_s_perspective": recolour_rate(surface, row["spec"], True, 10),
+            "bake_s": bake_seconds, "fit_s": row["fit_seconds"],
+            "psnr_vertex": row["psnr_16bit"], "psnr_vertex_float32": row["psnr"],
+            "psnr_image": float(np.mean(row["image_psnrs"])) if row.get("image_psnrs") else None,
+            "alpha_rmse": row["alpha_rmse"]})
+    return table, images
+
+
+def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
+            min_component_voxels: int = 27, n_directions: int = 1000, samples: int = 4,
+            n_heldout: int = 64, modes: str = DEFAULT_MODES, report_dir: Path | None = None,
+            resolution: int = 512, image_views: int = 2, render_samples: int = 32,
+            raw_options=None, bake_progress=None, fit_progress=None) -> dict:
+    """The whole pipeline; returns the figures that the CLI prints."""
+    from . import cli, report
+
+    started = time.perf_counter()
+    out = Path(out).resolve()
+    _log(f"import {source}")
+    reused = open_or_import(source, out, preset=preset, iso=iso, max_vertices=max_vertices,
+                            min_component_voxels=min_component_voxels, raw_options=raw_options)
+    surface = scene.find_object("surface")
+    volume = scene.find_object("volume")
+    _log(f"bake {len(surface.data.vertices)} vertices x {n_directions} directions, "
+         f"{samples} spp" + (" (resuming)" if reused else ""))
+    baked = cli.bake_blend(out, directions=n_directions, samples=samples, heldout=n_heldout,
+                           resume=True, progress=bake_progress or cli._bake_progress)
+    _log(f"fit {modes}")
+    rows = pipeline.fit_surface(surface, out, modes, progress=fit_progress)
+    live.set_model(surface, rows[0]["spec"])
+    save(out)
+    report_dir = Path(report_dir) if report_dir else out.with_name(out.stem + "_report")
+    report_dir.mkdir(parents=True, exist_ok=True)
+    _log(f"measure and report into {report_dir}")
+    views = dirs_mod.heldout_directions(max(image_views, 1), seed=99)[:image_views]
+    table, images = measure_table(surface, volume, rows, baked["seconds"], views=views,
+                                  resolution=resolution, samples=render_samples,
+                                  out_dir=report_dir)
+    live.set_model(surface, rows[0]["spec"])
+    live.set_live(surface, True)
+    save(out)
+    html = report.write_report(report_dir, {
+        "title": f"PVRT report: {Path(str(source)).name}",
+        "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
+                   f"Blender {bpy.app.version_string}",
+        "command": f"pvrt run {source} -o {out}", "vertices": len(surface.data.vertices),
+        "rows": table, "images": images, "bake": baked, "fit": rows})
+    return {"output": str(out), "report": str(html), "vertices": len(surface.data.vertices),
+            "reused_import": reused, "bake": baked,
+            "modes": [{k: r[k] for k in ("mode", "bytes_per_vertex", "recolours_per_s",
+                                         "psnr_vertex", "psnr_image")} for r in table],
+            "seconds": round(time.perf_counter() - started, 2)}
