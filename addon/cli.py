@@ -173,7 +173,8 @@ def cmd_fit(args) -> dict:
         surface, path, specs, tolerance_db=args.tolerance,
         progress=lambda i, n, row: _progress_line("fit", i, n, {"mode": row["spec"],
                                                                  "psnr": row["psnr"]}))
-    _save(path)
+    if not args.no_save:
+        _save(path)
     return {"blend": str(path), "modes": rows, "seconds": round(time.perf_counter() - started, 3)}
 
 
@@ -278,6 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pca", action="append", default=[],
                    help="clustered PCA budget M[,CLUSTERS]; may repeat")
     p.add_argument("--interpolated", action="store_true", help="also the interpolated mode")
+    p.add_argument("--no-save", action="store_true",
+                   help="store the fitted modes in the cache only, not in the .blend")
     p.set_defaults(func=cmd_fit)
 
     p = sub.add_parser("render", help="the recoloured mesh beside the Cycles volume render")

@@ -92,3 +92,18 @@ def fit_surface(surface_obj, blend_path, specs, *, tolerance_db: float = 30.0,
                           write=False, name=row["spec"])
     live.set_model(surface_obj, fitted[0][1]["spec"])
     return [row for _, row in fitted]
+
+
+def attach_fitted(surface_obj, blend_path) -> list[dict]:
+    """Attach every mode stored in the fit folder to the live preview; show the first."""
+    from . import live, modes
+
+    folder = fit_dir(blend_path)
+    rows = modes.load_summary(folder)["modes"]
+    for row in rows:
+        live.attach_model(surface_obj, modes.load(folder, row["spec"]),
+                          path=folder / f"{modes.file_stem(row['spec'])}.npz", write=False,
+                          name=row["spec"])
+    if rows:
+        live.set_model(surface_obj, rows[0]["spec"])
+    return rows

@@ -2,9 +2,9 @@
 
 import bpy
 
-from . import cli_command, properties, import_volume, live, panel
+from . import cli_command, properties, import_volume, jobs, live, panel
 
-_MODULES = (properties, import_volume, live, panel)
+_MODULES = (properties, import_volume, jobs, live, panel)
 
 
 def register():

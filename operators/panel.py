@@ -3,6 +3,7 @@
 import bpy
 
 from ..addon import scene as pvrt_scene
+from .jobs import draw_jobs
 from .live import draw_live
 
 
@@ -30,6 +31,7 @@ class PVRT_PT_main(bpy.types.Panel):
         row.operator("pvrt.import_volume", text="Import Scan", icon="FILEBROWSER")
         row.operator("pvrt.import_volume", text="Phantom", icon="MESH_UVSPHERE").use_phantom = True
         _draw_facts(box, context)
+        draw_jobs(layout, context)
         draw_live(layout, context)
 
 

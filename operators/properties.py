@@ -24,6 +24,16 @@ class PVRT_SceneProperties(bpy.types.PropertyGroup):
                                                 subtype="UNSIGNED",
                                                 description="Components with fewer visible "
                                                             "voxels are dropped")
+    directions: bpy.props.IntProperty(name="Directions", default=1000, min=16, max=16384,
+                                      description="View directions to bake (Fibonacci sphere)")
+    samples: bpy.props.IntProperty(name="Samples", default=4, min=1, max=4096,
+                                   description="Cycles samples per baked ray")
+    heldout: bpy.props.IntProperty(name="Held-out Directions", default=64, min=0, max=1024,
+                                   description="Directions baked at more samples to measure "
+                                               "the fit's error (never fitted)")
+    modes: bpy.props.StringProperty(name="Modes", default="sh49,sh100,pca16x32,interp",
+                                    description="Modes to fit: sh<K>, pca<M>x<Q>, interp")
+    job_progress: bpy.props.FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
     status: bpy.props.StringProperty(name="Status", default="")
 
 

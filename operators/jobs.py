@@ -1,0 +1,173 @@
+"""Bake and fit from the sidebar, in a worker process, with a progress bar and cancel."""
+
+import bpy
+
+from ..addon import pipeline, scene as pvrt_scene, worker
+
+_job = {"job": None, "steps": [], "label": ""}
+
+
+def _bake_args(props, path):
+    return ["bake", path, "--directions", str(props.directions), "--samples",
+            str(props.samples), "--heldout", str(props.heldout), "--resume"]
+
+
+def _fit_args(props, path):
+    sh = ",".join(s for s in props.modes.split(",") if s.strip().startswith("sh"))
+    sh = ",".join(s.strip()[2:] for s in sh.split(",") if s)
+    args = ["fit", path, "--no-save", "--sh", sh]
+    for spec in (s.strip() for s in props.modes.split(",")):
+        if spec.startswith("pca"):
+            m, _, q = spec[3:].partition("x")
+            args += ["--pca", m + (f",{q}" if q else "")]
+        elif spec == "interp":
+            args.append("--interpolated")
+    return args
+
+
+def running() -> bool:
+    return _job["job"] is not None
+
+
+def _redraw(context):
+    for window in context.window_manager.windows:
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
+class PVRT_OT_background_job(bpy.types.Operator):
+    """Bake (and fit) the saved file in a background worker; Blender stays responsive"""
+
+    bl_idname = "pvrt.background_job"
+    bl_label = "Bake in Background"
+    bl_options = {"REGISTER"}
+
+    what: bpy.props.EnumProperty(items=[("BAKE_FIT", "Bake and Fit", ""),
+                                        ("BAKE", "Bake", ""), ("FIT", "Fit", "")],
+                                 default="BAKE_FIT")
+    _timer = None
+
+    @classmethod
+    def poll(cls, context):
+        return not running() and pvrt_scene.find_object("surface", context.scene) is not None
+
+    def execute(self, context):
+        if not bpy.data.filepath:
+            self.report({"ERROR"}, "Save the .blend first: the bake cache lives next to it")
+            return {"CANCELLED"}
+        if bpy.data.is_dirty:
+            bpy.ops.wm.save_mainfile()
+        props = context.scene.pvrt
+        path = bpy.data.filepath
+        steps = []
+        if "BAKE" in self.what:
+            steps.append(("bake", _bake_args(props, path)))
+        if "FIT" in self.what:
+            steps.append(("fit", _fit_args(props, path)))
+        _job["steps"] = steps
+        if not self._next_step(context):
+            return {"CANCELLED"}
+        self._timer = context.window_manager.event_timer_add(0.25, window=context.window)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _next_step(self, context) -> bool:
+        label, args = _job["steps"].pop(0)
+        try:
+            command = worker.worker_command(args, bpy.app.binary_path or None)
+            _job["job"] = worker.BackgroundJob(command)
+        except (OSError, RuntimeError) as exc:
+            self.report({"ERROR"}, f"cannot start the worker: {exc}")
+            _job["job"] = None
+            return False
+        _job["label"] = label
+        return True
+
+    def modal(self, context, event):
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        job = _job["job"]
+        props = context.scene.pvrt
+        if job is None:  # cancelled
+            return self._finish(context, "Cancelled; finished chunks are kept", {"WARNING"})
+        alive = job.poll()
+        props.job_progress = job.fraction
+        props.status = job.describe()
+        _redraw(context)
+        if alive:
+            return {"PASS_THROUGH"}
+        if job.error:
+            return self._finish(context, f"{_job['label']}: {job.error}", {"ERROR"})
+        if _job["label"] == "fit":
+            surface = pvrt_scene.find_object("surface", context.scene)
+            rows = pipeline.attach_fitted(surface, bpy.data.filepath)
+            props.status = ", ".join(f"{r['spec']} {r['psnr']:.1f} dB" for r in rows)
+        elif _job["label"] == "bake":
+            r = job.result or {}
+            props.status = (f"baked {r.get('rays', 0):,} rays in {r.get('seconds', 0):.0f} s "
+                            f"({r.get('rays_per_s', 0):,.0f} rays/s)")
+        if _job["steps"]:
+            if self._next_step(context):
+                return {"PASS_THROUGH"}
+            return self._finish(context, "could not start the next step", {"ERROR"})
+        return self._finish(context, props.status, {"INFO"})
+
+    def _finish(self, context, message, level):
+        context.window_manager.event_timer_remove(self._timer)
+        _job.update(job=None, steps=[], label="")
+        context.scene.pvrt.job_progress = 0.0
+        context.scene.pvrt.status = message
+        self.report(level, message)
+        _redraw(context)
+        return {"FINISHED"} if "ERROR" not in level else {"CANCELLED"}
+
+
+class PVRT_OT_cancel_job(bpy.types.Operator):
+    """Stop the background bake; finished chunks stay in the cache for --resume"""
+
+    bl_idname = "pvrt.cancel_job"
+    bl_label = "Cancel"
+
+    @classmethod
+    def poll(cls, context):
+        return running()
+
+    def execute(self, context):
+        job = _job["job"]
+        _job["steps"] = []
+        if job is not None:
+            job.cancel()
+        _job["job"] = None
+        return {"FINISHED"}
+
+
+def draw_jobs(layout, context):
+    props = context.scene.pvrt
+    box = layout.box()
+    box.label(text="2. Bake and Fit", icon="RENDER_STILL")
+    col = box.column(align=True)
+    col.prop(props, "directions")
+    col.prop(props, "samples")
+    col.prop(props, "heldout")
+    box.prop(props, "modes")
+    if running():
+        box.progress(factor=props.job_progress, type="BAR", text=props.status or "working")
+        box.operator("pvrt.cancel_job", icon="CANCEL")
+    else:
+        row = box.row(align=True)
+        row.operator("pvrt.background_job", text="Bake in Background",
+                     icon="PLAY").what = "BAKE_FIT"
+        row.operator("pvrt.background_job", text="Fit Only", icon="FILE_REFRESH").what = "FIT"
+        if props.status:
+            box.label(text=props.status)
+
+
+def unregister_extra():
+    job = _job["job"]
+    if job is not None:
+        job.cancel()
+    _job.update(job=None, steps=[], label="")
+
+
+CLASSES = (PVRT_OT_background_job, PVRT_OT_cancel_job)

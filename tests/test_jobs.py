@@ -1,0 +1,57 @@
+"""The sidebar's background jobs: a real worker process baking and fitting a tiny phantom."""
+
+import time
+
+import bpy
+import pytest
+
+from pvrt.addon import cli, live, pipeline, scene, worker
+
+
+def _wait(job, timeout=300):
+    deadline = time.monotonic() + timeout
+    while job.poll():
+        assert time.monotonic() < deadline, "worker timed out"
+        time.sleep(0.1)
+
+
+@pytest.fixture
+def tiny_blend(tmp_path):
+    out = tmp_path / "tiny.blend"
+    assert cli.main(["import", "phantom:16", "-o", str(out), "--max-vertices", "300"]) == 0
+    return out
+
+
+def test_worker_bakes_then_fits_and_the_models_attach(tiny_blend):
+    bake = worker.BackgroundJob(worker.worker_command(
+        ["bake", str(tiny_blend), "--directions", "64", "--samples", "1", "--heldout", "16"]))
+    _wait(bake)
+    assert bake.error is None, bake.error
+    assert bake.result["rays"] > 0 and bake.progress["done"] == bake.progress["total"]
+    assert bake.fraction == 1.0 and "rays/s" in bake.describe()
+    fit = worker.BackgroundJob(worker.worker_command(
+        ["fit", str(tiny_blend), "--no-save", "--sh", "9,16", "--interpolated"]))
+    _wait(fit)
+    assert fit.error is None, fit.error
+    assert [m["spec"] for m in fit.result["modes"]] == ["sh9", "sh16", "interp"]
+    bpy.ops.wm.open_mainfile(filepath=str(tiny_blend))
+    surface = scene.find_object("surface")
+    assert live.model_names(surface) == []  # --no-save left the .blend alone
+    rows = pipeline.attach_fitted(surface, tiny_blend)
+    assert set(live.model_names(surface)) == {"sh9", "sh16", "interp"}
+    assert rows[0]["spec"] == live.model_name(surface) == "sh9"
+
+
+def test_worker_error_is_one_line(tmp_path):
+    job = worker.BackgroundJob(worker.worker_command(["bake", str(tmp_path / "none.blend")]))
+    _wait(job, 60)
+    assert job.result is None and "none.blend" in job.error
+
+
+def test_cancel_stops_the_worker(tiny_blend):
+    job = worker.BackgroundJob(worker.worker_command(
+        ["bake", str(tiny_blend), "--directions", "2000", "--samples", "64"]))
+    time.sleep(1.0)
+    job.cancel()
+    assert job.process.returncode is not None
+    assert job.error is not None
