@@ -133,13 +133,34 @@ def _node_signature(tree) -> list:
     return out
 
 
+def volume_data_hash(path: str) -> str:
+    """Hash of a .vdb's grids (values, active box, background), not of the file's bytes:
+    OpenVDB writes a new file UUID each time, so rewriting the same volume keeps the hash."""
+    from .scene import openvdb
+
+    vdb = openvdb()
+    parts = []
+    for grid in vdb.readAllGridMetadata(path):
+        g = vdb.read(path, grid.name)
+        lo, hi = g.evalActiveVoxelBoundingBox()
+        shape = tuple(max(int(b) - int(a) + 1, 0) for a, b in zip(lo, hi))
+        arr = np.zeros(shape, np.float32)
+        if all(shape):
+            g.copyToArray(arr, ijk=lo)
+        parts += [g.name, repr((lo, hi)), float(g.background), arr]
+    return bake_cache.array_hash(*parts)
+
+
 def input_hashes(surface_obj, volume_obj, method: str, settings: dict) -> dict:
     """Hashes of everything the bake's numbers depend on (the cache index's ``inputs``)."""
     path = bpy.path.abspath(volume_obj.data.filepath)
     try:
-        vdb = bake_cache.file_hash(path)
-    except OSError as exc:
-        raise BakeError(f"cannot read the volume file {path}: {exc.strerror}") from None
+        vdb = volume_data_hash(path)
+    except Exception:  # noqa: BLE001 - not a float grid openvdb can read: hash the bytes
+        try:
+            vdb = bake_cache.file_hash(path)
+        except OSError as exc:
+            raise BakeError(f"cannot read the volume file {path}: {exc.strerror}") from None
     grids = volume_obj.data.grids
     grids.load()
     transform = np.array(volume_obj.matrix_world) @ np.array(grids[0].matrix_object)

@@ -254,3 +254,59 @@ def test_gpu_without_osl_falls_back_to_ortho(monkeypatch):
     finally:
         prefs.compute_device_type = "NONE"
     assert bake.choose_method("ray", scene_) == ("ray", "CPU", "")
+
+
+CHILD = r"""
+import sys, time
+sys.path.insert(0, {tools!r})
+import load_pvrt
+load_pvrt.load()
+import bpy
+from pathlib import Path
+from pvrt.addon import bake, directions, isosurface, scene, transfer, volume
+bpy.ops.wm.read_homefile(use_empty=True)
+tmp = Path({tmp!r})
+vol = volume.phantom(24)
+tf = transfer.preset_for(vol, "electron_density")
+vobj = scene.create_volume_object(vol, tf, tmp / "child.vdb")
+surf = isosurface.extract_isosurface(vol, tf.lowest_visible_value() + 1.0, max_vertices=150)
+sobj = scene.create_surface_object(surf)
+def slow(done, total):
+    time.sleep(0.3)
+bake.bake(sobj, vobj, directions.fibonacci_sphere(8), 2, cache_dir=tmp / "killed", seed=3,
+          chunk_rays=100, progress=slow)
+print("FINISHED")
+"""
+
+
+def test_sigkilled_bake_process_resumes_identically(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    tools = str(Path(__file__).resolve().parent.parent / "tools")
+    child = subprocess.Popen([sys.executable, "-c", CHILD.format(tools=tools, tmp=str(tmp_path))],
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+    killed = tmp_path / "killed"
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(killed.glob("main.0*.npy"))) < 2:
+        if child.poll() is not None:
+            break
+        time.sleep(0.02)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    assert b"FINISHED" not in child.stdout.read()
+    finished = len(list(killed.glob("main.0*.npy")))
+    assert finished >= 1
+
+    _, _, vobj, sobj = _setup(tmp_path)          # the same volume, TF and mesh, rebuilt here
+    dirs = directions.fibonacci_sphere(8)
+    kw = dict(seed=3, chunk_rays=100)
+    resumed = bake.bake(sobj, vobj, dirs, 2, cache_dir=killed, resume=True, **kw)
+    assert resumed.stats["status"] == "resumed"
+    assert resumed.stats["chunks_reused"] >= 1
+    assert resumed.stats["chunks_reused"] < resumed.stats["chunks"]
+    full = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "full", **kw)
+    np.testing.assert_array_equal(resumed.packed, full.packed)
