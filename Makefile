@@ -4,8 +4,9 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= out
+export BENCH_OUT ?= bench-out
 
-.PHONY: demo test test-fast extension bench bench-bake bench-fit bench-live bench-scale venv clean
+.PHONY: demo test test-fast extension bench bench-bake bench-fit bench-live bench-sizes bench-scale venv clean
 
 venv: $(STAMP)
 
@@ -36,10 +37,14 @@ bench-fit: $(STAMP)
 bench-live: $(STAMP)
 	$(PY) benchmarks/bench_live.py
 
+bench-sizes: $(STAMP)
+	$(PY) benchmarks/bench_sizes.py
+
 bench-scale: $(STAMP)
 	$(PY) benchmarks/bench_scale.py
 
-bench: bench-bake bench-fit bench-live
+# Every benchmark, each writing its JSON into bench-out/.
+bench: bench-bake bench-fit bench-live bench-sizes
 
 clean:
 	rm -rf $(OUT) dist build .pytest_cache
