@@ -262,7 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bake", help="bake exit radiance with Cycles into the bake cache")
     p.add_argument("blend")
     p.add_argument("--directions", type=int, default=1000)
-    p.add_argument("--samples", type=int, default=4)
+    p.add_argument("--samples", type=int, default=1,
+                   help="Cycles samples per ray (ray-marched volumes: 1 spp has a noise floor "
+                        "of about 34 dB, above the fit's error)")
     p.add_argument("--heldout", type=int, default=64, help="held-out directions (0: none)")
     p.add_argument("--heldout-samples", type=int, help="default: 4 x samples, at least 16")
     p.add_argument("--method", choices=["ray", "ortho"], default="ray")
@@ -301,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-vertices", type=int)
     p.add_argument("--min-component-voxels", type=int, default=27)
     p.add_argument("--directions", type=int, default=1000)
-    p.add_argument("--samples", type=int, default=4)
+    p.add_argument("--samples", type=int, default=1)
     p.add_argument("--heldout", type=int, default=64)
     p.add_argument("--modes", default=None, help="e.g. sh49,sh400,pca49x32,interp")
     p.add_argument("--report", help="report folder (default OUT_report next to OUT)")

@@ -115,7 +115,7 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
 
 
 def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
-            min_component_voxels: int = 27, n_directions: int = 1000, samples: int = 4,
+            min_component_voxels: int = 27, n_directions: int = 1000, samples: int = 1,
             n_heldout: int = 64, modes: str = DEFAULT_MODES, report_dir: Path | None = None,
             resolution: int = 512, image_views: int = 2, render_samples: int = 32,
             raw_options=None, bake_progress=None, fit_progress=None) -> dict:

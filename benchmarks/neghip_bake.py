@@ -32,7 +32,7 @@ def neghip_blend(out: Path = OUT) -> Path:
     return out
 
 
-def neghip_bake(directions: int = 4000, samples: int = 4, heldout: int = 64,
+def neghip_bake(directions: int = 4000, samples: int = 1, heldout: int = 64,
                 heldout_samples: int = 64, out: Path = OUT):
     """(blend path, bake figures, BakeResult) of the full Neghip bake, resumed if cached."""
     path = neghip_blend(out)

@@ -26,7 +26,7 @@ class PVRT_SceneProperties(bpy.types.PropertyGroup):
                                                             "voxels are dropped")
     directions: bpy.props.IntProperty(name="Directions", default=1000, min=16, max=16384,
                                       description="View directions to bake (Fibonacci sphere)")
-    samples: bpy.props.IntProperty(name="Samples", default=4, min=1, max=4096,
+    samples: bpy.props.IntProperty(name="Samples", default=1, min=1, max=4096,
                                    description="Cycles samples per baked ray")
     heldout: bpy.props.IntProperty(name="Held-out Directions", default=64, min=0, max=1024,
                                    description="Directions baked at more samples to measure "
