@@ -1,0 +1,38 @@
+"""End to end: the main job on a tiny phantom with the real Cycles bake, then resumed."""
+
+import json
+
+import bpy
+import pytest
+
+from pvrt.addon import cli, live, scene
+
+
+@pytest.mark.slow
+def test_run_end_to_end_then_resume(tmp_path, capsys):
+    out = tmp_path / "job.blend"
+    args = ["run", "phantom:16", "-o", str(out), "--max-vertices", "300", "--directions", "64",
+            "--heldout", "16", "--modes", "sh9,sh16,interp", "--resolution", "64",
+            "--views", "1"]
+    assert cli.main(args) == 0
+    first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert first["bake"]["status"] == "new" and first["bake"]["rays"] > 0
+    modes = {m["mode"]: m for m in first["modes"]}
+    assert set(modes) == {"cycles", "sh9", "sh16", "interp"}
+    for name in ("sh9", "sh16", "interp"):
+        assert modes[name]["psnr_vertex"] > 10 and modes[name]["psnr_image"] > 10
+        assert modes[name]["recolours_per_s"] > modes["cycles"]["recolours_per_s"]
+    report = tmp_path / "job_report" / "index.html"
+    assert report.exists() and "Table 1" in report.read_text()
+    assert (tmp_path / "job_report" / "view0_sh9.png").exists()
+
+    assert cli.main(args) == 0  # run again: nothing is baked twice
+    second = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert second["reused_import"] is True
+    assert second["bake"]["rays_rendered"] == 0
+    assert second["bake"]["chunks_reused"] == second["bake"]["chunks"]
+
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    surface = scene.find_object("surface")
+    assert set(live.model_names(surface)) >= {"sh9", "sh16", "interp"}
+    assert live.is_live(surface)
