@@ -231,13 +231,32 @@ def cmd_report(args) -> dict:
         Path(args.json).write_text(json.dumps(out, indent=1, default=float))
         out["json"] = args.json
     if args.output:
-        from . import report
-
-        out["html"] = str(report.write_report(args.output, {
-            "title": f"PVRT report: {path.name}", "command": " ".join(sys.argv),
-            "rows": [{"mode": r["spec"], "bytes_per_vertex": r["bytes_per_vertex"],
-                      "fit_s": r["fit_seconds"], "psnr_vertex": r["psnr"]} for r in rows]}))
+        out["html"] = str(_write_html(path, rows, Path(args.output), args.scaling))
     return out
+
+
+def _write_html(path: Path, rows: list[dict], out_dir: Path, scaling_json) -> Path:
+    """The HTML report: the measured Table 1 of ``./pvrt run`` when there is one (its
+    report.json next to the .blend), else the fit figures alone; plus a scaling figure."""
+    import shutil
+
+    from . import report
+
+    run_dir = path.with_name(path.stem + "_report")
+    if (run_dir / "report.json").exists():
+        data = json.loads((run_dir / "report.json").read_text())
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for _, image in data.get("images", []):
+            if (run_dir / image).exists() and run_dir.resolve() != out_dir.resolve():
+                shutil.copy(run_dir / image, out_dir / image)
+    else:
+        data = {"title": f"PVRT report: {path.name}", "command": " ".join(sys.argv),
+                "rows": [{"mode": r["spec"], "bytes_per_vertex": r["bytes_per_vertex_16bit"],
+                          "fit_s": r["fit_seconds"], "psnr_vertex": r["psnr_16bit"]}
+                         for r in rows]}
+    if scaling_json:
+        data["scaling"] = json.loads(Path(scaling_json).read_text())["rows"]
+    return report.write_report(out_dir, data)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -316,6 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("blend")
     p.add_argument("--json", help="write the per-mode figures here")
     p.add_argument("-o", "--output", help="write the HTML report into this folder")
+    p.add_argument("--scaling", help="bench-out/bench_sizes.json: add the scaling figure")
     p.set_defaults(func=cmd_report)
     return parser
 
