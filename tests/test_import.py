@@ -80,3 +80,12 @@ def test_register_unregister_leaves_nothing_behind():
         pvrt.register()
     assert hasattr(bpy.types, "PVRT_OT_import_volume")
     assert hasattr(bpy.types.Scene, "pvrt")
+
+
+def test_blender_command_line_runs_the_same_cli(capsys):
+    from pvrt.operators import cli_command
+
+    assert cli_command._handle is not None  # registered as `blender --command pvrt`
+    assert cli_command._run(["info", "phantom:16"]) == 0
+    info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert info["shape"] == [16, 16, 16] and info["modality"] == "density"
