@@ -211,7 +211,7 @@ def cmd_run(args) -> dict:
     return main_job.run_job(
         args.file, out, preset=args.preset, iso=args.iso, max_vertices=args.max_vertices,
         min_component_voxels=args.min_component_voxels, n_directions=args.directions,
-        samples=args.samples, n_heldout=args.heldout,
+        samples=args.samples, n_heldout=args.heldout, heldout_samples=args.heldout_samples,
         modes=args.modes or main_job.DEFAULT_MODES, report_dir=args.report,
         resolution=args.resolution, image_views=args.views, raw_options=_raw_options(args))
 
@@ -324,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--directions", type=int, default=1000)
     p.add_argument("--samples", type=int, default=1)
     p.add_argument("--heldout", type=int, default=64)
+    p.add_argument("--heldout-samples", type=int, help="default: 4 x samples, at least 16")
     p.add_argument("--modes", default=None, help="e.g. sh49,sh400,pca49x32,interp")
     p.add_argument("--report", help="report folder (default OUT_report next to OUT)")
     p.add_argument("--resolution", type=int, default=512, help="comparison image size")

@@ -116,7 +116,8 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
 
 def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
             min_component_voxels: int = 27, n_directions: int = 1000, samples: int = 1,
-            n_heldout: int = 64, modes: str = DEFAULT_MODES, report_dir: Path | None = None,
+            n_heldout: int = 64, heldout_samples: int | None = None,
+            modes: str = DEFAULT_MODES, report_dir: Path | None = None,
             resolution: int = 512, image_views: int = 2, render_samples: int = 32,
             raw_options=None, bake_progress=None, fit_progress=None) -> dict:
     """The whole pipeline; returns the figures that the CLI prints."""
@@ -132,7 +133,8 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
     _log(f"bake {len(surface.data.vertices)} vertices x {n_directions} directions, "
          f"{samples} spp" + (" (resuming)" if reused else ""))
     baked = cli.bake_blend(out, directions=n_directions, samples=samples, heldout=n_heldout,
-                           resume=True, progress=bake_progress or cli._bake_progress)
+                           heldout_samples=heldout_samples, resume=True,
+                           progress=bake_progress or cli._bake_progress)
     _log(f"fit {modes}")
     rows = pipeline.fit_surface(surface, out, modes, progress=fit_progress)
     live.set_model(surface, rows[0]["spec"])
