@@ -504,12 +504,42 @@ def _call_progress(progress, done, total, info):
         progress(done, total)
 
 
+def render_chunk(renderer, cache: BakeCache, part: Part, i: int, pos: np.ndarray, eps: float,
+                 ortho=None) -> int:
+    """Render chunk ``i`` of ``part`` and store it in ``cache`` (atomic write); its ray count.
+
+    The one place a chunk is made: the local bake loop and the cluster's tasks
+    (:mod:`.distributed`) both call it. The chunk's Cycles seed comes from ``part`` (the bake
+    seed, the part and the chunk index), so the numbers do not depend on who renders it.
+    ``pos`` are the surface's vertex positions, ``eps`` the ray origins' offset along d,
+    ``ortho`` the ``_OrthoSetup`` of the ortho method (None for the ray method).
+    """
+    v, d = part.chunk_pairs(i)
+    seed_i = part.chunk_seed(i)
+    if renderer.method == "ray":
+        dirs = part.directions[d]
+        values = renderer.trace(pos[v] + eps * dirs, -dirs, part.samples, seed_i)
+    else:
+        values = np.empty((len(v), 4), np.float32)
+        lo, hi = int(part.bounds[i]), int(part.bounds[i + 1])
+        for k in range(lo, hi):
+            sel = d == k
+            if not sel.any():
+                continue
+            dk = part.directions[k]
+            img, _ = renderer.ortho(ortho.centre, dk, ortho.scale, ortho.res, part.samples,
+                                    (seed_i + k) & 0x7FFFFFFF, ortho.distance)
+            values[sel] = ortho.view(dk).sample(img, v[sel])
+    cache.write_chunk(part.name, i, values)
+    return len(v)
+
+
 def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ray",
          cache_dir=None, resume: bool = False, seed: int = 0, chunk_rays: int | None = None,
          margin: float = DEFAULT_MARGIN, progress=None, cancel=None, heldout=None,
          heldout_samples: int | None = None, biased: bool = True, step_rate: float = 1.0,
          ortho_pixel_voxels: float = 0.5, vertices=None, keep_renderer: bool = False,
-         persistent: bool = False, log=None) -> BakeResult:
+         persistent: bool = False, log=None, cluster=None) -> BakeResult:
     """Bake R[v, d] for the surface's vertices and ``directions``; returns a BakeResult.
 
     Parameters
@@ -542,6 +572,11 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         the same volume, TF and settings (saves the first render's set-up); free it with
         ``release_renderer()``
     log : callable(str) for one-line messages (stale cache, method fallback); default print
+    cluster : render the pending chunks on a Dask cluster instead of in this process:
+        ``"tcp://host:port"`` (a running ``dask scheduler``), ``"local:N"`` (N local worker
+        processes) or a ``distributed.Client``. Workers open the saved .blend
+        (``bpy.data.filepath``) and write into ``cache_dir``, which must be a folder they all
+        reach; see :mod:`.distributed`. Same numbers as without, chunk for chunk.
 
     Raises BakeError (bad inputs, render failure), BakeCacheError (cache not writable),
     BakeCancelled.
@@ -608,41 +643,40 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
     t0 = time.perf_counter()
     rendered = work_done = 0
     chunk_seconds = []
-    renderer = None
-    try:
-        for part, i in todo:
-            if i in done_sets[part.name]:
-                continue
-            if cancel is not None and cancel():
-                raise BakeCancelled(f"bake cancelled after {done} of {total} rays; finished "
-                                    "chunks are kept, resume to finish",
-                                    {"rays_done": done, "rays": total})
+    pending = [(p, i) for p, i in todo if i not in done_sets[p.name]]
+
+    def check_cancel():
+        if cancel is not None and cancel():
+            raise BakeCancelled(f"bake cancelled after {done} of {total} rays; finished "
+                                "chunks are kept, resume to finish",
+                                {"rays_done": done, "rays": total})
+
+    def render_locally():
+        renderer = None
+        for part, i in pending:
+            check_cancel()
             if renderer is None:
                 key = (volume_obj.as_pointer(), inputs["volume"], inputs["tf"],
                        inputs["renderer"], method, bool(persistent))
                 renderer = _renderer_for(key, volume_obj, method, device, biased, step_rate,
                                          persistent)
             tc = time.perf_counter()
-            v, d = part.chunk_pairs(i)
-            seed_i = part.chunk_seed(i)
-            if method == "ray":
-                dirs = part.directions[d]
-                values = renderer.trace(pos[v] + eps * dirs, -dirs, part.samples, seed_i)
-            else:
-                values = np.empty((len(v), 4), np.float32)
-                lo, hi = int(part.bounds[i]), int(part.bounds[i + 1])
-                for k in range(lo, hi):
-                    sel = d == k
-                    if not sel.any():
-                        continue
-                    dk = part.directions[k]
-                    img, _ = renderer.ortho(ortho.centre, dk, ortho.scale, ortho.res,
-                                            part.samples, (seed_i + k) & 0x7FFFFFFF,
-                                            ortho.distance)
-                    values[sel] = ortho.view(dk).sample(img, v[sel])
-            cache.write_chunk(part.name, i, values)
-            chunk_seconds.append(time.perf_counter() - tc)
-            n = len(v)
+            n = render_chunk(renderer, cache, part, i, pos, eps, ortho)
+            yield part, i, n, time.perf_counter() - tc, None
+
+    cluster_stats = {}
+    if cluster is None:
+        chunks = render_locally()
+    else:
+        from . import distributed
+
+        chunks = distributed.render_on_cluster(
+            cluster, pending, cache, inputs=inputs, settings=settings,
+            ortho_pixel_voxels=ortho_pixel_voxels, check_cancel=check_cancel, log=log,
+            stats=cluster_stats)
+    try:
+        for part, i, n, chunk_s, _worker in chunks:
+            chunk_seconds.append(chunk_s)
             done += n
             rendered += n
             work_done += n * part.samples
@@ -655,6 +689,7 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
                 "rays": total, "rays_per_s": rate, "eta_s": eta, "elapsed_s": elapsed,
                 "reused": reused, "samples": part.samples})
     finally:
+        chunks.close()
         if not keep_renderer:
             release_renderer()
     seconds = time.perf_counter() - t0
@@ -668,6 +703,7 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         "heldout_rays": parts[1].n_rays if len(parts) > 1 else 0,
         "heldout_samples": parts[1].samples if len(parts) > 1 else 0,
         "vertices": len(pos), "directions": len(directions), "eps": eps})
+    result.stats.update(cluster_stats)
     if note:
         result.stats["note"] = note
     return result

@@ -130,7 +130,7 @@ def _bake_progress(done, total, info):
 
 def bake_blend(path, *, directions: int, samples: int, heldout: int, heldout_samples=None,
                method: str = "ray", resume: bool = False, seed: int = 0,
-               progress=_bake_progress) -> dict:
+               progress=_bake_progress, cluster=None, chunk_rays=None) -> dict:
     """Bake the open .blend's surface into its cache; returns the bake's figures."""
     from . import bake, directions as dirs, pipeline
 
@@ -140,13 +140,14 @@ def bake_blend(path, *, directions: int, samples: int, heldout: int, heldout_sam
         directions=dirs.fibonacci_sphere(directions), samples=samples, method=method,
         cache_dir=pipeline.bake_dir(path), resume=resume, seed=seed,
         heldout=dirs.heldout_directions(heldout) if heldout else None,
-        heldout_samples=heldout_samples, progress=progress,
+        heldout_samples=heldout_samples, progress=progress, cluster=cluster,
+        chunk_rays=chunk_rays,
         log=lambda message: print(f"pvrt bake: {message}", file=sys.stderr))
     st = result.stats
     return {key: st.get(key) for key in (
         "rays", "rays_rendered", "samples", "seconds", "rays_per_s", "chunks", "chunks_reused",
         "method", "device", "status", "cache", "heldout_rays", "heldout_samples", "vertices",
-        "directions")}
+        "directions") + (("cluster", "dashboard", "workers") if cluster else ())}
 
 
 def cmd_bake(args) -> dict:
@@ -157,7 +158,8 @@ def cmd_bake(args) -> dict:
     try:
         return bake_blend(path, directions=args.directions, samples=args.samples,
                           heldout=args.heldout, heldout_samples=args.heldout_samples,
-                          method=args.method, resume=args.resume, seed=args.seed)
+                          method=args.method, resume=args.resume, seed=args.seed,
+                          cluster=args.cluster, chunk_rays=args.chunk_rays)
     except bake.BakeError as exc:
         raise CliError(f"{path}: {exc}") from None
 
@@ -289,6 +291,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=["ray", "ortho"], default="ray")
     p.add_argument("--resume", action="store_true", help="reuse finished chunks")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cluster", metavar="ADDRESS",
+                   help="render the chunks on a Dask cluster: tcp://HOST:PORT of a running "
+                        "'dask scheduler', or local:N worker processes here; the .blend and "
+                        "its cache folder must be on a folder all workers reach")
+    p.add_argument("--chunk-rays", type=int,
+                   help="rays per render, one task each on a cluster (default: about 8 M "
+                        "ray-samples per chunk)")
     p.set_defaults(func=cmd_bake)
 
     p = sub.add_parser("fit", help="fit SH / clustered PCA / interpolated modes to the bake")

@@ -3,13 +3,14 @@
 import bpy
 
 from ..addon import pipeline, scene as pvrt_scene, worker
+from .preferences import cluster_args
 
 _job = {"job": None, "steps": [], "label": ""}
 
 
 def _bake_args(props, path):
     return ["bake", path, "--directions", str(props.directions), "--samples",
-            str(props.samples), "--heldout", str(props.heldout), "--resume"]
+            str(props.samples), "--heldout", str(props.heldout), "--resume"] + cluster_args()
 
 
 def _fit_args(props, path):

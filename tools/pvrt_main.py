@@ -6,7 +6,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import load_pvrt  # noqa: E402
 
-load_pvrt.load()
-from pvrt.addon import cli  # noqa: E402
+# Guarded: worker processes spawned by multiprocessing (Dask's local cluster) re-run this
+# file as __mp_main__ and must not run the CLI again.
+if __name__ == "__main__":
+    load_pvrt.load()
+    from pvrt.addon import cli  # noqa: E402
 
-sys.exit(cli.main(sys.argv[1:]))
+    sys.exit(cli.main(sys.argv[1:]))
