@@ -25,7 +25,9 @@ chunk index, so the result is the same as the single-process bake's, chunk for c
 The cache folder must be reachable at the same path from every worker (a shared folder). At
 start every worker reads a probe file the client wrote there and writes one back; a worker
 that cannot stops the bake with a one-line error. Workers that mount the share elsewhere set
-``PVRT_PATH_MAP="CLIENT_PREFIX=WORKER_PREFIX[;...]"``.
+``PVRT_PATH_MAP="CLIENT_PREFIX=WORKER_PREFIX[;...]"``. ``PVRT_CYCLES_THREADS=K`` limits each
+worker's Cycles renders to K threads (several workers on one machine; the numbers do not
+depend on it).
 
 Faults: a worker that dies mid-task (SIGKILL, out of memory) has its task re-run elsewhere by
 the scheduler (``allowed-failures``: local clusters get :data:`ALLOWED_FAILURES`; on a farm it
@@ -355,9 +357,14 @@ class _WorkerBake:
         from . import bake
 
         s = self.job["settings"]
-        return bake._renderer_for(self.key, self.volume, self.method, s["device"],
-                                  bool(s["biased"]), float(s["step_rate"]),
-                                  bool(s["persistent"]))
+        renderer = bake._renderer_for(self.key, self.volume, self.method, s["device"],
+                                      bool(s["biased"]), float(s["step_rate"]),
+                                      bool(s["persistent"]))
+        threads = int(os.environ.get("PVRT_CYCLES_THREADS", "0") or 0)
+        if threads > 0:     # several workers on one machine: share its cores between them
+            renderer.scene.render.threads_mode = "FIXED"
+            renderer.scene.render.threads = threads
+        return renderer
 
 
 def render_here(job, part: str, i: int) -> dict:
