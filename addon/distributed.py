@@ -436,6 +436,12 @@ def connect(cluster, log=print):
         import logging
 
         _spawnable_sys_path()
+        import bpy
+
+        if bpy.app.binary_path and not os.environ.get("PVRT_BLENDER"):
+            # a client inside a Blender binary (the sidebar's worker): its Python has no bpy
+            # module, so the workers' Blender sessions run this Blender in background mode
+            os.environ["PVRT_BLENDER"] = bpy.app.binary_path
         with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
                               "distributed.scheduler.worker-saturation": 1.0}):
             local = distributed.LocalCluster(
