@@ -207,7 +207,7 @@ def test_preferences_cluster_address_reaches_the_background_bake():
     cls = preferences.PVRT_AddonPreferences
     package = preferences.__package__.rsplit(".", 1)[0]
     assert cls.bl_idname == package
-    registered = getattr(bpy.types, cls.__name__, None) is not None
+    registered = cls.is_registered          # once operators/__init__.py registers it
     if not registered:
         bpy.utils.register_class(cls)
     try:
