@@ -52,6 +52,28 @@ def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarr
     return (q.astype(np.float32) * scale + offset).astype(np.float32)
 
 
+#: Shared arrays of at least this many dimensions (a CPCA model's per-cluster means and
+#: bases) are stored in 16 bits in a quantised model, one scale and offset per row (a
+#: cluster's mean, or one basis vector); smaller shared arrays (directions) stay float32.
+SHARED_QUANTISED_NDIM = 3
+SHARED_BITS = 16
+
+
+def _rows(a: np.ndarray) -> np.ndarray:
+    """(rows, entries) view of a shared array: one row per trailing (C, K) block."""
+    return a.reshape(-1, a.shape[-2] * a.shape[-1])
+
+
+def quantize_shared(a: np.ndarray, bits: int = SHARED_BITS):
+    """:func:`quantize` with one scale and offset per row of :func:`_rows` (shape of ``a``)."""
+    q, scale, offset = quantize(_rows(a).T, bits)
+    return q.T.reshape(a.shape), scale, offset
+
+
+def dequantize_shared(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    return dequantize(_rows(q).T, scale, offset).T.reshape(q.shape)
+
+
 def _itemsize_and_extra(dtype, columns: int, n_vertices: int) -> tuple[int, float]:
     """Bytes per stored number and the amortised scale/offset bytes for integer storage."""
     dt = np.dtype(dtype)
@@ -113,32 +135,39 @@ class Model:
         fields = {f: np.asarray(arrays[f]) for f in cls.per_vertex + cls.indices + cls.shared}
         packed = {f: (fields[f], np.asarray(arrays[f + "_scale"]),
                       np.asarray(arrays[f + "_offset"]))
-                  for f in cls.per_vertex if f + "_scale" in arrays}
+                  for f in cls.per_vertex + cls.shared if f + "_scale" in arrays}
         for f, triple in packed.items():
-            fields[f] = dequantize(*triple)
+            fields[f] = (dequantize_shared if f in cls.shared else dequantize)(*triple)
         model = cls(**fields)
         if packed:
             model._packed = packed
-            model.bits = 8 * next(iter(packed.values()))[0].itemsize
+            model.bits = 8 * packed[cls.per_vertex[0]][0].itemsize
         return model
 
     def quantized(self, bits: int = 16) -> "Model":
         """Copy whose per-vertex arrays are quantised to ``bits`` bits (evaluated dequantised).
 
-        Quantising an already quantised model starts again from its dequantised values.
+        Shared arrays of ``SHARED_QUANTISED_NDIM`` or more dimensions are stored in
+        ``SHARED_BITS`` bits whatever ``bits`` is. Quantising an already quantised model starts
+        again from its dequantised values.
         """
         arrays = {f: getattr(self, f) for f in self.per_vertex + self.indices + self.shared}
         for f in self.per_vertex:
             q, scale, offset = quantize(arrays[f], bits)
             arrays.update({f: q, f + "_scale": scale, f + "_offset": offset})
+        for f in self.shared:
+            if arrays[f].ndim >= SHARED_QUANTISED_NDIM:
+                q, scale, offset = quantize_shared(arrays[f])
+                arrays.update({f: q, f + "_scale": scale, f + "_offset": offset})
         return type(self).from_arrays(arrays)
 
     def bytes_per_vertex(self, dtype=None) -> float:
         """Bytes per vertex if the per-vertex arrays were stored as ``dtype``.
 
         ``dtype`` None means uint16/uint8 for a :meth:`quantized` model, else float32.
-        Index arrays count at their own itemsize; shared arrays as float32 divided by the
-        number of vertices; integer storage adds its per-column float32 scale and offset,
+        Index arrays count at their own itemsize; shared arrays as float32 (as 16-bit rows
+        with their scale and offset in a quantised model, see :meth:`quantized`) divided by
+        the number of vertices; integer storage adds its per-column float32 scale and offset,
         amortised the same way.
         """
         if dtype is None:
@@ -153,7 +182,12 @@ class Model:
             a = getattr(self, f)
             total += a[0].size * a.itemsize
         for f in self.shared:
-            total += getattr(self, f).size * 4 / v
+            a = getattr(self, f)
+            if f in self._packed:  # 16-bit rows with a float32 scale and offset each
+                q, scale, _ = self._packed[f]
+                total += (a.size * q.itemsize + 2 * 4 * scale.size) / v
+            else:
+                total += a.size * 4 / v
         return total
 
 

@@ -26,8 +26,8 @@ from neghip_bake import neghip_bake  # noqa: E402
 from pvrt.addon import interp, metrics, modes, sh  # noqa: E402
 
 SH_CANDIDATES = ["sh9", "sh16", "sh25", "sh36", "sh49", "sh100", "sh196", "sh289", "sh400"]
-PCA_CANDIDATES = ["pca4x8", "pca8x8", "pca16x16", "pca32x16", "pca64x32", "pca96x32",
-                  "pca128x32"]
+PCA_CANDIDATES = ["pca16x16", "pca32x16", "pca48x16", "pca64x16", "pca48x32", "pca96x32",
+                  "pca256x32", "pca384x16"]
 BUDGETS = {"294B": 294, "2.4KB": 2400}
 
 

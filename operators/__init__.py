@@ -2,9 +2,9 @@
 
 import bpy
 
-from . import cli_command, properties, import_volume, jobs, live, panel
+from . import cli_command, import_volume, jobs, live, panel, preferences, properties
 
-_MODULES = (properties, import_volume, jobs, live, panel)
+_MODULES = (preferences, properties, import_volume, jobs, live, panel)
 
 
 def register():

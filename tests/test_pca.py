@@ -96,7 +96,13 @@ def test_bytes_round_trip_and_quantisation():
     shared = 2 * (1 + 4) * 4 * 49 * 4 / 50
     assert model.bytes_per_vertex() == pytest.approx(4 * 4 + 2 + shared)
     q = model.quantized(16)
-    assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared + 4 * 8 / 50)
+    # means and bases in 16 bits, a float32 scale and offset per row (2 x (1 + 4) rows)
+    shared16 = (2 * (1 + 4) * 4 * 49 * 2 + 2 * (1 + 4) * 2 * 4) / 50
+    assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared16 + 4 * 8 / 50)
+    assert q.bases.dtype == np.float32  # evaluated dequantised
+    again = models.load_model(q.to_arrays())
+    assert again.to_arrays()["bases"].dtype == np.uint16
+    np.testing.assert_allclose(again.evaluate_set(HELD), q.evaluate_set(HELD), atol=1e-6)
     ref = model.evaluate_set(HELD)
     assert metrics.psnr(q.evaluate_set(HELD), ref) > 70
     np.testing.assert_array_equal(q.labels, model.labels)
