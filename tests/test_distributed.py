@@ -123,6 +123,13 @@ class _ClientDied(Exception):
     pass
 
 
+def _settle(client, timeout=30.0):
+    """Wait until tasks that were already running have finished their chunk."""
+    deadline = time.time() + timeout
+    while any(client.processing().values()) and time.time() < deadline:
+        time.sleep(0.05)
+
+
 def test_killed_client_resumes_and_failing_chunk_stops(template, tmp_path, client):
     blend = _copy(template, tmp_path)
     path = cli._open(str(blend))
@@ -133,9 +140,7 @@ def test_killed_client_resumes_and_failing_chunk_stops(template, tmp_path, clien
 
     with pytest.raises(_ClientDied):
         bake.bake_scene(cache_dir=cache, cluster=client, progress=die, **_bake_kwargs())
-    deadline = time.time() + 30                  # tasks already running finish their chunk
-    while any(client.processing().values()) and time.time() < deadline:
-        time.sleep(0.05)
+    _settle(client)
     done = sorted(p.name for p in cache.glob("main.0*.npy"))
     index = json.loads((cache / "index.json").read_text())
     chunks = index["parts"]["main"]["n_chunks"] + index["parts"]["heldout"]["n_chunks"]
@@ -152,6 +157,7 @@ def test_killed_client_resumes_and_failing_chunk_stops(template, tmp_path, clien
     assert "\n" not in msg
     assert f"chunk {missing} of main failed 2 times" in msg and "Is a directory" in msg, msg
     blocker.rmdir()
+    _settle(client)
 
     # resumed: only the missing chunks are submitted, and the result is the same
     reused = len(list(cache.glob("*.0*.npy")))
