@@ -101,3 +101,28 @@ def surface_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
     nw = nrm.reshape(n, 3).astype(np.float64) @ np.linalg.inv(m[:3, :3])
     nw /= np.linalg.norm(nw, axis=1, keepdims=True).clip(1e-12)
     return pos, nw
+
+
+def adopt_temporary_vdbs(blend_path) -> list[Path]:
+    """Move the .vdb files of volumes imported into an unsaved file next to ``blend_path``.
+
+    An import before the first save writes its grid to a temporary folder (marked
+    ``pvrt_temporary``); on saving, the grid moves into ``<blend stem>_pvrt/`` and the path
+    becomes relative, so the saved file does not point into a folder the system may clear.
+    """
+    import shutil
+
+    blend_path = Path(blend_path)
+    moved = []
+    for data in bpy.data.volumes:
+        if not data.get("pvrt_temporary"):
+            continue
+        src = Path(bpy.path.abspath(data.filepath))
+        dst = blend_path.with_name(blend_path.stem + "_pvrt") / src.name
+        if src.exists():
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst)
+            data.filepath = bpy.path.relpath(str(dst), start=str(blend_path.parent))
+            moved.append(dst)
+        del data["pvrt_temporary"]
+    return moved

@@ -4,9 +4,10 @@ import tempfile
 from pathlib import Path
 
 import bpy
+from bpy.app.handlers import persistent
 from bpy_extras.io_utils import ImportHelper
 
-from ..addon import pipeline
+from ..addon import pipeline, scene as pvrt_scene
 
 FILE_FILTER = "*.raw;*.npy;*.nii;*.nii.gz;*.nrrd;*.nhdr;*.mha;*.mhd;*.tif;*.tiff;*.dcm"
 
@@ -21,11 +22,14 @@ def _vdb_path(source: str) -> Path:
 def run_import(context, source: str, props) -> pipeline.Imported:
     """Import ``source`` with the sidebar's settings (shared by the operator and tests)."""
     vol = pipeline.load_volume(source)
-    return pipeline.import_volume(
+    imported = pipeline.import_volume(
         vol, preset=None if props.preset == "AUTO" else props.preset,
         iso=props.iso if props.use_iso else None,
         max_vertices=props.max_vertices or None,
         min_component_voxels=props.min_component_voxels, vdb_path=_vdb_path(source))
+    if not bpy.data.filepath:
+        imported.volume_object.data["pvrt_temporary"] = True
+    return imported
 
 
 class PVRT_OT_import_volume(bpy.types.Operator, ImportHelper):
@@ -66,4 +70,20 @@ class PVRT_OT_import_volume(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
+@persistent
+def adopt_vdbs_on_save(filepath="", *_args):
+    pvrt_scene.adopt_temporary_vdbs(filepath or bpy.data.filepath)
+
+
 CLASSES = (PVRT_OT_import_volume,)
+
+
+def register_extra():
+    if adopt_vdbs_on_save not in bpy.app.handlers.save_pre:
+        bpy.app.handlers.save_pre.append(adopt_vdbs_on_save)
+
+
+def unregister_extra():
+    for h in list(bpy.app.handlers.save_pre):
+        if getattr(h, "__name__", "") == adopt_vdbs_on_save.__name__:
+            bpy.app.handlers.save_pre.remove(h)

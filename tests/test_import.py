@@ -89,3 +89,17 @@ def test_blender_command_line_runs_the_same_cli(capsys):
     assert cli_command._run(["info", "phantom:16"]) == 0
     info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert info["shape"] == [16, 16, 16] and info["modality"] == "density"
+
+
+def test_import_before_first_save_moves_the_grid_next_to_the_blend(tmp_path):
+    assert bpy.ops.pvrt.import_volume(use_phantom=True) == {"FINISHED"}
+    vol = scene.find_object("volume")
+    assert vol.data.get("pvrt_temporary")
+    out = tmp_path / "scan.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(out))
+    assert (tmp_path / "scan_pvrt").is_dir() and list((tmp_path / "scan_pvrt").glob("*.vdb"))
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    vol = scene.find_object("volume")
+    assert vol.data.filepath.startswith("//scan_pvrt/") and "pvrt_temporary" not in vol.data
+    vol.data.grids.load()
+    assert vol.data.grids.is_loaded
