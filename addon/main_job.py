@@ -34,6 +34,7 @@ def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertice
                    min_component_voxels: int = 27, raw_options=None) -> bool:
     """Open ``out`` if it was imported from the same input with the same settings, else
     import afresh and save it there. Returns True when the existing file was reused."""
+    out = Path(out).resolve()
     key = import_key(Path(source).resolve() if Path(source).exists() else source, preset,
                      iso, max_vertices, min_component_voxels)
     if out.exists():

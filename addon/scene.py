@@ -43,7 +43,7 @@ def write_vdb(volume: Volume, path: str | os.PathLike) -> Path:
 def create_volume_object(volume: Volume, tf: TransferFunction, vdb_path,
                          name: str = VOLUME_NAME) -> bpy.types.Object:
     """A Volume object showing ``volume`` through ``tf`` (writes the .vdb first)."""
-    path = write_vdb(volume, vdb_path)
+    path = write_vdb(volume, Path(vdb_path).resolve())
     data = bpy.data.volumes.new(name)
     data.filepath = bpy.path.relpath(str(path)) if bpy.data.filepath else str(path)
     obj = bpy.data.objects.new(name, data)
