@@ -136,6 +136,10 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
     baked = cli.bake_blend(out, directions=n_directions, samples=samples, heldout=n_heldout,
                            heldout_samples=heldout_samples, resume=True,
                            progress=bake_progress or cli._bake_progress)
+    if baked["rays_rendered"]:  # seconds of this bake, resumed parts added up
+        earlier = surface.get("pvrt_bake_seconds", 0.0) if baked["status"] == "resumed" else 0.0
+        surface["pvrt_bake_seconds"] = earlier + baked["seconds"]
+    bake_seconds = surface.get("pvrt_bake_seconds", baked["seconds"])
     _log(f"fit {modes}")
     rows = pipeline.fit_surface(surface, out, modes, progress=fit_progress)
     live.set_model(surface, rows[0]["spec"])
@@ -144,7 +148,7 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
     report_dir.mkdir(parents=True, exist_ok=True)
     _log(f"measure and report into {report_dir}")
     views = dirs_mod.heldout_directions(max(image_views, 1), seed=99)[:image_views]
-    table, images = measure_table(surface, volume, rows, baked["seconds"], views=views,
+    table, images = measure_table(surface, volume, rows, bake_seconds, views=views,
                                   resolution=resolution, samples=render_samples,
                                   out_dir=report_dir)
     live.set_model(surface, rows[0]["spec"])
