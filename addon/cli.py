@@ -169,7 +169,7 @@ def cmd_fit(args) -> dict:
 
     path = _open(args.blend)
     surface = _surface(path)
-    specs = mode_specs(args.sh, args.pca, args.interpolated)
+    specs = args.modes or mode_specs(args.sh, args.pca, args.interpolated)
     started = time.perf_counter()
     rows = pipeline.fit_surface(
         surface, path, specs, tolerance_db=args.tolerance,
@@ -309,6 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pca", action="append", default=[],
                    help="clustered PCA budget M[,CLUSTERS]; may repeat")
     p.add_argument("--interpolated", action="store_true", help="also the interpolated mode")
+    p.add_argument("--modes", help="mode specs instead of the three options above, e.g. "
+                                   "sh49,pca48x16,interp")
     p.add_argument("--no-save", action="store_true",
                    help="store the fitted modes in the cache only, not in the .blend")
     p.set_defaults(func=cmd_fit)

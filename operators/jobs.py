@@ -14,16 +14,7 @@ def _bake_args(props, path):
 
 
 def _fit_args(props, path):
-    sh = ",".join(s for s in props.modes.split(",") if s.strip().startswith("sh"))
-    sh = ",".join(s.strip()[2:] for s in sh.split(",") if s)
-    args = ["fit", path, "--no-save", "--sh", sh]
-    for spec in (s.strip() for s in props.modes.split(",")):
-        if spec.startswith("pca"):
-            m, _, q = spec[3:].partition("x")
-            args += ["--pca", m + (f",{q}" if q else "")]
-        elif spec == "interp":
-            args.append("--interpolated")
-    return args
+    return ["fit", path, "--no-save", "--modes", props.modes]
 
 
 def running() -> bool:

@@ -55,3 +55,15 @@ def test_cancel_stops_the_worker(tiny_blend):
     job.cancel()
     assert job.process.returncode is not None
     assert job.error is not None
+
+
+def test_sidebar_fit_step_passes_its_modes_to_the_cli():
+    from types import SimpleNamespace
+
+    from pvrt.addon import modes
+    from pvrt.operators import jobs
+
+    props = SimpleNamespace(modes="sh49,pca16x32,interp")
+    args = cli.build_parser().parse_args(jobs._fit_args(props, "x.blend"))
+    assert args.func is cli.cmd_fit and args.no_save
+    assert modes.parse_modes(args.modes) == ["sh49", "pca16x32", "interp"]
