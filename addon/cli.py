@@ -54,13 +54,6 @@ def _new_file():
     bpy.ops.wm.read_homefile(use_empty=True)
 
 
-def _save(out: Path):
-    import bpy
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=str(out.resolve()), relative_remap=True)
-
-
 def cmd_import(args) -> dict:
     from . import pipeline
 
@@ -74,7 +67,7 @@ def cmd_import(args) -> dict:
         vol, preset=args.preset, iso=args.iso, max_vertices=args.max_vertices,
         min_component_voxels=args.min_component_voxels,
         vdb_path=pipeline.cache_dir_for(out) / "volume.vdb")
-    _save(out)
+    pipeline.save_blend(out)
     return {"output": str(out), "iso": imported.iso, "shape": list(vol.shape),
             "vertices_full": imported.stats["vertices_full"],
             "vertices": imported.stats["vertices"], "faces": imported.stats["faces"],
@@ -176,7 +169,7 @@ def cmd_fit(args) -> dict:
         progress=lambda i, n, row: _progress_line("fit", i, n, {"mode": row["spec"],
                                                                  "psnr": row["psnr"]}))
     if not args.no_save:
-        _save(path)
+        pipeline.save_blend(path)
     return {"blend": str(path), "modes": rows, "seconds": round(time.perf_counter() - started, 3)}
 
 

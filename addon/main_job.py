@@ -49,13 +49,8 @@ def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertice
                                       min_component_voxels=min_component_voxels,
                                       vdb_path=pipeline.cache_dir_for(out) / "volume.vdb")
     imported.surface_object["pvrt_import_key"] = key
-    save(out)
+    pipeline.save_blend(out)
     return False
-
-
-def save(out: Path):
-    out.parent.mkdir(parents=True, exist_ok=True)
-    bpy.ops.wm.save_as_mainfile(filepath=str(out.resolve()), relative_remap=True)
 
 
 def recolour_rate(surface, name: str, perspective: bool = False, repeats: int = 30) -> float:
@@ -85,11 +80,12 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
                                                      resolution=resolution, seed=i)
         volume_seconds.append(volume_render[1])
         for row in rows:
-            if not live.set_model(surface, row["spec"]):
+            try:
+                result = render_compare.compare_view(surface, volume, d, mode=row["spec"],
+                                                     resolution=resolution,
+                                                     volume_render=volume_render)
+            except ValueError:  # a mode the preview cannot show
                 continue
-            result = render_compare.compare_view(surface, volume, d, mode=row["spec"],
-                                                 resolution=resolution,
-                                                 volume_render=volume_render)
             row.setdefault("image_psnrs", []).append(result["psnr"])
             if i == 0:
                 path = out_dir / f"view0_{row['spec'].replace(':', '_')}.png"
@@ -142,8 +138,7 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
     bake_seconds = surface.get("pvrt_bake_seconds", baked["seconds"])
     _log(f"fit {modes}")
     rows = pipeline.fit_surface(surface, out, modes, progress=fit_progress)
-    live.set_model(surface, rows[0]["spec"])
-    save(out)
+    pipeline.save_blend(out)
     report_dir = Path(report_dir) if report_dir else out.with_name(out.stem + "_report")
     report_dir.mkdir(parents=True, exist_ok=True)
     _log(f"measure and report into {report_dir}")
@@ -153,7 +148,7 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
                                   out_dir=report_dir)
     live.set_model(surface, rows[0]["spec"])
     live.set_live(surface, True)
-    save(out)
+    pipeline.save_blend(out)
     html = report.write_report(report_dir, {
         "title": f"PVRT report: {Path(str(source)).name}",
         "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "

@@ -13,6 +13,13 @@ from . import isosurface, scene, transfer, volume as volume_mod
 PHANTOM_PREFIX = "phantom"
 
 
+def save_blend(path: str | Path):
+    """Save the open file as ``path`` (folders made, paths stored relative to it)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()), relative_remap=True)
+
+
 def cache_dir_for(blend_path: str | Path) -> Path:
     """The folder next to a .blend that holds its volume, bake and fit data."""
     blend_path = Path(blend_path)
