@@ -199,7 +199,11 @@ class _Renderer:
         sc.render.engine = "CYCLES"
         cy = sc.cycles
         cy.device = device
-        cy.shading_system = method == "ray"
+        # SVM even for the OSL ray camera, which Cycles compiles and runs apart from the
+        # materials: OSL shading samples the volume's grid differently (measured on Neghip:
+        # the same rays 33 dB apart, red 5% brighter), and the renders users compare with
+        # (and every GPU) shade with SVM.
+        cy.shading_system = False
         cy.use_adaptive_sampling = False
         cy.use_denoising = False
         cy.use_light_tree = False
@@ -625,6 +629,7 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
             bounds = bake_cache.direction_bounds(len(dirs), ORTHO_CHUNK_DIRECTIONS)
             parts.append(Part(name, dirs, mask, spp, sd, "directions", bounds))
     settings = {"eps_voxels": EPS_VOXELS, "margin": float(margin), "biased": bool(biased),
+                "shading": "svm",
                 "step_rate": float(step_rate), "device": device, "persistent": bool(persistent)}
     if method == "ortho":
         settings.update(ortho_res=ortho.res, ortho_scale=round(ortho.scale, 9))
