@@ -65,7 +65,7 @@ def cmd_import(args) -> dict:
     _new_file()
     imported = pipeline.import_volume(
         vol, preset=args.preset, iso=args.iso, max_vertices=args.max_vertices,
-        min_component_voxels=args.min_component_voxels,
+        min_component_voxels=args.min_component_voxels, refine=args.refine,
         vdb_path=pipeline.cache_dir_for(out) / "volume.vdb")
     pipeline.save_blend(out)
     return {"output": str(out), "iso": imported.iso, "shape": list(vol.shape),
@@ -205,7 +205,8 @@ def cmd_run(args) -> dict:
         raise CliError(f"{out}: the output must be a .blend file")
     return main_job.run_job(
         args.file, out, preset=args.preset, iso=args.iso, max_vertices=args.max_vertices,
-        min_component_voxels=args.min_component_voxels, n_directions=args.directions,
+        min_component_voxels=args.min_component_voxels, refine=args.refine,
+        n_directions=args.directions,
         samples=args.samples, n_heldout=args.heldout, heldout_samples=args.heldout_samples,
         modes=args.modes or main_job.DEFAULT_MODES, report_dir=args.report,
         resolution=args.resolution, image_views=args.views, raw_options=_raw_options(args))
@@ -270,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iso", type=float, help="isosurface level (default: lowest visible value)")
     p.add_argument("--max-vertices", type=int)
     p.add_argument("--min-component-voxels", type=int, default=27)
+    p.add_argument("--refine", type=float, default=1.0,
+                   help="extract the isosurface on a grid this many times finer (about "
+                        "REFINE^2 as many vertices, for colours with sub-voxel detail)")
     _add_raw_options(p)
     p.set_defaults(func=cmd_import)
 
@@ -325,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iso", type=float)
     p.add_argument("--max-vertices", type=int)
     p.add_argument("--min-component-voxels", type=int, default=27)
+    p.add_argument("--refine", type=float, default=1.0,
+                   help="extract the isosurface on a grid this many times finer (about "
+                        "REFINE^2 as many vertices, for colours with sub-voxel detail)")
     p.add_argument("--directions", type=int, default=1000)
     p.add_argument("--samples", type=int, default=1)
     p.add_argument("--heldout", type=int, default=64)

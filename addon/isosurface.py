@@ -2,7 +2,9 @@
 
 Only what a scene needs: specks below a voxel count are dropped, cavities that no ray from
 outside can reach are filled before extraction, and a vertex budget is met by extracting from
-a resampled volume, which keeps the silhouette.
+a resampled volume, which keeps the silhouette. ``refine`` extracts from a finer resampling
+(trilinear, as Cycles samples the grid) for meshes whose colours must follow detail smaller
+than a voxel: a vertex per 1/refine voxel, about refine**2 as many vertices.
 """
 
 from __future__ import annotations
@@ -68,7 +70,7 @@ def _vertex_normals(verts, faces):
 
 
 def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int = 27,
-                       max_vertices: int | None = None) -> Surface:
+                       max_vertices: int | None = None, refine: float = 1.0) -> Surface:
     """Extract the outer isosurface of ``volume`` at ``iso``, in Blender world coordinates.
 
     Parameters
@@ -77,7 +79,10 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
     iso : float  level in the volume's units; the visible region is ``data >= iso``
     min_component_voxels : int  components with fewer visible voxels are dropped
     max_vertices : int, optional  decimate to at most this many vertices
+    refine : float  >= 1; extract on a grid ``refine`` times finer than the volume's
     """
+    if not 1.0 <= refine <= 8.0:
+        raise SurfaceError(f"refine must be between 1 and 8, got {refine:g}")
     data = volume.data
     lo, hi = volume.value_range
     if not lo < iso < hi:
@@ -89,12 +94,15 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
     # Cavity voxels are raised above iso and speck voxels lowered, so that marching cubes sees
     # only the reachable boundary while edges that cross it keep their true interpolation.
     work = np.where(mask & (data < iso), hi, np.where(~mask & (data >= iso), lo, data))
-    verts, faces, grad_normals = _march(work, iso, volume.spacing)
+    if refine > 1.0:
+        verts, faces, grad_normals = _march_resampled(work, iso, volume.spacing, refine)
+    else:
+        verts, faces, grad_normals = _march(work, iso, volume.spacing)
     stats = {"vertices_full": int(len(verts)), "specks_removed": specks,
              "cavity_voxels_filled": cavity_voxels}
     if max_vertices is not None and len(verts) > max_vertices:
         verts, faces, grad_normals = _decimate(work, iso, volume.spacing, max_vertices,
-                                               len(verts))
+                                               refine * np.sqrt(max_vertices / len(verts)))
     world = volume.world_matrix()
     index = verts / volume.spacing
     wverts = index @ world[:3, :3].T + world[:3, 3]
@@ -110,19 +118,21 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
                    np.ascontiguousarray(faces, dtype=np.int32), stats)
 
 
-def _decimate(work, iso, spacing, max_vertices, full_count):
-    """Extract from a resampled volume until the vertex count fits the budget.
+def _march_resampled(work, iso, spacing, factor):
+    """Marching cubes on ``work`` resampled by ``factor`` per axis, in ``work``'s mm."""
+    small = ndimage.zoom(work, factor, order=1, grid_mode=True, mode="nearest")
+    step = np.asarray(spacing) * np.array(work.shape) / np.array(small.shape)
+    verts, faces, grad_normals = _march(small, iso, step)
+    # marching cubes ran on the grid of voxel centres of the resampled volume
+    return (verts + 0.5 * step) - 0.5 * np.asarray(spacing), faces, grad_normals
 
-    Vertex counts scale with the square of the linear resampling factor.
-    """
-    factor = np.sqrt(max_vertices / full_count)
+
+def _decimate(work, iso, spacing, max_vertices, factor):
+    """Extract from ``work`` resampled by ``factor`` (lowered while the vertex count exceeds
+    the budget; vertex counts scale with the square of the linear factor)."""
     for _ in range(12):
-        small = ndimage.zoom(work, factor, order=1, grid_mode=True, mode="nearest")
-        step = np.asarray(spacing) * np.array(work.shape) / np.array(small.shape)
-        verts, faces, grad_normals = _march(small, iso, step)
-        if len(verts) <= max_vertices and len(verts) > 0:
-            # marching cubes on the grid of voxel centres of ``small``: map to original mm
-            verts = (verts + 0.5 * step) - 0.5 * np.asarray(spacing)
+        verts, faces, grad_normals = _march_resampled(work, iso, spacing, factor)
+        if 0 < len(verts) <= max_vertices:
             return verts, faces, grad_normals
         factor *= 0.97 * np.sqrt(max_vertices / max(len(verts), 1))
     raise SurfaceError(f"could not decimate to {max_vertices} vertices")

@@ -26,17 +26,19 @@ def _log(message: str):
     print(f"pvrt run: {message}", file=sys.stderr, flush=True)
 
 
-def import_key(source, preset, iso, max_vertices, min_component_voxels) -> str:
-    return json.dumps([str(source), preset, iso, max_vertices, min_component_voxels])
+def import_key(source, preset, iso, max_vertices, min_component_voxels, refine=1.0) -> str:
+    key = [str(source), preset, iso, max_vertices, min_component_voxels]
+    return json.dumps(key + [float(refine)] if refine != 1.0 else key)
 
 
 def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
-                   min_component_voxels: int = 27, raw_options=None) -> bool:
+                   min_component_voxels: int = 27, refine: float = 1.0,
+                   raw_options=None) -> bool:
     """Open ``out`` if it was imported from the same input with the same settings, else
     import afresh and save it there. Returns True when the existing file was reused."""
     out = Path(out).resolve()
     key = import_key(Path(source).resolve() if Path(source).exists() else source, preset,
-                     iso, max_vertices, min_component_voxels)
+                     iso, max_vertices, min_component_voxels, refine)
     if out.exists():
         bpy.ops.wm.open_mainfile(filepath=str(out))
         surf = scene.find_object("surface")
@@ -47,7 +49,8 @@ def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertice
     bpy.ops.wm.read_homefile(use_empty=True)
     imported = pipeline.import_volume(vol, preset=preset, iso=iso, max_vertices=max_vertices,
                                       min_component_voxels=min_component_voxels,
-                                      vdb_path=pipeline.cache_dir_for(out) / "volume.vdb")
+                                      vdb_path=pipeline.cache_dir_for(out) / "volume.vdb",
+                                      refine=refine)
     imported.surface_object["pvrt_import_key"] = key
     pipeline.save_blend(out)
     return False
@@ -112,7 +115,8 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
 
 
 def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
-            min_component_voxels: int = 27, n_directions: int = 1000, samples: int = 1,
+            min_component_voxels: int = 27, refine: float = 1.0,
+            n_directions: int = 1000, samples: int = 1,
             n_heldout: int = 64, heldout_samples: int | None = None,
             modes: str = DEFAULT_MODES, report_dir: Path | None = None,
             resolution: int = 512, image_views: int = 2, render_samples: int = 32,
@@ -124,7 +128,8 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
     out = Path(out).resolve()
     _log(f"import {source}")
     reused = open_or_import(source, out, preset=preset, iso=iso, max_vertices=max_vertices,
-                            min_component_voxels=min_component_voxels, raw_options=raw_options)
+                            min_component_voxels=min_component_voxels, refine=refine,
+                            raw_options=raw_options)
     surface = scene.find_object("surface")
     volume = scene.find_object("volume")
     _log(f"bake {len(surface.data.vertices)} vertices x {n_directions} directions, "

@@ -46,7 +46,7 @@ class Imported:
 
 def import_volume(vol: volume_mod.Volume, *, preset: str | None, iso: float | None,
                   max_vertices: int | None, min_component_voxels: int,
-                  vdb_path: str | Path) -> Imported:
+                  vdb_path: str | Path, refine: float = 1.0) -> Imported:
     """Build the volume object and its isosurface mesh in the current scene.
 
     Everything that can fail (TF, isosurface) runs before anything is created, so a bad input
@@ -55,7 +55,7 @@ def import_volume(vol: volume_mod.Volume, *, preset: str | None, iso: float | No
     tf = transfer.preset_for(vol, preset)
     level = tf.lowest_visible_value() if iso is None else float(iso)
     surface = isosurface.extract_isosurface(vol, level, min_component_voxels=min_component_voxels,
-                                            max_vertices=max_vertices)
+                                            max_vertices=max_vertices, refine=refine)
     vdb_path = Path(vdb_path)
     created_dir = not vdb_path.parent.exists()
     try:
@@ -69,6 +69,7 @@ def import_volume(vol: volume_mod.Volume, *, preset: str | None, iso: float | No
     surf_obj["pvrt_preset"] = tf.name
     surf_obj["pvrt_source"] = vol.source
     surf_obj["pvrt_scene_scale"] = vol.scene_scale
+    surf_obj["pvrt_refine"] = float(refine)
     return Imported(vol_obj, surf_obj, level, dict(surface.stats))
 
 

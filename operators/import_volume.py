@@ -26,7 +26,8 @@ def run_import(context, source: str, props) -> pipeline.Imported:
         vol, preset=None if props.preset == "AUTO" else props.preset,
         iso=props.iso if props.use_iso else None,
         max_vertices=props.max_vertices or None,
-        min_component_voxels=props.min_component_voxels, vdb_path=_vdb_path(source))
+        min_component_voxels=props.min_component_voxels, refine=props.refine,
+        vdb_path=_vdb_path(source))
     if not bpy.data.filepath:
         imported.volume_object.data["pvrt_temporary"] = True
     return imported

@@ -26,6 +26,7 @@ class PVRT_PT_main(bpy.types.Panel):
         sub.enabled = props.use_iso
         sub.prop(props, "iso")
         box.prop(props, "max_vertices")
+        box.prop(props, "refine")
         box.prop(props, "min_component_voxels")
         row = box.row(align=True)
         row.operator("pvrt.import_volume", text="Import Scan", icon="FILEBROWSER")

@@ -20,6 +20,11 @@ class PVRT_SceneProperties(bpy.types.PropertyGroup):
     max_vertices: bpy.props.IntProperty(name="Vertex Budget", default=0, min=0,
                                         description="Decimate to at most this many vertices "
                                                     "(0: no limit)")
+    refine: bpy.props.FloatProperty(name="Refine", default=1.0, min=1.0, max=8.0,
+                                    description="Extract the isosurface on a grid this many "
+                                                "times finer than the scan (about its square "
+                                                "as many vertices): colours then follow "
+                                                "detail smaller than a voxel")
     min_component_voxels: bpy.props.IntProperty(name="Drop Specks Under", default=27, min=0,
                                                 subtype="UNSIGNED",
                                                 description="Components with fewer visible "

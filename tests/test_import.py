@@ -62,6 +62,17 @@ def test_cli_import_writes_a_blend_that_reopens(tmp_path, capsys):
     assert len(scene.find_object("surface").data.vertices) == summary["vertices"]
 
 
+def test_cli_import_refine_gives_a_finer_mesh(tmp_path, capsys):
+    counts = []
+    for refine in ("1", "2"):
+        out = tmp_path / f"r{refine}.blend"
+        assert cli.main(["import", "phantom:16", "-o", str(out), "--refine", refine]) == 0
+        counts.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["vertices"])
+        bpy.ops.wm.open_mainfile(filepath=str(out))
+        assert scene.find_object("surface")["pvrt_refine"] == float(refine)
+    assert 3.0 < counts[1] / counts[0] < 5.0
+
+
 def test_cli_bad_input_exits_2_with_one_line(tmp_path):
     out = tmp_path / "x.blend"
     proc = subprocess.run([str(ROOT / "pvrt"), "import", str(tmp_path / "nope.raw"), "-o",

@@ -70,6 +70,21 @@ def test_vertex_budget_keeps_the_silhouette():
     np.testing.assert_allclose(np.ptp(small.vertices, 0), np.ptp(full.vertices, 0), rtol=0.05)
 
 
+def test_refine_follows_the_trilinear_field_with_more_vertices():
+    vol = _sphere(n=24)
+    coarse = isosurface.extract_isosurface(vol, 50.0)
+    fine = isosurface.extract_isosurface(vol, 50.0, refine=2.0)
+    assert 3.0 < fine.stats["vertices"] / coarse.stats["vertices"] < 5.0
+    # the fine vertices sit on the iso level of the field Cycles samples (trilinear)
+    assert np.abs(_sample(vol, fine.vertices) - 50.0).mean() < 0.5
+    np.testing.assert_allclose(np.ptp(fine.vertices, 0), np.ptp(coarse.vertices, 0), rtol=0.05)
+    budget = isosurface.extract_isosurface(vol, 50.0, refine=2.0,
+                                           max_vertices=coarse.stats["vertices"])
+    assert budget.stats["vertices"] <= coarse.stats["vertices"]
+    with pytest.raises(isosurface.SurfaceError, match="refine"):
+        isosurface.extract_isosurface(vol, 50.0, refine=0.5)
+
+
 def test_iso_outside_range_is_refused():
     vol = _sphere()
     with pytest.raises(isosurface.SurfaceError, match="outside the volume's range"):
