@@ -1,4 +1,4 @@
-"""The bake (issue 3): OSL ray camera, ortho reference, chunked resumable cache."""
+"""The bake (issue 3): OSL ray camera with SVM shading, ortho reference, chunked resumable cache."""
 
 import errno
 import os
@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from pvrt.addon import bake, bake_cache, directions, isosurface, scene, transfer, volume
+from pvrt.addon import (bake, bake_cache, directions, isosurface, metrics, scene, transfer,
+                        volume)
 
 
 @pytest.fixture(autouse=True)
@@ -98,6 +99,36 @@ def test_ray_and_ortho_agree_within_noise(tmp_path):
     _, nrm = scene.surface_arrays(sobj)
     np.testing.assert_array_equal(ray0.mask, directions.faced_mask(nrm, dirs))
     assert np.all(ray0.values[~ray0.mask] == 0)
+
+
+def _ortho_pixel_rays(centre, d, scale, res, distance):
+    """Origins and directions of the pixel-centre rays of ``_Renderer.ortho``'s camera."""
+    e1, e2 = bake.ortho_basis(d)
+    r, c = np.mgrid[0:res, 0:res]
+    x = ((c.ravel() + 0.5) / res - 0.5) * scale
+    y = (0.5 - (r.ravel() + 0.5) / res) * scale
+    origins = centre + distance * d + x[:, None] * e1 + y[:, None] * e2
+    return origins, np.broadcast_to(-d, origins.shape).copy()
+
+
+def test_baked_rays_match_a_cycles_render_of_the_same_lines(tmp_path):
+    """The bake shades like the renders users compare with: with OSL shading these rays
+    were 33 dB from the render on Neghip (a grid-sampling difference, not noise)."""
+    vol, tf, vobj, _ = _setup(tmp_path)
+    d = np.array([0.36, -0.48, 0.8])
+    d /= np.linalg.norm(d)
+    centre, scale, res = np.zeros(3), 2.2, 48
+    renderer = bake._Renderer(vobj, "ortho", "CPU", biased=True, step_rate=1.0)
+    try:
+        image, _ = renderer.ortho(centre, d, scale, res, 16, 0, 3.0)
+    finally:
+        renderer.close()
+    origins, dirs = _ortho_pixel_rays(centre, d, scale, res, 3.0)
+    traced = bake.trace_rays(vobj, origins, dirs, 16, seed=1)
+    rendered = image.reshape(-1, 4)
+    seen = rendered[:, 3] > 1e-3
+    assert seen.sum() > 0.3 * res * res
+    assert metrics.psnr(traced[seen][None], rendered[seen][None]) > 42.0  # OSL: 35.6
 
 
 class _Killed(Exception):
