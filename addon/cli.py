@@ -123,18 +123,21 @@ def _bake_progress(done, total, info):
 
 def bake_blend(path, *, directions: int, samples: int, heldout: int, heldout_samples=None,
                method: str = "ray", resume: bool = False, seed: int = 0,
-               progress=_bake_progress, cluster=None, chunk_rays=None) -> dict:
+               progress=_bake_progress, cluster=None, chunk_rays=None,
+               step_rate: float = 1.0) -> dict:
     """Bake the open .blend's surface into its cache; returns the bake's figures."""
     from . import bake, directions as dirs, pipeline
 
     if directions < 1 or samples < 1:
         raise CliError("--directions and --samples must be at least 1")
+    if not step_rate > 0:
+        raise CliError("--step-rate must be positive")
     result = bake.bake_scene(
         directions=dirs.fibonacci_sphere(directions), samples=samples, method=method,
         cache_dir=pipeline.bake_dir(path), resume=resume, seed=seed,
         heldout=dirs.heldout_directions(heldout) if heldout else None,
         heldout_samples=heldout_samples, progress=progress, cluster=cluster,
-        chunk_rays=chunk_rays,
+        chunk_rays=chunk_rays, step_rate=step_rate,
         log=lambda message: print(f"pvrt bake: {message}", file=sys.stderr))
     st = result.stats
     return {key: st.get(key) for key in (
@@ -152,7 +155,8 @@ def cmd_bake(args) -> dict:
         return bake_blend(path, directions=args.directions, samples=args.samples,
                           heldout=args.heldout, heldout_samples=args.heldout_samples,
                           method=args.method, resume=args.resume, seed=args.seed,
-                          cluster=args.cluster, chunk_rays=args.chunk_rays)
+                          cluster=args.cluster, chunk_rays=args.chunk_rays,
+                          step_rate=args.step_rate)
     except bake.BakeError as exc:
         raise CliError(f"{path}: {exc}") from None
 
@@ -292,6 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render the chunks on a Dask cluster: tcp://HOST:PORT of a running "
                         "'dask scheduler', or local:N worker processes here; the .blend and "
                         "its cache folder must be on a folder all workers reach")
+    p.add_argument("--step-rate", type=float, default=1.0,
+                   help="Cycles' volume step rate: the ray-march step in voxels (1: one "
+                        "voxel; larger is faster and coarser)")
     p.add_argument("--chunk-rays", type=int,
                    help="rays per render, one task each on a cluster (default: about 8 M "
                         "ray-samples per chunk)")
