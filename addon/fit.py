@@ -116,15 +116,6 @@ def ridge_projector(basis: np.ndarray, row: np.ndarray, ridge: float):
     return np.linalg.inv(gram) @ (w * b.T), lam
 
 
-def _fit_group(values, idx, row, p, out):
-    """``out[idx] = values[idx][:, row] . P^T`` in chunks; ``out`` is (V, C, K)."""
-    p = p.astype(out.dtype)
-    cols = np.flatnonzero(row)
-    for start in range(0, len(idx), CHUNK):
-        ci = idx[start:start + CHUNK]
-        out[ci] = np.tensordot(values[ci[:, None], cols], p, axes=([1], [1]))
-
-
 def _fit_warnings(L, k, counts, group_sizes, lams):
     """Messages about groups with fewer baked directions than ``K``, or none at all."""
     out = []
@@ -164,31 +155,124 @@ def fit_sh(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, L: int,
     ValueError
         bad shapes, NaN/inf in a baked entry, a ridge <= 0 or an unknown window.
     """
+    return fit_sh_orders(values, mask, dirs, [L], ridge=ridge, window=window)[L]
+
+
+def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders,
+                  ridge: float = DEFAULT_RIDGE, window: str | None = None) -> dict:
+    """:func:`fit_sh` at several orders at once, for little more than the cost of the highest.
+
+    The normal matrix of order ``L'`` is the leading block of that of order ``L`` (the SH
+    are ordered by band), and so is the right-hand side ``w B_S^T R``; so each mask group needs one Gram matrix (built from
+    the previous group's by the directions where the masks differ) and one product with the
+    baked values at the highest order, then one small solve per order.
+
+    Parameters
+    ----------
+    values, mask, dirs, ridge, window : as :func:`fit_sh`
+    orders : iterable of int, SH orders ``L``
+
+    Returns
+    -------
+    dict ``{L: SHModel}``, each as :func:`fit_sh` would return it (warnings included).
+    """
     if window not in (None, "lanczos"):
         raise ValueError(f"unknown window {window!r} (None or 'lanczos')")
     if not ridge > 0:
         raise ValueError(f"ridge must be positive, got {ridge}")
+    orders = sorted({int(L) for L in orders})
     values = np.asarray(values)
     mask = check_samples(values, mask, dirs)
-    basis = sh.sh_basis(dirs, L)
-    k = basis.shape[1]
+    basis = sh.sh_basis(dirs, orders[-1])
     rows, inverse = mask_groups(mask)
-    out = np.zeros((values.shape[0], values.shape[2], k),
-                   dtype=np.float32 if values.dtype == np.float32 else np.float64)
-    lams = np.zeros(len(rows))
     sizes = np.bincount(inverse, minlength=len(rows))
     members = np.split(np.argsort(inverse, kind="stable"), np.cumsum(sizes)[:-1])
-    for g, row in enumerate(rows):
-        if row.any():
-            p, lams[g] = ridge_projector(basis, row, ridge)
-            _fit_group(values, members[g], row, p, out)
-    if window == "lanczos":
-        out *= lanczos_sigma(L)
-    model = SHModel(out)
-    model.warnings = _fit_warnings(L, k, rows.sum(axis=1), sizes, lams)
-    for message in model.warnings:
-        log.warning(message)
-    return model
+    dtype = np.float32 if values.dtype == np.float32 else np.float64
+    ks = [(L + 1) ** 2 for L in orders]
+    out = {k: np.zeros((values.shape[0], values.shape[2], k), dtype) for k in ks}
+    lams = {k: np.zeros(len(rows)) for k in ks}
+    w = 4.0 * np.pi / len(basis)
+    for g, gram in _group_grams(basis, rows):
+        n = int(rows[g].sum())
+        for lam, group_ks in _ridge_classes(ks, n, ridge):
+            _solve_group(values, members[g], rows[g], basis, w * gram, lam, group_ks, out)
+            for k in group_ks:
+                lams[k][g] = lam
+    models = {}
+    for L, k in zip(orders, ks):
+        if window == "lanczos":
+            out[k] *= lanczos_sigma(L)
+        model = SHModel(out[k])
+        model.warnings = _fit_warnings(L, k, rows.sum(axis=1), sizes, lams[k])
+        for message in model.warnings:
+            log.warning(message)
+        models[L] = model
+    return models
+
+
+def _ridge_classes(ks, n: int, ridge: float):
+    """[(lam, orders' K sharing it)] for a group of ``n`` baked directions (see
+    :func:`ridge_projector`: orders with more coefficients than directions get a larger
+    ridge, so they cannot share the other orders' factor)."""
+    under = max(ridge, UNDERDETERMINED_RIDGE)
+    classes = [(ridge, [k for k in ks if k <= n]), (under, [k for k in ks if k > n])]
+    if under == ridge:
+        classes = [(ridge, list(ks))]
+    return [(lam, group) for lam, group in classes if group]
+
+
+def _group_grams(basis: np.ndarray, rows: np.ndarray, max_chain: int = 4096):
+    """Yield ``(g, B_g^T B_g)`` for every mask row ``g`` with a baked direction.
+
+    Rows are visited along a greedy nearest-neighbour path (by Hamming distance) and each
+    Gram matrix is updated from the previous one by the directions that differ, when fewer
+    than the row's own; with more than ``max_chain`` rows they are built directly.
+    """
+    baked = np.flatnonzero(rows.any(axis=1))
+    path = _greedy_path(rows[baked]) if len(baked) <= max_chain else np.arange(len(baked))
+    prev, gram = None, None
+    for g in baked[path]:
+        row = rows[g]
+        if prev is not None and np.count_nonzero(row != prev) < row.sum():
+            add, rem = basis[row & ~prev], basis[prev & ~row]
+            gram = gram + add.T @ add - rem.T @ rem
+        else:
+            gram = basis[row].T @ basis[row]
+        prev = row
+        yield g, gram
+
+
+def _greedy_path(rows: np.ndarray) -> np.ndarray:
+    """Order of ``rows`` (G, D) bool: from row 0, always to the nearest unvisited row."""
+    r = rows.astype(np.float32)
+    dist = r @ (1.0 - r).T + (1.0 - r) @ r.T
+    path = [0]
+    dist[:, 0] = np.inf
+    for _ in range(1, len(rows)):
+        nxt = int(dist[path[-1]].argmin())
+        dist[:, nxt] = np.inf
+        path.append(nxt)
+    return np.array(path, dtype=np.int64)
+
+
+def _solve_group(values, idx, row, basis, normal, lam, ks, out):
+    """Coefficients of the vertices ``idx`` (sharing mask ``row``) at every order in ``ks``.
+
+    ``normal`` is ``w B^T B`` of the row at the highest order; ``out[k][idx]`` is written.
+    numpy's LAPACK only: scipy's links its own BLAS, whose threads fight numpy's.
+    """
+    kmax = max(ks)
+    cols = np.flatnonzero(row)
+    b = 4.0 * np.pi / len(basis) * basis[cols, :kmax]
+    c = values.shape[2]
+    for start in range(0, len(idx), CHUNK):
+        ci = idx[start:start + CHUNK]
+        # float64: rounding in the right-hand side is amplified up to 1 / lam by the solve
+        x = values[ci[:, None], cols].astype(np.float64)
+        rhs = np.tensordot(x, b, axes=([1], [0])).reshape(-1, kmax).T  # (K, n * C)
+        for k in ks:
+            coef = np.linalg.solve(normal[:k, :k] + lam * np.eye(k), rhs[:k])
+            out[k][ci] = coef.T.reshape(len(ci), c, k)
 
 
 def heldout_psnr(model, heldout_values: np.ndarray, heldout_mask: np.ndarray,

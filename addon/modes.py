@@ -1,8 +1,14 @@
 """Fit every requested mode from a bake, measure it, store it (numpy only).
 
 A mode spec is ``sh<K>`` (K a square: 9, 16, 49, 100, 196, 400, ...), ``sh:auto`` (the fewest
-coefficients meeting a held-out tolerance), ``pca<M>`` or ``pca<M>x<Q>`` (clustered PCA with M
-weights per vertex and Q clusters), or ``interp`` (the baked samples, interpolated).
+coefficients meeting a held-out tolerance), ``pca<M>``, ``pca<M>x<Q>`` or ``pca<M>x<Q>sh<K>``
+(clustered PCA with M weights per vertex and Q clusters, over an SH fit with K coefficients,
+by default ``(pca.DEFAULT_SH_ORDER + 1)**2``), or ``interp`` (the baked samples,
+interpolated).
+
+:func:`fit_all` fits every SH order its specs need (``sh<K>``, the PCA bases, the
+interpolated mode's fill) in one :func:`fit.fit_sh_orders` call, and the PCA modes over the
+same base share its k-means features and, per cluster count, its clusters.
 
 Error is measured one way everywhere (``metrics``): held-out directions only, over the
 directions each vertex faces (the held-out mask of the bake).
@@ -20,7 +26,7 @@ import numpy as np
 from . import fit, metrics, models, sh
 
 DEFAULT_CLUSTERS = 16
-_SPEC = re.compile(r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?|interp)$")
+_SPEC = re.compile(r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp)$")
 
 
 def parse_modes(text) -> list[str]:
@@ -30,22 +36,26 @@ def parse_modes(text) -> list[str]:
     for spec in (s.strip().lower() for s in specs):
         m = _SPEC.match(spec)
         if not m:
-            raise ValueError(f"unknown mode {spec!r}: use sh<K>, sh:auto, pca<M>[x<Q>] or interp")
-        if m.group(2) and round(np.sqrt(int(m.group(2)))) ** 2 != int(m.group(2)):
-            raise ValueError(f"mode {spec}: the number of SH coefficients must be a square")
+            raise ValueError(f"unknown mode {spec!r}: use sh<K>, sh:auto, pca<M>[x<Q>][sh<K>] "
+                             "or interp")
+        for k in (m.group(2), m.group(5)):
+            if k and (int(k) < 1 or round(np.sqrt(int(k))) ** 2 != int(k)):
+                raise ValueError(f"mode {spec}: the number of SH coefficients must be a square")
         out.append(spec)
     return out
 
 
 def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None = None):
-    """Fit one mode from a ``bake_cache.BakeResult``."""
+    """Fit one mode from a ``bake_cache.BakeResult``.
+
+    ``sh_cache`` (kept by :func:`fit_all` across modes) holds the SH fits by order ``L``,
+    the PCA preparations by base order (``('pca', L)``) and, under ``'wanted'``, every order
+    to fit along with the first one missing.
+    """
     m = _SPEC.match(spec)
     sh_cache = {} if sh_cache is None else sh_cache
     if m.group(2):
-        k = int(m.group(2))
-        if k not in sh_cache:
-            sh_cache[k] = fit.fit_sh(bake.values, bake.mask, bake.directions, sh.sh_order(k))
-        return sh_cache[k]
+        return _sh(bake, sh.sh_order(int(m.group(2))), sh_cache)
     if spec == "sh:auto":
         model, _ = fit.auto_order(bake.values, bake.mask, bake.directions, *_held(bake),
                                   tolerance_db)
@@ -53,16 +63,45 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
     if m.group(3):
         from . import pca
 
-        base_k = (pca.DEFAULT_SH_ORDER + 1) ** 2
-        if base_k not in sh_cache:
-            sh_cache[base_k] = fit.fit_sh(bake.values, bake.mask, bake.directions,
-                                          pca.DEFAULT_SH_ORDER)
+        L = _pca_order(m)
         clusters = int(m.group(4) or DEFAULT_CLUSTERS)
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
-                           sh_model=sh_cache[base_k])
+                           sh_model=_sh(bake, L, sh_cache),
+                           shared=sh_cache.setdefault(("pca", L), {}))
     from . import interp
 
-    return interp.fit_interpolated(bake.values, bake.mask, bake.directions)
+    fill = None if bake.mask.all() else _sh(bake, interp.DEFAULT_FILL_ORDER, sh_cache)
+    return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
+
+
+def _pca_order(match) -> int:
+    from . import pca
+
+    return sh.sh_order(int(match.group(5))) if match.group(5) else pca.DEFAULT_SH_ORDER
+
+
+def sh_orders_needed(specs) -> set[int]:
+    """SH orders ``L`` that fitting ``specs`` uses (modes, PCA bases, interpolation fill)."""
+    from . import interp
+
+    out = set()
+    for spec in parse_modes(specs):
+        m = _SPEC.match(spec)
+        if m.group(2):
+            out.add(sh.sh_order(int(m.group(2))))
+        elif m.group(3):
+            out.add(_pca_order(m))
+        elif spec == "interp":
+            out.add(interp.DEFAULT_FILL_ORDER)
+    return out
+
+
+def _sh(bake, L: int, cache: dict):
+    """The order-``L`` SH fit of ``bake``; a miss also fits the orders in ``cache['wanted']``."""
+    if L not in cache:
+        wanted = {L} | {w for w in cache.get("wanted", ()) if w not in cache}
+        cache.update(fit.fit_sh_orders(bake.values, bake.mask, bake.directions, wanted))
+    return cache[L]
 
 
 def _held(bake) -> tuple:
@@ -97,10 +136,14 @@ def _coefficients(model) -> int:
 
 
 def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None) -> list[tuple]:
-    """Fit and measure every spec; returns ``[(model, row), ...]`` in spec order."""
-    cache: dict = {}
-    out = []
+    """Fit and measure every spec; returns ``[(model, row), ...]`` in spec order.
+
+    The shared SH fit of every order the specs need is done by (and counted in the
+    ``fit_seconds`` of) the first mode that needs one.
+    """
     specs = parse_modes(specs)
+    cache: dict = {"wanted": sh_orders_needed(specs)}
+    out = []
     for i, spec in enumerate(specs):
         started = time.perf_counter()
         model = fit_mode(spec, bake, tolerance_db, cache)

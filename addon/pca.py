@@ -27,8 +27,11 @@ KMEANS_ITERATIONS = 50
 #: k-means runs on the projection of the centred vectors onto this many global principal
 #: components (exact distances when the vectors span no more dimensions).
 KMEANS_FEATURES = 64
-#: Rounds of CPCA reassignment after k-means (Sloan et al. 2003).
-REFINEMENTS = 3
+#: Rounds of CPCA reassignment after k-means (Sloan et al. 2003). None by default: on the
+#: Neghip bake three rounds bought 0.02 dB at pca256x32 for three times the fit time.
+REFINEMENTS = 0
+#: Eigenvalues of a Gram matrix below this fraction of the largest count as zero (rank).
+RANK_TOLERANCE = 1e-12
 
 
 def kmeans(x: np.ndarray, k: int, seed: int = 0, iterations: int = KMEANS_ITERATIONS):
@@ -93,8 +96,10 @@ def _refill_empty(labels: np.ndarray, dist: np.ndarray, k: int) -> np.ndarray:
 def principal_components(x: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
     """Top ``m`` right singular vectors of a centred matrix.
 
-    Exact SVD when ``x`` is small, else a randomised range finder (Halko et al. 2011, ten
-    extra columns, two power iterations). Rows beyond ``min(N, F)`` are zero.
+    Exact (the eigenvectors of the smaller Gram matrix, ``x x^T`` or ``x^T x``: several times
+    cheaper than an SVD) when ``m`` is not much smaller than ``x``, else a randomised range
+    finder (Halko et al. 2011, ten extra columns, two power iterations). Rows beyond
+    ``min(N, F)`` (or beyond the rank) are zero.
 
     Parameters
     ----------
@@ -107,15 +112,27 @@ def principal_components(x: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
     """
     p = m + 10
     if min(x.shape) <= 2 * p:
-        vt = np.linalg.svd(x, full_matrices=False)[2]
+        vt = _gram_components(x, m)
     else:
         y = x @ np.random.default_rng(seed).normal(size=(x.shape[1], p))
         for _ in range(2):
             y = x @ (x.T @ np.linalg.qr(y)[0])
-        vt = np.linalg.svd(np.linalg.qr(y)[0].T @ x, full_matrices=False)[2]
+        vt = _gram_components(np.linalg.qr(y)[0].T @ x, m)
     out = np.zeros((m, x.shape[1]))
     out[:min(m, len(vt))] = vt[:m]
     return out
+
+
+def _gram_components(x: np.ndarray, m: int) -> np.ndarray:
+    """Leading right singular vectors of ``x`` (at most ``m``, the rank's only) by ``eigh``."""
+    small = x.shape[0] < x.shape[1]
+    ev, vecs = np.linalg.eigh(x @ x.T if small else x.T @ x)
+    top = np.argsort(ev)[::-1][:m]
+    top = top[ev[top] > max(ev.max(initial=0.0), 0.0) * RANK_TOLERANCE]
+    if not small:
+        return vecs[:, top].T
+    q, r = np.linalg.qr((vecs[:, top].T @ x).T)  # re-orthonormalised: the Gram squares errors
+    return (q * np.sign(np.diag(r))).T
 
 
 class PCAModel(Model):
@@ -195,10 +212,11 @@ def reconstruction_errors(x: np.ndarray, means: np.ndarray, bases: np.ndarray) -
 
 def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
             L: int = DEFAULT_SH_ORDER, ridge: float = fit.DEFAULT_RIDGE, seed: int = 0,
-            sh_model=None, refinements: int = REFINEMENTS) -> PCAModel:
+            sh_model=None, refinements: int = REFINEMENTS, shared: dict | None = None
+            ) -> PCAModel:
     """Clustered PCA of baked radiance with budget ``pca(n_components, n_clusters)``.
 
-    k-means gives the first clusters; then, as in Sloan et al. 2003, each of up to
+    k-means gives the clusters; then, as in Sloan et al. 2003, each of up to
     ``refinements`` rounds moves every vertex to the cluster whose mean and basis
     reconstruct it best and recomputes the clusters' PCA.
 
@@ -212,6 +230,9 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     sh_model : optional SHModel already fitted to these values (then ``L``, ``ridge``,
         ``values``, ``mask`` and ``dirs`` are not used)
     refinements : int, reassignment rounds after k-means
+    shared : optional dict the caller keeps across fits of the same ``sh_model``: the
+        coefficient matrix, the k-means features and the k-means labels of each cluster
+        count are computed once and reused (ValueError if it belongs to another model)
 
     Returns
     -------
@@ -221,12 +242,12 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         raise ValueError(f"clusters must be in 1..65535, got {n_clusters}")
     if sh_model is None:
         sh_model = fit.fit_sh(values, mask, dirs, L, ridge=ridge)
-    coeffs = sh_model.coeffs.astype(np.float64)
-    v, c, k = coeffs.shape
-    x = coeffs.reshape(v, c * k)
-    centred = x - x.mean(axis=0)
-    features = centred @ principal_components(centred, min(KMEANS_FEATURES, c * k), seed).T
-    labels = kmeans(features, n_clusters, seed)
+    shared = _shared_for(sh_model, {} if shared is None else shared, seed)
+    x = shared["x"]
+    v, c, k = sh_model.coeffs.shape
+    if ("labels", n_clusters, seed) not in shared:
+        shared["labels", n_clusters, seed] = kmeans(shared["features"], n_clusters, seed)
+    labels = shared["labels", n_clusters, seed]
     means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
     for _ in range(refinements):
         err = reconstruction_errors(x, means, bases)
@@ -241,3 +262,17 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         weights[idx] = (x[idx] - means[q]) @ bases[q].T
     return PCAModel(weights, labels, means.reshape(n_clusters, c, k),
                     bases.reshape(n_clusters, n_components, c, k))
+
+
+def _shared_for(sh_model, shared: dict, seed: int) -> dict:
+    """Fill ``shared`` with the (V, C*K) float64 coefficients of ``sh_model`` and their
+    k-means features (projection on the leading global principal components)."""
+    if shared.setdefault("model", sh_model) is not sh_model:
+        raise ValueError("the shared dict belongs to another SH model")
+    if "x" not in shared:
+        v, c, k = sh_model.coeffs.shape
+        x = sh_model.coeffs.astype(np.float64).reshape(v, c * k)
+        centred = x - x.mean(axis=0)
+        comps = principal_components(centred, min(KMEANS_FEATURES, c * k), seed)
+        shared.update(x=x, features=centred @ comps.T)
+    return shared

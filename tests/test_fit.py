@@ -269,3 +269,23 @@ def test_psnr_and_alpha_rmse_definition():
     assert metrics.psnr(np.full((3, 4), 0.1), np.zeros((3, 4))) == pytest.approx(20.0)
     with pytest.raises(ValueError):
         metrics.psnr(pred, truth, np.zeros((50, 40), bool))
+
+
+def test_orders_fitted_together_match_each_fitted_alone():
+    values = lobes(12)
+    mask = np.stack([UPPER if v % 3 else ~UPPER for v in range(12)])
+    mask[5, ::3] = False
+    together = fit.fit_sh_orders(values, mask, DIRS, [2, 6, 9], window="lanczos")
+    for L, model in together.items():
+        alone = fit.fit_sh(values, mask, DIRS, L, window="lanczos").coeffs
+        np.testing.assert_allclose(model.coeffs, alone, rtol=1e-5, atol=1e-6 * np.abs(alone).max())
+
+
+def test_orders_beyond_a_groups_directions_get_their_own_ridge():
+    few = directions.fibonacci_sphere(30)
+    values = lobes(2)[:, ::20][:, :30]
+    together = fit.fit_sh_orders(values, np.ones((2, 30), bool), few, [3, 6])
+    assert together[3].warnings == [] and "L=6" in together[6].warnings[0]
+    np.testing.assert_allclose(together[6].coeffs,
+                               fit.fit_sh(values, np.ones((2, 30), bool), few, 6).coeffs,
+                               rtol=1e-5, atol=1e-7)

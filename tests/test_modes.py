@@ -64,3 +64,16 @@ def test_bake_without_heldout_is_refused():
     bake.heldout = None
     with pytest.raises(ValueError, match="held-out"):
         modes.fit_all("sh9", bake)
+
+
+def test_pca_base_order_in_the_spec_and_shared_fits():
+    assert modes.parse_modes("pca8x4sh100") == ["pca8x4sh100"]
+    with pytest.raises(ValueError, match="square"):
+        modes.parse_modes("pca8x4sh99")
+    assert modes.sh_orders_needed(["sh49", "pca8x4sh100", "pca8", "interp"]) == {6, 9, 19}
+    bake = _synthetic_bake()
+    fitted = dict((row["spec"], model) for model, row in
+                  modes.fit_all(["pca4x4sh100", "pca6x4sh100", "sh16"], bake))
+    assert fitted["pca4x4sh100"].means.shape[2] == 100
+    # same base and cluster count: the same k-means clusters
+    np.testing.assert_array_equal(fitted["pca4x4sh100"].labels, fitted["pca6x4sh100"].labels)

@@ -139,3 +139,18 @@ def test_cpca_refinement_never_increases_the_coefficient_error():
     refined = pca.fit_pca(None, None, None, 2, 4, sh_model=high, refinements=3)
     assert total_error(refined) < total_error(plain)
     assert not np.array_equal(refined.labels, plain.labels)
+
+
+def test_shared_preparation_is_reused_and_tied_to_its_model():
+    values = low_rank_sharp(40, DIRS)
+    high = fit.fit_sh(values, np.ones(values.shape[:2], bool), DIRS, 6)
+    shared = {}
+    first = pca.fit_pca(None, None, None, 2, 3, sh_model=high, shared=shared)
+    x = shared["x"]
+    again = pca.fit_pca(None, None, None, 2, 3, sh_model=high, shared=shared)
+    assert shared["x"] is x
+    np.testing.assert_array_equal(first.labels, again.labels)
+    np.testing.assert_allclose(again.weights, pca.fit_pca(None, None, None, 2, 3,
+                                                          sh_model=high).weights)
+    with pytest.raises(ValueError, match="another SH model"):
+        pca.fit_pca(None, None, None, 2, 3, sh_model=models.SHModel(high.coeffs), shared=shared)
