@@ -29,6 +29,7 @@ Three ways the colour gets made:
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
@@ -45,6 +46,11 @@ MODIFIER = "PVRT Native"
 #: bench_live.py "native_gn"): 6 ms per evaluation at 49, 15 ms at 100, 44 ms at 196 (2.6 s
 #: to build), 124 ms at 400 (27 s to build: not offered).
 NATIVE_MAX_K = 196
+#: Recolours of models with fewer stored values than this run BLAS on one thread. Measured on
+#: 2 cores with a bake running beside it: 49 coefficients x 38,750 vertices x RGBA took 2.8 ms
+#: on OpenBLAS's two threads (waiting for a busy core) and 0.95 ms on one; from about 16 M
+#: values (400 coefficients x 10k vertices) two threads win again.
+ONE_THREAD_WORK = 16_000_000
 MIN_INTERVAL = 1.0 / 100.0
 MAX_INTERVAL = 0.5
 BACKOFF = 1.5
@@ -54,6 +60,7 @@ _recolourers: dict[tuple[int, str], recolour.Recolourer] = {}
 _positions: dict[int, tuple[tuple, np.ndarray]] = {}  # uid -> (matrix key, (V, 3))
 _watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0}
 _stats: dict[int, dict] = {}                      # uid -> {"times": [...], "ms": float}
+_blas = {}                                        # "controller": threadpoolctl's, or None
 
 
 # ------------------------------------------------------------------------- models
@@ -275,11 +282,35 @@ def world_positions(obj) -> np.ndarray:
     return pos
 
 
+def _stored_values(model) -> int:
+    return sum(int(np.size(getattr(model, a))) for a in ("coeffs", "means", "bases", "weights")
+               if getattr(model, a, None) is not None)
+
+
+def _blas_threads(work: int):
+    """Context: BLAS on one thread when ``work`` (values multiplied) is small."""
+    if work >= ONE_THREAD_WORK:
+        return contextlib.nullcontext()
+    if "controller" not in _blas:
+        try:
+            from threadpoolctl import ThreadpoolController
+
+            _blas["controller"] = ThreadpoolController()
+        except ImportError:  # pragma: no cover - bundled with the extension
+            _blas["controller"] = None
+    controller = _blas["controller"]
+    if controller is None:
+        return contextlib.nullcontext()
+    return controller.limit(limits=1, user_api="blas")
+
+
 def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
                        update: str = "update") -> np.ndarray:
     """Recolour ``obj`` for ``dirs`` (3,) or (V, 3); returns the colours written."""
     t0 = time.perf_counter()
-    colours = recolourer(obj, name).colours(dirs)
+    rec = recolourer(obj, name)
+    with _blas_threads(_stored_values(rec.model)):
+        colours = rec.colours(dirs)
     write_colours(obj, colours, update)
     _note(obj, time.perf_counter() - t0)
     return colours

@@ -16,7 +16,7 @@ for the duration of this test and enabled again afterwards (same module objects,
 ``pvrt`` aliases stay valid).
 
 Time here: about 6 s with the wheels in ``wheels/``; with an empty ``wheels/`` the download of
-the 16 linux wheels (about 120 MB) adds about 10 s.
+the 17 linux wheels (about 120 MB) adds about 10 s.
 """
 
 import importlib
@@ -46,7 +46,7 @@ site = sys.argv[1]
 sys.path.insert(0, site)
 mods = ["skimage", "skimage.measure", "scipy.ndimage", "imageio", "tifffile", "networkx",
         "lazy_loader", "PIL.Image", "packaging.version", "nibabel", "pydicom", "nrrd",
-        "typing_extensions", "importlib_resources"]
+        "typing_extensions", "importlib_resources", "threadpoolctl"]
 out = {m: importlib.import_module(m).__file__ for m in mods}
 import numpy as np, skimage.measure
 v, f, _n, _x = skimage.measure.marching_cubes(np.pad(np.ones((4, 4, 4)), 2), 0.5)

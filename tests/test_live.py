@@ -71,6 +71,28 @@ def test_recolour_for_a_direction_equals_the_model():
     assert obj.data.materials[0].name.startswith(display.DISPLAY_MATERIAL)
 
 
+def test_small_recolours_run_blas_on_one_thread(monkeypatch):
+    from threadpoolctl import threadpool_info
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    obj = _surface()
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 49))
+    assert live.set_model(obj, "sh49")
+    seen = []
+    colours = recolour.Recolourer.colours
+    monkeypatch.setattr(recolour.Recolourer, "colours",
+                        lambda self, d: seen.append(blas_threads()) or colours(self, d))
+    before = blas_threads()
+    live.recolour_direction(obj, recolour.normalize([0.2, -0.7, 0.4]))
+    assert seen[-1] and all(n == 1 for n in seen[-1])
+    assert blas_threads() == before                      # restored afterwards
+    monkeypatch.setattr(live, "ONE_THREAD_WORK", 0)      # large models keep every thread
+    live.recolour_direction(obj, recolour.normalize([0.2, -0.7, 0.4]))
+    assert seen[-1] == before
+
+
 def test_perspective_gives_per_vertex_directions():
     obj = _surface()
     model = _sh_model(len(obj.data.vertices), 16, seed=1)

@@ -68,7 +68,7 @@ STAGING_ROOT = ROOT / "build" / "extension"
 
 # What the extension imports at run time beyond Blender's bundled modules. Their dependencies
 # are found from the wheels' metadata.
-RUNTIME_ROOTS = ["scikit-image", "nibabel", "pydicom", "pynrrd"]
+RUNTIME_ROOTS = ["scikit-image", "nibabel", "pydicom", "pynrrd", "threadpoolctl"]
 # Blender bundles these; bundling another copy would shadow Blender's own (and bpy pins numpy).
 BUNDLED_BY_BLENDER = {"numpy"}
 
