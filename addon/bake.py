@@ -12,6 +12,8 @@ Two methods, one cache format (:mod:`.bake_cache`):
 
 Renders happen in a private scene that holds only the volume (the surface mesh is not in it),
 with a black world, transparent film, Standard view transform and 32-bit float EXR output.
+Materials are shaded with SVM in both methods (the OSL camera does not need OSL shading), as
+in the renders the user compares with.
 Every chunk has its own Cycles seed derived from ``seed``, so that a resumed bake gives the
 same numbers as an uninterrupted one.
 """
