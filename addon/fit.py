@@ -275,6 +275,99 @@ def _solve_group(values, idx, row, basis, normal, lam, ks, out):
             out[k][ci] = coef.T.reshape(len(ci), c, k)
 
 
+def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAULT_RIDGE):
+    """The E step of fitting a model to order-``L`` coefficients on baked directions only.
+
+    For a vertex with ridge fit ``x`` (:func:`fit_sh`) and a model's estimate ``x_hat``, the
+    SH fit of the baked values where baked and of ``x_hat``'s function everywhere else is
+    ``x_hat + A^-1 A_g (x - x_hat)``, with ``A_g = w B_g^T B_g + lam I`` the normal matrix of
+    the vertex's mask and ``A`` that of all directions. Alternating it with the model's fit
+    (expectation-maximisation) makes the model fit the baked directions and ignore the ridge's
+    extrapolation to directions the vertex never faces.
+
+    Parameters
+    ----------
+    mask : (V, D) bool; dirs : (D, 3); L, ridge : those of the fit of ``x``
+
+    Returns
+    -------
+    function ``complete(x, x_hat) -> (V, C, K) float32`` of two (V, C, K) arrays
+    """
+    mask = np.asarray(mask, dtype=bool)
+    basis = sh.sh_basis(dirs, L)
+    k = basis.shape[1]
+    w = 4.0 * np.pi / len(basis)
+    full_inv = np.linalg.inv(w * (basis.T @ basis) + ridge * np.eye(k)).astype(np.float32)
+    rows, inverse = mask_groups(mask)
+    members = np.split(np.argsort(inverse, kind="stable"),
+                       np.cumsum(np.bincount(inverse, minlength=len(rows)))[:-1])
+
+    normals: list = []  # float32 normal matrix of each baked group, built on first use
+
+    def complete(x, x_hat):
+        shape = np.shape(x)
+        r = (np.asarray(x, np.float32) - np.asarray(x_hat, np.float32)).reshape(-1, k)
+        out = max(ridge, UNDERDETERMINED_RIDGE) * r  # vertices with no baked direction
+        if not normals:
+            for g, gram in _group_grams(basis, rows):
+                lam = max(ridge, UNDERDETERMINED_RIDGE) if rows[g].sum() < k else ridge
+                normals.append((g, (w * gram + lam * np.eye(k)).astype(np.float32)))
+        for g, normal in normals:
+            idx = (shape[1] * members[g][:, None] + np.arange(shape[1])).ravel()
+            out[idx] = r[idx] @ normal
+        return np.asarray(x_hat, np.float32) + (out @ full_inv).reshape(shape)
+
+    return complete
+
+
+def noise_variance(model, values, mask, dirs, heldout_values, heldout_mask, heldout_dirs,
+                   noise_ratio: float, ridge: float = DEFAULT_RIDGE) -> float:
+    """Variance of the bake's noise per RGB sample, from a fit's training and held-out errors.
+
+    For the ridge fit ``f = H y`` of samples ``y = s + noise`` the mean squared residual at
+    the baked directions is ``bias + sigma^2 (n - 2 tr H + tr H^2) / n`` and the mean squared
+    error at held-out directions ``bias + sigma^2 |h_d|^2 + noise_ratio sigma^2`` (``h_d`` the
+    fit's weights at ``d``, the held-out truth baked with ``1 / noise_ratio`` times the
+    samples). With the directions near-uniform the bias is the same at both, so their
+    difference gives ``sigma^2``.
+
+    Parameters
+    ----------
+    model : SHModel fitted by :func:`fit_sh` with ``ridge`` to ``values, mask, dirs``
+    heldout_values, heldout_mask, heldout_dirs : the held-out part (V, H, C), (V, H), (H, 3)
+    noise_ratio : held-out noise variance over the bake's (samples / held-out samples)
+
+    Returns
+    -------
+    float, sigma^2 (mean over the baked RGB entries)
+    """
+    mask = check_samples(values, mask, dirs)
+    basis, held_basis = sh.sh_basis(dirs, model.order), sh.sh_basis(heldout_dirs, model.order)
+    k, w = basis.shape[1], 4.0 * np.pi / len(dirs)
+    rows, inverse = mask_groups(mask)
+    train_sq = train_n = held_sq = held_n = factor_train = factor_held = 0.0
+    for g, gram in _group_grams(basis, rows):
+        idx = np.flatnonzero(inverse == g)
+        n = rows[g].sum()
+        lam = max(ridge, UNDERDETERMINED_RIDGE) if n < k else ridge
+        a_inv = np.linalg.inv(w * gram + lam * np.eye(k))
+        hn = a_inv @ (w * gram)
+        lev = (n - 2 * np.trace(hn) + np.sum(hn * hn.T)) / n
+        p = held_basis @ a_inv
+        h2 = w * w * np.einsum("dk,kj,dj->d", p, gram, p)
+        fitted = np.einsum("vck,dk->vdc", model.coeffs[idx], basis[rows[g]])[..., :3]
+        r2 = ((values[idx][:, rows[g], :3] - fitted) ** 2).sum()
+        hm = heldout_mask[idx]
+        e2 = ((np.einsum("vck,dk->vdc", model.coeffs[idx], held_basis)[..., :3]
+               - heldout_values[idx][..., :3]) ** 2)[hm].sum()
+        train_sq, train_n = train_sq + r2, train_n + 3 * len(idx) * n
+        held_sq, held_n = held_sq + e2, held_n + 3 * hm.sum()
+        factor_train += lev * 3 * len(idx) * n
+        factor_held += 3 * (hm * h2).sum()
+    factor = factor_train / train_n - factor_held / held_n - noise_ratio
+    return float((train_sq / train_n - held_sq / held_n) / factor)
+
+
 def heldout_psnr(model, heldout_values: np.ndarray, heldout_mask: np.ndarray,
                  heldout_dirs: np.ndarray) -> float:
     """:func:`metrics.psnr` of ``model`` against held-out samples (V, H, C) / (V, H)."""

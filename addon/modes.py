@@ -26,6 +26,9 @@ import numpy as np
 from . import fit, metrics, models, sh
 
 DEFAULT_CLUSTERS = 16
+#: Rounds of fitting the PCA to the baked directions only (``pca.fit_pca``'s ``em_rounds``):
+#: on the Neghip bake one round gained 1.1 dB at pca260x16sh900, three 1.7 dB.
+PCA_EM_ROUNDS = 1
 _SPEC = re.compile(r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp)$")
 
 
@@ -65,9 +68,12 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
 
         L = _pca_order(m)
         clusters = int(m.group(4) or DEFAULT_CLUSTERS)
+        shared = sh_cache.setdefault(("pca", L), {})
+        if "complete" not in shared:
+            shared["complete"] = fit.completion(bake.mask, bake.directions, L)
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
-                           sh_model=_sh(bake, L, sh_cache),
-                           shared=sh_cache.setdefault(("pca", L), {}))
+                           sh_model=_sh(bake, L, sh_cache), shared=shared,
+                           complete=shared["complete"], em_rounds=PCA_EM_ROUNDS)
     from . import interp
 
     fill = None if bake.mask.all() else _sh(bake, interp.DEFAULT_FILL_ORDER, sh_cache)

@@ -212,8 +212,8 @@ def reconstruction_errors(x: np.ndarray, means: np.ndarray, bases: np.ndarray) -
 
 def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
             L: int = DEFAULT_SH_ORDER, ridge: float = fit.DEFAULT_RIDGE, seed: int = 0,
-            sh_model=None, refinements: int = REFINEMENTS, shared: dict | None = None
-            ) -> PCAModel:
+            sh_model=None, refinements: int = REFINEMENTS, shared: dict | None = None,
+            complete=None, em_rounds: int = 0) -> PCAModel:
     """Clustered PCA of baked radiance with budget ``pca(n_components, n_clusters)``.
 
     k-means gives the clusters; then, as in Sloan et al. 2003, each of up to
@@ -233,6 +233,9 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     shared : optional dict the caller keeps across fits of the same ``sh_model``: the
         coefficient matrix, the k-means features and the k-means labels of each cluster
         count are computed once and reused (ValueError if it belongs to another model)
+    complete, em_rounds : ``fit.completion`` of the bake the SH model was fitted to, and
+        how many rounds of re-fitting the clusters' PCA to the coefficients it completes
+        (so that the error counted is on the baked directions only; 0: none)
 
     Returns
     -------
@@ -249,6 +252,12 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         shared["labels", n_clusters, seed] = kmeans(shared["features"], n_clusters, seed)
     labels = shared["labels", n_clusters, seed]
     means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
+    target = x
+    for _ in range(em_rounds if complete is not None else 0):
+        target = complete(x.reshape(v, c, k), _reconstruct(target, labels, means, bases)
+                          .reshape(v, c, k)).reshape(v, c * k).astype(np.float64)
+        means, bases = cluster_pca(target, labels, n_clusters, n_components, seed)
+    x = target
     for _ in range(refinements):
         err = reconstruction_errors(x, means, bases)
         new = _refill_empty(err.argmin(axis=1), err, n_clusters)
@@ -262,6 +271,15 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         weights[idx] = (x[idx] - means[q]) @ bases[q].T
     return PCAModel(weights, labels, means.reshape(n_clusters, c, k),
                     bases.reshape(n_clusters, n_components, c, k))
+
+
+def _reconstruct(x, labels, means, bases):
+    """Every row of ``x`` projected on its cluster's mean and basis."""
+    out = np.empty_like(x)
+    for q in range(len(means)):
+        idx = np.flatnonzero(labels == q)
+        out[idx] = means[q] + ((x[idx] - means[q]) @ bases[q].T) @ bases[q]
+    return out
 
 
 def _shared_for(sh_model, shared: dict, seed: int) -> dict:

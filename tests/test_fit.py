@@ -17,12 +17,12 @@ def band_limited(n_vertices, L, channels=4, seed=0):
     return coeffs, np.einsum("vck,dk->vdc", coeffs, sh.sh_basis(DIRS, L))
 
 
-def lobes(n_vertices, sharpness=8.0, seed=0):
+def lobes(n_vertices, sharpness=8.0, seed=0, dirs=DIRS):
     """Smooth positive radiance: a few Gaussian lobes per vertex, RGB + alpha 1, (V, D, 4)."""
     rng = np.random.default_rng(seed)
     c = rng.normal(size=(n_vertices, 4, 3))
     c /= np.linalg.norm(c, axis=2, keepdims=True)
-    rgb = np.exp(sharpness * (np.einsum("vjx,dx->vdj", c, DIRS) - 1))[..., :3]
+    rgb = np.exp(sharpness * (np.einsum("vjx,dx->vdj", c, dirs) - 1))[..., :3]
     return np.concatenate([rgb, np.ones(rgb.shape[:2] + (1,))], axis=2)
 
 
@@ -289,3 +289,30 @@ def test_orders_beyond_a_groups_directions_get_their_own_ridge():
     np.testing.assert_allclose(together[6].coeffs,
                                fit.fit_sh(values, np.ones((2, 30), bool), few, 6).coeffs,
                                rtol=1e-5, atol=1e-7)
+
+
+def test_completion_is_the_fit_of_baked_values_filled_by_the_estimate():
+    values = lobes(6)
+    mask = np.stack([UPPER if v % 2 else ~UPPER for v in range(6)])
+    x = fit.fit_sh(values, mask, DIRS, 5).coeffs
+    x_hat = x + np.random.default_rng(1).normal(scale=0.1, size=x.shape)
+    filled = np.where(mask[..., None], values, models.SHModel(x_hat).evaluate_set(DIRS))
+    direct = fit.fit_sh(filled, np.ones_like(mask), DIRS, 5).coeffs
+    np.testing.assert_allclose(fit.completion(mask, DIRS, 5)(x, x_hat), direct,
+                               rtol=1e-4, atol=1e-4 * np.abs(direct).max())
+
+
+def test_noise_variance_is_recovered_from_training_and_heldout_errors():
+    rng = np.random.default_rng(3)
+    held_dirs = directions.heldout_directions(200)
+    signal = lobes(40, sharpness=3.0)
+    truth_held = lobes(40, sharpness=3.0, dirs=held_dirs)
+    mask = np.stack([UPPER if v % 2 else ~UPPER for v in range(40)])
+    hmask = np.stack([held_dirs[:, 2] > 0 if v % 2 else held_dirs[:, 2] <= 0
+                      for v in range(40)])
+    sigma = 0.05
+    noisy = signal + rng.normal(scale=sigma, size=signal.shape)
+    held = truth_held + rng.normal(scale=sigma / 4, size=truth_held.shape)
+    model = fit.fit_sh(noisy, mask, DIRS, 8)
+    est = fit.noise_variance(model, noisy, mask, DIRS, held, hmask, held_dirs, 1 / 16)
+    assert abs(est / sigma ** 2 - 1) < 0.15

@@ -154,3 +154,18 @@ def test_shared_preparation_is_reused_and_tied_to_its_model():
                                                           sh_model=high).weights)
     with pytest.raises(ValueError, match="another SH model"):
         pca.fit_pca(None, None, None, 2, 3, sh_model=models.SHModel(high.coeffs), shared=shared)
+
+
+def test_em_rounds_fit_the_baked_directions_better():
+    values = low_rank_sharp(80, DIRS, seed=3)
+    normals = np.random.default_rng(4).normal(size=(80, 3))
+    mask = directions.faced_mask(normals / np.linalg.norm(normals, axis=1, keepdims=True), DIRS)
+    high = fit.fit_sh(values, mask, DIRS, 8)
+    complete = fit.completion(mask, DIRS, 8)
+
+    def baked_error(model):
+        return ((model.evaluate_set(DIRS) - values)[mask] ** 2).sum()
+
+    plain = pca.fit_pca(None, None, None, 2, 2, sh_model=high)
+    em = pca.fit_pca(None, None, None, 2, 2, sh_model=high, complete=complete, em_rounds=3)
+    assert baked_error(em) < 0.9 * baked_error(plain)
