@@ -4,8 +4,14 @@
   16-bit loss and fit seconds; all modes' total fit time;
 - clustered PCA against SH at the paper's 294 B and 2.4 KB per vertex budgets (16-bit
   storage, the best of each family that fits the budget);
-- the interpolated mode beside what the direction spacing and bake noise allow: the same
-  interpolation of a noise-free band-limited signal (spacing) and the bake's noise floor.
+- the interpolated mode beside what the direction spacing and bake noise allow: the error of
+  interpolating the samples of a sharp, nearly noise-free estimate of the signal (the best
+  2.4 KB clustered PCA) at the held-out directions (spacing), plus the bake's noise carried by
+  the interpolation weights (``sigma^2 sum w^2``), plus the held-out truth's own noise
+  (``sigma^2 samples / held-out samples``), ``sigma^2`` the nugget of the samples' variogram
+  over the triangulation's edges (``interp.nugget_variance``; the estimate from the order-19
+  SH fit's training and held-out errors, ``fit.noise_variance``, is printed beside it);
+- the fit time of all these modes and of the main job's default modes.
 
     make bench-fit        (the first run bakes Neghip, about 10-15 minutes on 2 cores)
 """
@@ -23,11 +29,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from neghip_bake import neghip_bake  # noqa: E402
 
-from pvrt.addon import interp, metrics, modes, sh  # noqa: E402
+from pvrt.addon import fit, interp, main_job, metrics, modes  # noqa: E402
 
 SH_CANDIDATES = ["sh9", "sh16", "sh25", "sh36", "sh49", "sh100", "sh196", "sh289", "sh400"]
-PCA_CANDIDATES = ["pca16x16", "pca32x16", "pca48x16", "pca64x16", "pca48x32", "pca96x32",
-                  "pca256x32", "pca384x16"]
+PCA_CANDIDATES = ["pca16x16", "pca32x16", "pca48x16", "pca64x16", "pca48x32",
+                  "pca260x16sh900"]
 BUDGETS = {"294B": 294, "2.4KB": 2400}
 
 
@@ -37,19 +43,38 @@ def best_under(rows, family, budget):
     return max(fits, key=lambda r: r["psnr_16bit"]) if fits else None
 
 
-def interp_ceiling(bake) -> float:
-    """PSNR of interpolating the order-19 SH fit of the bake, sampled at the bake's
-    directions, against the same fit at the held-out directions: the spacing's limit."""
-    fit = modes.fit_mode("sh400", bake)
-    truth_h = fit.evaluate_set(bake.heldout.directions)
-    samples = fit.evaluate_set(bake.directions)
+def interp_limit(bake, signal, sh_model) -> dict:
+    """What the direction spacing and the bake's noise allow the interpolated mode (MSE terms
+    over the faced held-out RGB entries, and the PSNR of their sum)."""
+    h = bake.heldout
+    truth = h.values
+    samples = signal.evaluate_set(bake.directions)
+    at_held = signal.evaluate_set(h.directions)
     model = interp.InterpModel(samples, bake.directions)
-    return metrics.psnr(model.evaluate_set(bake.heldout.directions), truth_h,
-                        bake.heldout.mask)
+    spacing = float(np.mean((model.evaluate_set(h.directions) - at_held)[h.mask][:, :3] ** 2))
+    sigma2 = interp.nugget_variance(bake.values, bake.mask, bake.directions)
+    from_fit = fit.noise_variance(sh_model, bake.values, bake.mask, bake.directions, truth,
+                                  h.mask, h.directions, bake.samples / h.samples)
+    _, w = model.grid.locate(h.directions)
+    carried = float(np.mean(np.broadcast_to((w ** 2).sum(axis=1), h.mask.shape)[h.mask]))
+    terms = {"spacing_mse": spacing, "bake_noise_variance": sigma2,
+             "interpolated_noise_mse": sigma2 * carried,
+             "heldout_noise_mse": sigma2 * bake.samples / h.samples,
+             "bake_noise_variance_from_sh400_fit": from_fit}
+    peak = float(np.percentile(truth[h.mask][:, :3], metrics.PEAK_PERCENTILE))
+    total = terms["spacing_mse"] + terms["interpolated_noise_mse"] + terms["heldout_noise_mse"]
+    terms.update(limit_psnr=20 * np.log10(peak / np.sqrt(total)),
+                 spacing_only_psnr=20 * np.log10(peak / np.sqrt(spacing)))
+    return terms
 
 
 def main():
     path, bake_figures, bake = neghip_bake()
+    bake.values  # built once, outside the timings
+    started = time.perf_counter()
+    default = modes.fit_all(main_job.DEFAULT_MODES, bake)
+    default_seconds = time.perf_counter() - started
+    del default
     started = time.perf_counter()
     fitted = modes.fit_all(SH_CANDIDATES + PCA_CANDIDATES + ["interp"], bake)
     total = time.perf_counter() - started
@@ -63,15 +88,21 @@ def main():
                                                           "psnr_16bit")},
                           "pca_gain_db": (p["psnr_16bit"] - s["psnr_16bit"]) if s and p else None}
     interp_row = next(r for r in rows if r["spec"] == "interp")
+    by_spec = {row["spec"]: model for model, row in fitted}
+    limit = interp_limit(bake, by_spec[budgets["2.4KB"]["pca"]["spec"]], by_spec["sh400"])
+    limit["psnr"] = interp_row["psnr"]
+    limit["below_limit_db"] = limit["limit_psnr"] - interp_row["psnr"]
     out = {
         "benchmark": "fit", "volume": "neghip", "vertices": int(bake.mask.shape[0]),
         "directions": int(bake.mask.shape[1]), "samples": bake.samples,
         "heldout_directions": len(bake.heldout.directions),
         "heldout_samples": bake.heldout.samples,
         "fit_seconds_all_modes": round(total, 2),
+        "fit_seconds_default_modes": round(default_seconds, 2),
+        "default_modes": main_job.DEFAULT_MODES,
         "max_16bit_loss_db": max(r["psnr"] - r["psnr_16bit"] for r in rows),
         "budgets": budgets,
-        "interp": {"psnr": interp_row["psnr"], "spacing_limit_psnr": interp_ceiling(bake)},
+        "interp": limit,
         "modes": [{k: r[k] for k in ("spec", "coefficients", "bytes_per_vertex",
                                      "bytes_per_vertex_16bit", "bytes_per_vertex_8bit", "psnr",
                                      "psnr_16bit", "psnr_8bit", "alpha_rmse", "fit_seconds")}
