@@ -149,7 +149,8 @@ def write_report(out_dir, data: dict) -> Path:
 
 
 def _table_scaling(scaling) -> str:
-    keys = [k for k in ("size", "vertices", "bake_s", "fit_s", "recolour_s") if k in scaling[0]]
+    keys = [k for k in ("size", "vertices", "rays", "bake_s", "rays_per_s", "step_rate",
+                        "step_error_psnr", "fit_s", "recolour_s") if k in scaling[0]]
     head = "".join(f"<th>{k}</th>" for k in keys)
     rows = "".join("<tr>" + "".join(f"<td>{_cell(s.get(k))}</td>" for k in keys) + "</tr>"
                    for s in scaling)
