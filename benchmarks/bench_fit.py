@@ -8,9 +8,12 @@
   interpolating the samples of a sharp, nearly noise-free estimate of the signal (the best
   2.4 KB clustered PCA) at the held-out directions (spacing), plus the bake's noise carried by
   the interpolation weights (``sigma^2 sum w^2``), plus the held-out truth's own noise
-  (``sigma^2 samples / held-out samples``), ``sigma^2`` the nugget of the samples' variogram
-  over the triangulation's edges (``interp.nugget_variance``; the estimate from the order-19
-  SH fit's training and held-out errors, ``fit.noise_variance``, is printed beside it);
+  (``sigma^2 samples / held-out samples``), ``sigma^2`` measured: the same rays of
+  ``NOISE_VERTICES`` random vertices baked again with another seed, half the mean squared
+  difference (cached beside the bake). Two estimates from the data alone are printed beside
+  it: the nugget of the samples' variogram over the triangulation's edges
+  (``interp.nugget_variance``) and the order-19 SH fit's training and held-out errors
+  (``fit.noise_variance``);
 - the fit time of all these modes and of the main job's default modes.
 
     make bench-fit        (the first run bakes Neghip, about 10-15 minutes on 2 cores)
@@ -35,6 +38,7 @@ SH_CANDIDATES = ["sh9", "sh16", "sh25", "sh36", "sh49", "sh100", "sh196", "sh289
 PCA_CANDIDATES = ["pca16x16", "pca32x16", "pca48x16", "pca64x16", "pca48x32",
                   "pca260x16sh900"]
 BUDGETS = {"294B": 294, "2.4KB": 2400}
+NOISE_VERTICES = 1500
 
 
 def best_under(rows, family, budget):
@@ -43,7 +47,22 @@ def best_under(rows, family, budget):
     return max(fits, key=lambda r: r["psnr_16bit"]) if fits else None
 
 
-def interp_limit(bake, signal, sh_model) -> dict:
+def measured_noise_variance(path: Path, bake, n: int = NOISE_VERTICES) -> float:
+    """Per-sample noise variance of the bake (RGB): ``n`` vertices' rays baked again with
+    another seed, half the mean squared difference over the baked entries."""
+    from pvrt.addon import bake as bake_mod, pipeline, scene
+
+    idx = np.sort(np.random.default_rng(5).choice(bake.mask.shape[0], n, replace=False))
+    again = bake_mod.bake(scene.find_object("surface"), scene.find_object("volume"),
+                          bake.directions, bake.samples, vertices=idx, seed=bake.seed + 1,
+                          cache_dir=pipeline.cache_dir_for(path) / "noise_seed",
+                          resume=True, log=lambda _m: None)
+    m = again.mask[idx]
+    diff = bake.values[idx][m][:, :3] - again.values[idx][m][:, :3]
+    return float(np.mean(diff.astype(np.float64) ** 2) / 2)
+
+
+def interp_limit(bake, signal, sh_model, sigma2: float) -> dict:
     """What the direction spacing and the bake's noise allow the interpolated mode (MSE terms
     over the faced held-out RGB entries, and the PSNR of their sum)."""
     h = bake.heldout
@@ -52,7 +71,7 @@ def interp_limit(bake, signal, sh_model) -> dict:
     at_held = signal.evaluate_set(h.directions)
     model = interp.InterpModel(samples, bake.directions)
     spacing = float(np.mean((model.evaluate_set(h.directions) - at_held)[h.mask][:, :3] ** 2))
-    sigma2 = interp.nugget_variance(bake.values, bake.mask, bake.directions)
+    nugget = interp.nugget_variance(bake.values, bake.mask, bake.directions)
     from_fit = fit.noise_variance(sh_model, bake.values, bake.mask, bake.directions, truth,
                                   h.mask, h.directions, bake.samples / h.samples)
     _, w = model.grid.locate(h.directions)
@@ -60,6 +79,7 @@ def interp_limit(bake, signal, sh_model) -> dict:
     terms = {"spacing_mse": spacing, "bake_noise_variance": sigma2,
              "interpolated_noise_mse": sigma2 * carried,
              "heldout_noise_mse": sigma2 * bake.samples / h.samples,
+             "bake_noise_variance_from_variogram": nugget,
              "bake_noise_variance_from_sh400_fit": from_fit}
     peak = float(np.percentile(truth[h.mask][:, :3], metrics.PEAK_PERCENTILE))
     total = terms["spacing_mse"] + terms["interpolated_noise_mse"] + terms["heldout_noise_mse"]
@@ -89,7 +109,8 @@ def main():
                           "pca_gain_db": (p["psnr_16bit"] - s["psnr_16bit"]) if s and p else None}
     interp_row = next(r for r in rows if r["spec"] == "interp")
     by_spec = {row["spec"]: model for model, row in fitted}
-    limit = interp_limit(bake, by_spec[budgets["2.4KB"]["pca"]["spec"]], by_spec["sh400"])
+    limit = interp_limit(bake, by_spec[budgets["2.4KB"]["pca"]["spec"]], by_spec["sh400"],
+                         measured_noise_variance(path, bake))
     limit["psnr"] = interp_row["psnr"]
     limit["below_limit_db"] = limit["limit_psnr"] - interp_row["psnr"]
     out = {
