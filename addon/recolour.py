@@ -20,7 +20,8 @@ less time:
   vertex is a weighted sum of three stored samples.
 - PCA, per-vertex directions: per-vertex SH coefficients are rebuilt from the clusters once
   (cached, ``V*C*K`` floats), then the SH per-vertex path.
-- SH per-vertex basis: :func:`sh_basis_rows`, float32, in place, (K, V).
+- SH per-vertex basis: :func:`sh_basis_rows`, float32, in place, (K, V); the basis of one
+  direction: :func:`sh_basis_one`, Python floats (no numpy call per band).
 - Anything else (and interpolated with per-vertex directions) calls ``model.evaluate``.
 
 Directions (ARCHITECTURE.md) point from the surface towards the viewer, world space:
@@ -28,6 +29,9 @@ perspective ``d_v = normalize(eye - p_v)``, orthographic ``d = `` the view's bac
 """
 
 from __future__ import annotations
+
+import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -75,6 +79,54 @@ def view_directions(view_matrix: np.ndarray, positions: np.ndarray | None,
 def sh_basis32(dirs: np.ndarray, L: int) -> np.ndarray:
     """``sh.sh_basis`` as float32 (one direction (K,) or per-vertex (V, K))."""
     return sh.sh_basis(dirs, L).astype(np.float32)
+
+
+@lru_cache(maxsize=None)
+def _scalar_constants(L: int) -> tuple:
+    """Per band ``l``: ((a, a*b) per m < l-1, sqrt(2l+1), the sectoral factor)."""
+    bands = []
+    for l in range(L + 1):
+        ab = []
+        for m in range(l - 1):
+            a = math.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
+            b = math.sqrt(((l - 1.0) ** 2 - m * m) / (4.0 * (l - 1.0) ** 2 - 1.0))
+            ab.append((a, a * b))
+        bands.append((tuple(ab), math.sqrt(2.0 * l + 1.0),
+                      math.sqrt((2.0 * l + 1.0) / (2.0 * l)) if l else 1.0))
+    return tuple(bands)
+
+
+def sh_basis_one(d, L: int) -> np.ndarray:
+    """``sh.sh_basis`` of one unit direction as float32 (K,), in Python floats.
+
+    The same recurrences as ``sh.sh_basis``; one recolour needs one basis, and numpy's
+    per-call cost made it the largest fixed cost of a recolour: 9 us against 127 us at L = 6,
+    51 against 413 us at L = 19 (equal within 6e-8 up to L = 29).
+    """
+    x, y, z = float(d[0]), float(d[1]), float(d[2])
+    re, im = [1.0], [0.0]
+    for _ in range(L):
+        r, i = re[-1], im[-1]
+        re.append(x * r - y * i)
+        im.append(x * i + y * r)
+    out = [0.0] * ((L + 1) ** 2)
+    prev2, prev1 = [], []
+    sectoral = 0.5 / math.sqrt(math.pi)
+    s2 = math.sqrt(2.0)
+    for l, (ab, root, sectoral_step) in enumerate(_scalar_constants(L)):
+        cur = [a * z * prev1[m] - a_b * prev2[m] for m, (a, a_b) in enumerate(ab)]
+        if l >= 1:
+            cur.append(z * root * prev1[l - 1])
+            sectoral *= sectoral_step
+        cur.append(sectoral)
+        c = l * l + l
+        out[c] = cur[0]
+        for m in range(1, l + 1):
+            q = cur[m] * s2
+            out[c + m] = q * re[m]
+            out[c - m] = q * im[m]
+        prev2, prev1 = prev1, cur
+    return np.array(out, np.float32)
 
 
 def _recurrence_constants(L):
@@ -177,14 +229,14 @@ class Recolourer:
 
     # ------------------------------------------------------------------ shared direction
     def _sh_one(self, d: np.ndarray) -> np.ndarray:
-        y = sh_basis32(d, self.order)
+        y = sh_basis_one(d, self.order)
         if self._coeffs_t is not None:
             return (y @ self._coeffs_t).reshape(self.n_vertices, self.channels)
         return self.model.coeffs.reshape(-1, self.K) @ y
 
     def _pca_one(self, d: np.ndarray) -> np.ndarray:
         m = self.model
-        y = sh_basis32(d, self.order)
+        y = sh_basis_one(d, self.order)
         means = m.means @ y                      # (Q, C)
         bases = m.bases @ y                      # (Q, M, C)
         ws = self._weights_sorted

@@ -274,6 +274,16 @@ def test_gpu_reference_uses_the_packed_layout():
                                rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("L", [0, 1, 2, 6, 19, 30])
+def test_scalar_basis_of_one_direction_equals_sh_basis(L):
+    rng = np.random.default_rng(L)
+    dirs = recolour.normalize(rng.standard_normal((40, 3)))
+    dirs = np.vstack([dirs, [[0, 0, 1.0], [0, 0, -1.0], [1.0, 0, 0]]])  # poles, equator
+    got = np.stack([recolour.sh_basis_one(d, L) for d in dirs])
+    assert got.dtype == np.float32 and got.shape == (len(dirs), (L + 1) ** 2)
+    np.testing.assert_allclose(got, sh.sh_basis(dirs, L), rtol=0, atol=2e-6)
+
+
 def test_node_basis_matches_numpy_basis():
     """The unrolled Math-node basis (GN) equals sh.sh_basis, through the native group."""
     obj = _surface(subdivisions=1, location=(0, 0, 0), scale=(1, 1, 1))
