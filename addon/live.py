@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+from collections import deque
 
 import bpy
 import numpy as np
@@ -59,8 +60,8 @@ _models: dict[int, dict[str, object]] = {}       # obj.session_uid -> {name: mod
 _recolourers: dict[tuple[int, str], recolour.Recolourer] = {}
 _positions: dict[int, tuple[tuple, np.ndarray]] = {}  # uid -> (matrix key, (V, 3))
 _watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0}
-_stats: dict[int, dict] = {}                      # uid -> {"times": [...], "ms": float}
-_blas = {}                                        # "controller": threadpoolctl's, or None
+_stats: dict[int, dict] = {}                      # uid -> {"times": deque, "ms": float}
+_blas = {}                                        # "libs": threadpoolctl's BLAS controllers
 
 
 # ------------------------------------------------------------------------- models
@@ -291,17 +292,28 @@ def _blas_threads(work: int):
     """Context: BLAS on one thread when ``work`` (values multiplied) is small."""
     if work >= ONE_THREAD_WORK:
         return contextlib.nullcontext()
-    if "controller" not in _blas:
+    if "libs" not in _blas:
         try:
             from threadpoolctl import ThreadpoolController
 
-            _blas["controller"] = ThreadpoolController()
+            _blas["libs"] = ThreadpoolController().select(user_api="blas").lib_controllers
         except ImportError:  # pragma: no cover - bundled with the extension
-            _blas["controller"] = None
-    controller = _blas["controller"]
-    if controller is None:
-        return contextlib.nullcontext()
-    return controller.limit(limits=1, user_api="blas")
+            _blas["libs"] = []
+    return _one_thread(_blas["libs"]) if _blas["libs"] else contextlib.nullcontext()
+
+
+@contextlib.contextmanager
+def _one_thread(libs):
+    # the controllers directly: threadpool_limits() costs about 20 us a call, a recolour of
+    # 2k vertices about 100
+    before = [lib.get_num_threads() for lib in libs]
+    for lib in libs:
+        lib.set_num_threads(1)
+    try:
+        yield
+    finally:
+        for lib, n in zip(libs, before):
+            lib.set_num_threads(n)
 
 
 def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
@@ -336,9 +348,12 @@ def recolour_camera(obj, camera=None, scene=None, name: str | None = None) -> np
 
 
 def _note(obj, seconds: float) -> None:
-    st = _stats.setdefault(_uid(obj), {"times": [], "ms": 0.0})
+    st = _stats.setdefault(_uid(obj), {"times": deque(), "ms": 0.0})
     now = time.perf_counter()
-    st["times"] = [t for t in st["times"] if now - t < 1.0] + [now]
+    times = st["times"]
+    times.append(now)
+    while now - times[0] >= 1.0:  # the last second's only: O(1) per recolour
+        times.popleft()
     st["ms"] = 1e3 * seconds
 
 
