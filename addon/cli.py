@@ -286,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--directions", type=int, default=1000)
     p.add_argument("--samples", type=int, default=1,
                    help="Cycles samples per ray (ray-marched volumes: 1 spp has a noise floor "
-                        "of about 34 dB, above the fit's error)")
+                        "of about 50 dB, far above the fit's error)")
     p.add_argument("--heldout", type=int, default=64, help="held-out directions (0: none)")
     p.add_argument("--heldout-samples", type=int, help="default: 4 x samples, at least 16")
     p.add_argument("--method", choices=["ray", "ortho"], default="ray")
