@@ -14,7 +14,8 @@
   it: the nugget of the samples' variogram over the triangulation's edges
   (``interp.nugget_variance``) and the order-19 SH fit's training and held-out errors
   (``fit.noise_variance``);
-- the fit time of all these modes and of the main job's default modes.
+- the fit time of all these modes (with and without measuring each one's held-out error at
+  float32, 16 and 8 bits) and of the main job's default modes.
 
     make bench-fit        (the first run bakes Neghip, about 10-15 minutes on 2 cores)
 """
@@ -119,6 +120,7 @@ def main():
         "heldout_directions": len(bake.heldout.directions),
         "heldout_samples": bake.heldout.samples,
         "fit_seconds_all_modes": round(total, 2),
+        "fit_seconds_all_modes_fitting_only": round(sum(r["fit_seconds"] for r in rows), 2),
         "fit_seconds_default_modes": round(default_seconds, 2),
         "default_modes": main_job.DEFAULT_MODES,
         "max_16bit_loss_db": max(r["psnr"] - r["psnr_16bit"] for r in rows),
