@@ -283,11 +283,6 @@ def world_positions(obj) -> np.ndarray:
     return pos
 
 
-def _stored_values(model) -> int:
-    return sum(int(np.size(getattr(model, a))) for a in ("coeffs", "means", "bases", "weights")
-               if getattr(model, a, None) is not None)
-
-
 def _blas_threads(work: int):
     """Context: BLAS on one thread when ``work`` (values multiplied) is small."""
     if work >= ONE_THREAD_WORK:
@@ -321,7 +316,7 @@ def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
     """Recolour ``obj`` for ``dirs`` (3,) or (V, 3); returns the colours written."""
     t0 = time.perf_counter()
     rec = recolourer(obj, name)
-    with _blas_threads(_stored_values(rec.model)):
+    with _blas_threads(rec.stored_values):
         colours = rec.colours(dirs)
     write_colours(obj, colours, update)
     _note(obj, time.perf_counter() - t0)

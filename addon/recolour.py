@@ -197,12 +197,16 @@ class Recolourer:
     ----------
     n_vertices : int
     name : the model's name
+    stored_values : int, the model's coefficient, mean, basis and weight values
     """
 
     def __init__(self, model):
         self.model = model
         self.kind = getattr(model, "kind", "")
         self.name = getattr(model, "name", type(model).__name__)
+        self.stored_values = sum(int(np.size(getattr(model, a)))
+                                 for a in ("coeffs", "means", "bases", "weights")
+                                 if getattr(model, a, None) is not None)
         self._coeffs_t = None
         self._pca_coeffs = None
         if self.kind == "sh":
