@@ -1,6 +1,6 @@
 """The isosurface that bounds what the transfer function makes visible (numpy + scikit-image).
 
-Only what a scene needs: specks below a voxel count are dropped, cavities that no ray from
+Only what a scene needs: faint specks below a voxel count are dropped, cavities that no ray from
 outside can reach are filled before extraction, and a vertex budget is met by extracting from
 a resampled volume, which keeps the silhouette. ``refine`` extracts from a finer resampling
 (trilinear, as Cycles samples the grid) for meshes whose colours must follow detail smaller
@@ -16,6 +16,9 @@ from scipy import ndimage
 from skimage import measure
 
 from .volume import Volume
+
+#: Bumped when the same settings extract a different mesh (2: small dense components kept).
+EXTRACTION = 2
 
 
 @dataclass
@@ -40,11 +43,16 @@ class SurfaceError(ValueError):
     """The requested isosurface is empty or cannot be built."""
 
 
-def _keep_reachable(mask: np.ndarray, min_voxels: int) -> tuple[np.ndarray, int, int]:
-    """Drop components under ``min_voxels``, fill enclosed cavities. Returns mask, counts."""
+def _keep_reachable(mask: np.ndarray, min_voxels: int,
+                    core: np.ndarray | None = None) -> tuple[np.ndarray, int, int]:
+    """Drop components under ``min_voxels`` that hold no ``core`` voxel, fill enclosed
+    cavities. Returns mask, counts."""
     labels, n = ndimage.label(mask)
     sizes = np.bincount(labels.ravel())[1:]
-    keep = np.flatnonzero(sizes >= max(min_voxels, 1)) + 1
+    dense = np.zeros(n + 1, bool)
+    if core is not None:
+        dense[np.unique(labels[core & mask])] = True
+    keep = np.flatnonzero((sizes >= max(min_voxels, 1)) | dense[1:]) + 1
     kept = np.isin(labels, keep)
     filled = ndimage.binary_fill_holes(kept)
     return filled, int(n - len(keep)), int(np.count_nonzero(filled & ~kept))
@@ -70,14 +78,18 @@ def _vertex_normals(verts, faces):
 
 
 def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int = 27,
-                       max_vertices: int | None = None, refine: float = 1.0) -> Surface:
+                       keep_level: float | None = None, max_vertices: int | None = None,
+                       refine: float = 1.0) -> Surface:
     """Extract the outer isosurface of ``volume`` at ``iso``, in Blender world coordinates.
 
     Parameters
     ----------
     volume : Volume
     iso : float  level in the volume's units; the visible region is ``data >= iso``
-    min_component_voxels : int  components with fewer visible voxels are dropped
+    min_component_voxels : int  components with fewer visible voxels are dropped, unless
+        one of their voxels reaches ``keep_level``: small but dense is a feature, not noise
+        (Neghip's four densest blobs are 16 voxels each)
+    keep_level : float, optional  in the volume's units; None drops by size alone
     max_vertices : int, optional  decimate to at most this many vertices
     refine : float  >= 1; extract on a grid ``refine`` times finer than the volume's
     """
@@ -88,7 +100,8 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
     if not lo < iso < hi:
         raise SurfaceError(f"iso value {iso:g} lies outside the volume's range ({lo:g}, {hi:g}): "
                            "the isosurface would be empty")
-    mask, specks, cavity_voxels = _keep_reachable(data >= iso, min_component_voxels)
+    core = None if keep_level is None else data >= keep_level
+    mask, specks, cavity_voxels = _keep_reachable(data >= iso, min_component_voxels, core)
     if not mask.any():
         raise SurfaceError(f"no component of at least {min_component_voxels} voxels above {iso:g}")
     # Cavity voxels are raised above iso and speck voxels lowered, so that marching cubes sees

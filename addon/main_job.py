@@ -15,7 +15,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from . import directions as dirs_mod, live, pipeline, render_compare, scene
+from . import directions as dirs_mod, isosurface, live, pipeline, render_compare, scene
 
 DEFAULT_MODES = "sh49,sh100,sh196,sh400,pca16x32,pca49x32,interp"
 
@@ -27,7 +27,9 @@ def _log(message: str):
 
 
 def import_key(source, preset, iso, max_vertices, min_component_voxels, refine=1.0) -> str:
-    key = [str(source), preset, iso, max_vertices, min_component_voxels]
+    """What the import depends on; a file made by an older extraction rule never matches."""
+    key = [str(source), preset, iso, max_vertices, min_component_voxels,
+           f"extraction {isosurface.EXTRACTION}"]
     return json.dumps(key + [float(refine)] if refine != 1.0 else key)
 
 

@@ -67,6 +67,17 @@ class TransferFunction:
                 return self.denormalise(p0)
         raise ValueError(f"transfer function {self.name} is fully transparent")
 
+    def opaque_value(self, fraction: float = 0.5) -> float:
+        """The lowest value whose opacity reaches ``fraction`` of the ramp's peak opacity."""
+        pos = np.array([p for p, _ in self.points])
+        alpha = np.array([c[3] for _, c in self.points])
+        goal = fraction * alpha.max()
+        i = int(np.argmax(alpha >= goal))
+        if i == 0:
+            return self.denormalise(pos[0])
+        t = np.interp(goal, [alpha[i - 1], alpha[i]], [pos[i - 1], pos[i]])
+        return self.denormalise(float(t))
+
     def denormalise(self, t: float) -> float:
         lo, hi = self.domain
         return float(lo + t * (hi - lo))

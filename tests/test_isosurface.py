@@ -61,6 +61,29 @@ def test_enclosed_cavity_and_specks_are_dropped():
     assert kept.stats["vertices"] > clean.stats["vertices"]
 
 
+def test_a_small_dense_component_is_kept_and_a_faint_one_dropped():
+    vol = _sphere(n=40)
+    data = vol.data.copy()
+    data[2:4, 2:4, 2:4] = 60.0  # eight faint voxels: a speck
+    data[34:36, 34:36, 34:36] = 100.0  # eight dense voxels: a feature
+    specks = volume.Volume(data, vol.spacing, vol.affine)
+    clean = isosurface.extract_isosurface(vol, 50.0)
+    by_size = isosurface.extract_isosurface(specks, 50.0, min_component_voxels=27)
+    assert by_size.stats["specks_removed"] == 2
+    assert by_size.stats["vertices"] == clean.stats["vertices"]
+    dense = isosurface.extract_isosurface(specks, 50.0, min_component_voxels=27, keep_level=90.0)
+    assert dense.stats["specks_removed"] == 1
+    kept = dense.vertices[dense.vertices[:, 0] > clean.vertices[:, 0].max()]
+    assert len(kept) == dense.stats["vertices"] - clean.stats["vertices"] > 0
+
+
+def test_opaque_value_is_where_the_ramp_reaches_the_fraction_of_its_peak():
+    tf = transfer.TransferFunction("t", ((0.0, (1, 1, 1, 0.0)), (0.5, (1, 1, 1, 0.2)),
+                                         (1.0, (1, 1, 1, 0.8))), domain=(0.0, 100.0))
+    assert tf.opaque_value(0.5) == pytest.approx(50 + 50 * (0.4 - 0.2) / 0.6)
+    assert tf.opaque_value(0.25) == pytest.approx(50.0)
+
+
 def test_vertex_budget_keeps_the_silhouette():
     vol = _sphere(n=48)
     full = isosurface.extract_isosurface(vol, 50.0)
