@@ -23,7 +23,11 @@ from scipy.spatial import ConvexHull, cKDTree
 from . import fit
 from .models import Model, SHModel, check_dirs
 
-DEFAULT_FILL_ORDER = 6
+#: Order of the SH fill of unbaked entries. A held-out direction at the edge of a vertex's
+#: baked region lies in a triangle with unbaked corners; on the Neghip bake the held-out PSNR
+#: was 40.3 dB filled at order 6 and 41.0 dB at order 19 (the same 41.1 dB either way over
+#: the directions with n . d > 0). Order 19 is SH 400's fit, shared with that mode.
+DEFAULT_FILL_ORDER = 19
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -175,37 +179,3 @@ def fit_interpolated(values, mask, dirs, fill: SHModel | None = None,
             filled = SHModel(fill.coeffs[part]).evaluate_set(dirs)
             samples[part] = np.where(mask[part, :, None], samples[part], filled)
     return InterpModel(samples, dirs)
-
-
-def nugget_variance(values, mask, dirs) -> float:
-    """Noise variance of one baked RGB sample, from the samples alone.
-
-    Half the mean squared difference of the two samples at the ends of each edge of the
-    directions' triangulation (over the vertices that baked both) is the noise variance
-    plus a signal term that grows with the edge's length; a least-squares line in the
-    squared length, extrapolated to length zero, leaves the noise (the "nugget" of a
-    variogram). Clipped at zero.
-
-    Parameters
-    ----------
-    values : (V, D, C) radiance; mask : (V, D) bool, baked entries; dirs : (D, 3)
-
-    Returns
-    -------
-    float, sigma^2 per RGB sample
-    """
-    tri = DirectionGrid(dirs).triangles
-    edges = np.unique(np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [0, 2]]]),
-                              axis=1), axis=0)
-    length2 = ((np.asarray(dirs)[edges[:, 0]] - np.asarray(dirs)[edges[:, 1]]) ** 2).sum(1)
-    semi, count = np.zeros(len(edges)), np.zeros(len(edges))
-    for start in range(0, len(edges), 512):
-        a, b = edges[start:start + 512].T
-        both = mask[:, a] & mask[:, b]
-        diff = (values[:, a, :3].astype(np.float64) - values[:, b, :3]) ** 2
-        semi[start:start + 512] = 0.5 * np.where(both[..., None], diff, 0.0).sum(axis=(0, 2))
-        count[start:start + 512] = 3 * both.sum(axis=0)
-    ok = count > 0
-    design = np.stack([np.ones(ok.sum()), length2[ok]], axis=1) * np.sqrt(count[ok])[:, None]
-    coef = np.linalg.lstsq(design, semi[ok] / np.sqrt(count[ok]), rcond=None)[0]
-    return max(float(coef[0]), 0.0)

@@ -76,7 +76,7 @@ def test_unbaked_entries_are_filled_from_the_sh_fit():
     mask = directions.faced_mask(directions.heldout_directions(6, seed=9), DIRS)
     holes = values.copy()
     holes[~mask] = np.nan
-    sh_fill = fit.fit_sh(holes, mask, DIRS, 6)
+    sh_fill = fit.fit_sh(holes, mask, DIRS, interp.DEFAULT_FILL_ORDER)
     model = interp.fit_interpolated(holes, mask, DIRS, fill=sh_fill)
     np.testing.assert_array_equal(model.samples[mask], values[mask].astype(np.float32))
     np.testing.assert_allclose(model.samples[~mask], sh_fill.evaluate_set(DIRS)[~mask],
@@ -102,16 +102,3 @@ def test_bytes_round_trip_and_quantisation():
     q = model.quantized(16)
     held = directions.heldout_directions(100)
     assert metrics.psnr(q.evaluate_set(held), model.evaluate_set(held)) > 80
-
-
-def test_nugget_variance_recovers_the_noise_of_a_smooth_signal():
-    dirs = directions.fibonacci_sphere(1500)
-    rng = np.random.default_rng(5)
-    centres = rng.normal(size=(30, 3))
-    centres /= np.linalg.norm(centres, axis=1, keepdims=True)
-    smooth = np.exp(4.0 * (centres @ dirs.T - 1))[..., None].repeat(4, axis=2)
-    mask = rng.random(smooth.shape[:2]) > 0.3
-    noisy = smooth + rng.normal(scale=0.03, size=smooth.shape)
-    est = interp.nugget_variance(noisy, mask, dirs)
-    assert abs(est / 0.03 ** 2 - 1) < 0.1
-    assert interp.nugget_variance(smooth, mask, dirs) < 0.01 * 0.03 ** 2
