@@ -320,54 +320,6 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     return complete
 
 
-def noise_variance(model, values, mask, dirs, heldout_values, heldout_mask, heldout_dirs,
-                   noise_ratio: float, ridge: float = DEFAULT_RIDGE) -> float:
-    """Variance of the bake's noise per RGB sample, from a fit's training and held-out errors.
-
-    For the ridge fit ``f = H y`` of samples ``y = s + noise`` the mean squared residual at
-    the baked directions is ``bias + sigma^2 (n - 2 tr H + tr H^2) / n`` and the mean squared
-    error at held-out directions ``bias + sigma^2 |h_d|^2 + noise_ratio sigma^2`` (``h_d`` the
-    fit's weights at ``d``, the held-out truth baked with ``1 / noise_ratio`` times the
-    samples). With the directions near-uniform the bias is the same at both, so their
-    difference gives ``sigma^2``.
-
-    Parameters
-    ----------
-    model : SHModel fitted by :func:`fit_sh` with ``ridge`` to ``values, mask, dirs``
-    heldout_values, heldout_mask, heldout_dirs : the held-out part (V, H, C), (V, H), (H, 3)
-    noise_ratio : held-out noise variance over the bake's (samples / held-out samples)
-
-    Returns
-    -------
-    float, sigma^2 (mean over the baked RGB entries)
-    """
-    mask = check_samples(values, mask, dirs)
-    basis, held_basis = sh.sh_basis(dirs, model.order), sh.sh_basis(heldout_dirs, model.order)
-    k, w = basis.shape[1], 4.0 * np.pi / len(dirs)
-    rows, inverse = mask_groups(mask)
-    train_sq = train_n = held_sq = held_n = factor_train = factor_held = 0.0
-    for g, gram in _group_grams(basis, rows):
-        idx = np.flatnonzero(inverse == g)
-        n = rows[g].sum()
-        lam = max(ridge, UNDERDETERMINED_RIDGE) if n < k else ridge
-        a_inv = np.linalg.inv(w * gram + lam * np.eye(k))
-        hn = a_inv @ (w * gram)
-        lev = (n - 2 * np.trace(hn) + np.sum(hn * hn.T)) / n
-        p = held_basis @ a_inv
-        h2 = w * w * np.einsum("dk,kj,dj->d", p, gram, p)
-        fitted = np.einsum("vck,dk->vdc", model.coeffs[idx], basis[rows[g]])[..., :3]
-        r2 = ((values[idx][:, rows[g], :3] - fitted) ** 2).sum()
-        hm = heldout_mask[idx]
-        e2 = ((np.einsum("vck,dk->vdc", model.coeffs[idx], held_basis)[..., :3]
-               - heldout_values[idx][..., :3]) ** 2)[hm].sum()
-        train_sq, train_n = train_sq + r2, train_n + 3 * len(idx) * n
-        held_sq, held_n = held_sq + e2, held_n + 3 * hm.sum()
-        factor_train += lev * 3 * len(idx) * n
-        factor_held += 3 * (hm * h2).sum()
-    factor = factor_train / train_n - factor_held / held_n - noise_ratio
-    return float((train_sq / train_n - held_sq / held_n) / factor)
-
-
 def heldout_psnr(model, heldout_values: np.ndarray, heldout_mask: np.ndarray,
                  heldout_dirs: np.ndarray) -> float:
     """:func:`metrics.psnr` of ``model`` against held-out samples (V, H, C) / (V, H)."""

@@ -4,16 +4,15 @@
   16-bit loss and fit seconds; all modes' total fit time;
 - clustered PCA against SH at the paper's 294 B and 2.4 KB per vertex budgets (16-bit
   storage, the best of each family that fits the budget);
-- the interpolated mode beside what the direction spacing and bake noise allow: the error of
-  interpolating the samples of a sharp, nearly noise-free estimate of the signal (the best
-  2.4 KB clustered PCA) at the held-out directions (spacing), plus the bake's noise carried by
-  the interpolation weights (``sigma^2 sum w^2``), plus the held-out truth's own noise
-  (``sigma^2 samples / held-out samples``), ``sigma^2`` measured: the same rays of
-  ``NOISE_VERTICES`` random vertices baked again with another seed, half the mean squared
-  difference (cached beside the bake). Two estimates from the data alone are printed beside
-  it: the nugget of the samples' variogram over the triangulation's edges
-  (``interp.nugget_variance``) and the order-19 SH fit's training and held-out errors
-  (``fit.noise_variance``);
+- the interpolated mode beside what the direction spacing and bake noise allow it, on
+  ``NOISE_VERTICES`` random vertices: those vertices' rays baked again with another seed
+  give the bake's noise variance ``sigma^2`` (half the mean squared difference), and baked
+  once more towards every one of the 4,000 directions at ``CLEAN_SAMPLES`` spp (no unbaked
+  corner, ``sigma^2 / CLEAN_SAMPLES`` noise) they give the spacing term: the same
+  barycentric interpolation of these nearly noise-free samples against the held-out truth.
+  The limit adds the bake's noise carried by the interpolation weights
+  (``sigma^2 sum w^2``); the held-out truth's own noise is in both sides. Both bakes are
+  cached beside the main one;
 - the fit time of all these modes (with and without measuring each one's held-out error at
   float32, 16 and 8 bits) and of the main job's default modes.
 
@@ -33,13 +32,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from neghip_bake import neghip_bake  # noqa: E402
 
-from pvrt.addon import fit, interp, main_job, metrics, modes  # noqa: E402
+from pvrt.addon import interp, main_job, metrics, modes  # noqa: E402
 
 SH_CANDIDATES = ["sh9", "sh16", "sh25", "sh36", "sh49", "sh100", "sh196", "sh289", "sh400"]
 PCA_CANDIDATES = ["pca16x16", "pca32x16", "pca48x16", "pca64x16", "pca48x32",
                   "pca260x16sh900"]
 BUDGETS = {"294B": 294, "2.4KB": 2400}
 NOISE_VERTICES = 1500
+CLEAN_SAMPLES = 8
 
 
 def best_under(rows, family, budget):
@@ -48,44 +48,51 @@ def best_under(rows, family, budget):
     return max(fits, key=lambda r: r["psnr_16bit"]) if fits else None
 
 
-def measured_noise_variance(path: Path, bake, n: int = NOISE_VERTICES) -> float:
-    """Per-sample noise variance of the bake (RGB): ``n`` vertices' rays baked again with
-    another seed, half the mean squared difference over the baked entries."""
+def subset_bake(path: Path, bake, idx, name: str, samples: int, seed: int,
+                margin: float | None = None):
+    """The main bake's rays of vertices ``idx`` baked again (cached as ``name``)."""
     from pvrt.addon import bake as bake_mod, pipeline, scene
 
+    extra = {} if margin is None else {"margin": margin}
+    return bake_mod.bake(scene.find_object("surface"), scene.find_object("volume"),
+                         bake.directions, samples, vertices=idx, seed=seed,
+                         cache_dir=pipeline.cache_dir_for(path) / name, resume=True,
+                         log=lambda _m: None, **extra)
+
+
+def interp_limit(path: Path, bake, model, n: int = NOISE_VERTICES) -> dict:
+    """The interpolated mode's held-out error on ``n`` random vertices against what the
+    direction spacing and the bake's noise allow it (MSE over their faced held-out RGB
+    entries, and PSNRs at the full held-out set's peak)."""
     idx = np.sort(np.random.default_rng(5).choice(bake.mask.shape[0], n, replace=False))
-    again = bake_mod.bake(scene.find_object("surface"), scene.find_object("volume"),
-                          bake.directions, bake.samples, vertices=idx, seed=bake.seed + 1,
-                          cache_dir=pipeline.cache_dir_for(path) / "noise_seed",
-                          resume=True, log=lambda _m: None)
+    again = subset_bake(path, bake, idx, "noise_seed", bake.samples, bake.seed + 1)
     m = again.mask[idx]
-    diff = bake.values[idx][m][:, :3] - again.values[idx][m][:, :3]
-    return float(np.mean(diff.astype(np.float64) ** 2) / 2)
-
-
-def interp_limit(bake, signal, sh_model, sigma2: float) -> dict:
-    """What the direction spacing and the bake's noise allow the interpolated mode (MSE terms
-    over the faced held-out RGB entries, and the PSNR of their sum)."""
+    sigma2 = float(np.mean((bake.values[idx][m][:, :3].astype(np.float64)
+                            - again.values[idx][m][:, :3]) ** 2) / 2)
+    clean = subset_bake(path, bake, idx, "clean_all_directions", CLEAN_SAMPLES,
+                        bake.seed + 2, margin=-2.0)
     h = bake.heldout
-    truth = h.values
-    samples = signal.evaluate_set(bake.directions)
-    at_held = signal.evaluate_set(h.directions)
-    model = interp.InterpModel(samples, bake.directions)
-    spacing = float(np.mean((model.evaluate_set(h.directions) - at_held)[h.mask][:, :3] ** 2))
-    nugget = interp.nugget_variance(bake.values, bake.mask, bake.directions)
-    from_fit = fit.noise_variance(sh_model, bake.values, bake.mask, bake.directions, truth,
-                                  h.mask, h.directions, bake.samples / h.samples)
+    truth, hmask = h.values[idx], h.mask[idx]
     _, w = model.grid.locate(h.directions)
-    carried = float(np.mean(np.broadcast_to((w ** 2).sum(axis=1), h.mask.shape)[h.mask]))
-    terms = {"spacing_mse": spacing, "bake_noise_variance": sigma2,
-             "interpolated_noise_mse": sigma2 * carried,
-             "heldout_noise_mse": sigma2 * bake.samples / h.samples,
-             "bake_noise_variance_from_variogram": nugget,
-             "bake_noise_variance_from_sh400_fit": from_fit}
-    peak = float(np.percentile(truth[h.mask][:, :3], metrics.PEAK_PERCENTILE))
-    total = terms["spacing_mse"] + terms["interpolated_noise_mse"] + terms["heldout_noise_mse"]
-    terms.update(limit_psnr=20 * np.log10(peak / np.sqrt(total)),
-                 spacing_only_psnr=20 * np.log10(peak / np.sqrt(spacing)))
+    carried = float(np.mean(np.broadcast_to((w ** 2).sum(axis=1), hmask.shape)[hmask]))
+
+    def mse(pred):
+        return float(np.mean((pred - truth)[hmask][:, :3].astype(np.float64) ** 2))
+
+    clean_model = interp.InterpModel(clean.values[idx], bake.directions)
+    clean_mse = mse(clean_model.evaluate_set(h.directions))
+    heldout_noise = sigma2 * bake.samples / h.samples
+    terms = {"vertices": n, "clean_samples": CLEAN_SAMPLES, "bake_noise_variance": sigma2,
+             "interpolated_noise_mse": sigma2 * carried, "heldout_noise_mse": heldout_noise,
+             "spacing_mse": clean_mse - sigma2 / CLEAN_SAMPLES * carried - heldout_noise}
+    limit = terms["spacing_mse"] + terms["interpolated_noise_mse"] + heldout_noise
+    stored = model.quantized(16).evaluate_set(h.directions)[idx]
+    peak = float(np.percentile(h.values[h.mask][:, :3], metrics.PEAK_PERCENTILE))
+    terms.update(mse=mse(stored), limit_mse=limit,
+                 psnr=20 * np.log10(peak / np.sqrt(mse(stored))),
+                 limit_psnr=20 * np.log10(peak / np.sqrt(limit)),
+                 spacing_only_psnr=20 * np.log10(peak / np.sqrt(terms["spacing_mse"])))
+    terms["below_limit_db"] = terms["limit_psnr"] - terms["psnr"]
     return terms
 
 
@@ -110,10 +117,8 @@ def main():
                           "pca_gain_db": (p["psnr_16bit"] - s["psnr_16bit"]) if s and p else None}
     interp_row = next(r for r in rows if r["spec"] == "interp")
     by_spec = {row["spec"]: model for model, row in fitted}
-    limit = interp_limit(bake, by_spec[budgets["2.4KB"]["pca"]["spec"]], by_spec["sh400"],
-                         measured_noise_variance(path, bake))
-    limit["psnr"] = interp_row["psnr"]
-    limit["below_limit_db"] = limit["limit_psnr"] - interp_row["psnr"]
+    limit = interp_limit(path, bake, by_spec["interp"])
+    limit["psnr_all_vertices"] = interp_row["psnr_16bit"]
     out = {
         "benchmark": "fit", "volume": "neghip", "vertices": int(bake.mask.shape[0]),
         "directions": int(bake.mask.shape[1]), "samples": bake.samples,

@@ -300,19 +300,3 @@ def test_completion_is_the_fit_of_baked_values_filled_by_the_estimate():
     direct = fit.fit_sh(filled, np.ones_like(mask), DIRS, 5).coeffs
     np.testing.assert_allclose(fit.completion(mask, DIRS, 5)(x, x_hat), direct,
                                rtol=1e-4, atol=1e-4 * np.abs(direct).max())
-
-
-def test_noise_variance_is_recovered_from_training_and_heldout_errors():
-    rng = np.random.default_rng(3)
-    held_dirs = directions.heldout_directions(200)
-    signal = lobes(40, sharpness=3.0)
-    truth_held = lobes(40, sharpness=3.0, dirs=held_dirs)
-    mask = np.stack([UPPER if v % 2 else ~UPPER for v in range(40)])
-    hmask = np.stack([held_dirs[:, 2] > 0 if v % 2 else held_dirs[:, 2] <= 0
-                      for v in range(40)])
-    sigma = 0.05
-    noisy = signal + rng.normal(scale=sigma, size=signal.shape)
-    held = truth_held + rng.normal(scale=sigma / 4, size=truth_held.shape)
-    model = fit.fit_sh(noisy, mask, DIRS, 8)
-    est = fit.noise_variance(model, noisy, mask, DIRS, held, hmask, held_dirs, 1 / 16)
-    assert abs(est / sigma ** 2 - 1) < 0.15
