@@ -24,6 +24,17 @@ from . import sh
 _KINDS: dict[str, type] = {}
 
 
+#: Values per block when (de)quantising, so that a large model (the interpolated mode's
+#: samples: 4.4 GB for 69k vertices) is not copied whole in float temporaries.
+BLOCK_VALUES = 1 << 24
+
+
+def _blocks(a: np.ndarray):
+    """Slices of axis 0 of ``a`` holding about ``BLOCK_VALUES`` values each."""
+    rows = max(1, BLOCK_VALUES // max(1, int(np.prod(a.shape[1:]))))
+    return (slice(i, i + rows) for i in range(0, len(a), rows))
+
+
 def quantize(array: np.ndarray, bits: int = 16):
     """Uniform quantisation with one scale and offset per coefficient (column).
 
@@ -43,13 +54,18 @@ def quantize(array: np.ndarray, bits: int = 16):
     lo = a.min(axis=0).astype(np.float32)
     span = a.max(axis=0).astype(np.float64) - lo
     scale = np.where(span > 0, span / (2 ** bits - 1), 1.0).astype(np.float32)
-    q = np.clip(np.rint((a - lo) / scale), 0, 2 ** bits - 1)
-    return q.astype(np.uint16 if bits == 16 else np.uint8), scale, lo
+    q = np.empty(a.shape, np.uint16 if bits == 16 else np.uint8)
+    for part in _blocks(a):
+        q[part] = np.clip(np.rint((a[part] - lo) / scale), 0, 2 ** bits - 1)
+    return q, scale, lo
 
 
 def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
     """Inverse of :func:`quantize`: ``q * scale + offset`` as float32, shape of ``q``."""
-    return (q.astype(np.float32) * scale + offset).astype(np.float32)
+    out = np.empty(q.shape, np.float32)
+    for part in _blocks(q):
+        out[part] = q[part].astype(np.float32) * scale + offset
+    return out
 
 
 #: Shared arrays of at least this many dimensions (a CPCA model's per-cluster means and

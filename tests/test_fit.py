@@ -240,6 +240,17 @@ def test_quantize_inverse_is_within_half_a_step():
         models.quantize(a, 12)
 
 
+def test_quantize_in_blocks_matches_one_pass(monkeypatch):
+    a = np.random.default_rng(6).normal(size=(37, 5, 4)).astype(np.float32)
+    whole = models.quantize(a, 16)
+    monkeypatch.setattr(models, "BLOCK_VALUES", 7)  # 1 row (20 values) per block
+    blocks = models.quantize(a, 16)
+    for x, y in zip(whole, blocks):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(models.dequantize(*blocks),
+                                  whole[0].astype(np.float32) * whole[1] + whole[2])
+
+
 def test_auto_order_picks_the_fewest_coefficients_that_meet_the_tolerance():
     coeffs, values = band_limited(6, 3, seed=6)
     held = directions.heldout_directions(150)
