@@ -274,7 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", help="transfer function preset")
     p.add_argument("--iso", type=float, help="isosurface level (default: lowest visible value)")
     p.add_argument("--max-vertices", type=int)
-    p.add_argument("--min-component-voxels", type=int, default=27)
+    p.add_argument("--min-component-voxels", type=int, default=27,
+                   help="drop components with fewer visible voxels, unless they reach half "
+                        "the transfer function's peak opacity (default 27)")
     p.add_argument("--refine", type=float, default=1.0,
                    help="extract the isosurface on a grid this many times finer (about "
                         "REFINE^2 as many vertices, for colours with sub-voxel detail)")
@@ -335,7 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset")
     p.add_argument("--iso", type=float)
     p.add_argument("--max-vertices", type=int)
-    p.add_argument("--min-component-voxels", type=int, default=27)
+    p.add_argument("--min-component-voxels", type=int, default=27,
+                   help="drop components with fewer visible voxels, unless they reach half "
+                        "the transfer function's peak opacity (default 27)")
     p.add_argument("--refine", type=float, default=1.0,
                    help="extract the isosurface on a grid this many times finer (about "
                         "REFINE^2 as many vertices, for colours with sub-voxel detail)")

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
-from . import fit
+from . import fit, sh
 from .models import Model, SHModel, check_dirs
 
 #: Order of the SH fill of unbaked entries. A held-out direction at the edge of a vertex's
@@ -174,8 +174,14 @@ def fit_interpolated(values, mask, dirs, fill: SHModel | None = None,
     if not mask.all():
         if fill is None:
             fill = fit.fit_sh(values, mask, dirs, fill_order, ridge=ridge)
-        for start in range(0, len(values), fit.CHUNK):
-            part = slice(start, start + fit.CHUNK)
-            filled = SHModel(fill.coeffs[part]).evaluate_set(dirs)
-            samples[part] = np.where(mask[part, :, None], samples[part], filled)
+        # Vertices of one normal bin share a mask row: evaluate the fill at their unbaked
+        # directions only (a third of the entries on Neghip).
+        rows, inverse = fit.mask_groups(mask)
+        basis = sh.sh_basis(dirs, fill.order).astype(np.float32)
+        coeffs = np.asarray(fill.coeffs, np.float32)
+        for g in np.flatnonzero(~rows.all(axis=1)):
+            members, unbaked = np.flatnonzero(inverse == g), np.flatnonzero(~rows[g])
+            for start in range(0, len(members), fit.CHUNK):
+                v = members[start:start + fit.CHUNK]
+                samples[v[:, None], unbaked] = (coeffs[v] @ basis[unbaked].T).transpose(0, 2, 1)
     return InterpModel(samples, dirs)

@@ -28,7 +28,9 @@ class PVRT_SceneProperties(bpy.types.PropertyGroup):
     min_component_voxels: bpy.props.IntProperty(name="Drop Specks Under", default=27, min=0,
                                                 subtype="UNSIGNED",
                                                 description="Components with fewer visible "
-                                                            "voxels are dropped")
+                                                            "voxels are dropped, unless they "
+                                                            "reach half the transfer "
+                                                            "function's peak opacity")
     directions: bpy.props.IntProperty(name="Directions", default=1000, min=16, max=16384,
                                       description="View directions to bake (Fibonacci sphere)")
     samples: bpy.props.IntProperty(name="Samples", default=1, min=1, max=4096,

@@ -80,7 +80,7 @@ def test_unbaked_entries_are_filled_from_the_sh_fit():
     model = interp.fit_interpolated(holes, mask, DIRS, fill=sh_fill)
     np.testing.assert_array_equal(model.samples[mask], values[mask].astype(np.float32))
     np.testing.assert_allclose(model.samples[~mask], sh_fill.evaluate_set(DIRS)[~mask],
-                               rtol=1e-6)
+                               rtol=1e-5, atol=1e-6)
     default = interp.fit_interpolated(holes, mask, DIRS)
     np.testing.assert_allclose(default.samples, model.samples, rtol=1e-6)
 
