@@ -38,6 +38,15 @@ def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip((a * b).sum(-1), -1.0, 1.0))
 
 
+def _inverse_of_columns(corners: np.ndarray) -> np.ndarray:
+    """Inverse of each 3x3 matrix whose columns are ``corners[t]`` (T, 3, 3): its rows are
+    the cross products of the other two corners over the determinant (no LAPACK call, which
+    under a busy BLAS thread pool took seconds for 8,000 triangles)."""
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    rows = np.stack([np.cross(b, c), np.cross(c, a), np.cross(a, b)], axis=1)
+    return rows / (a * rows[:, 0]).sum(-1)[:, None, None]
+
+
 def _latlong(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
     st = np.sin(theta)
     return np.stack([st * np.cos(phi), st * np.sin(phi), np.cos(theta)], axis=-1)
@@ -66,7 +75,7 @@ class DirectionGrid:
                              "(every one a vertex of their convex hull)")
         self.triangles = hull.simplices.astype(np.int64)
         corners = self.dirs[self.triangles]
-        self.corner_inverse = np.linalg.inv(corners.transpose(0, 2, 1))
+        self.corner_inverse = _inverse_of_columns(corners)
         self.n_theta = int(np.ceil(np.sqrt(len(self.triangles))))
         self.n_phi = 2 * self.n_theta
         self.candidates = self._candidates(corners)
