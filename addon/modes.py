@@ -130,6 +130,7 @@ def measure(model, bake) -> dict:
         q = model.quantized(bits)
         row[f"bytes_per_vertex_{bits}bit"] = q.bytes_per_vertex()
         row[f"psnr_{bits}bit"] = metrics.psnr(q.evaluate_set(held[2]), held[0], held[1])
+        del q  # before the next copy: an interpolated model's is gigabytes
     row["coefficients"] = _coefficients(model)
     row["warnings"] = list(getattr(model, "warnings", []))
     return row
