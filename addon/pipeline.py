@@ -55,7 +55,7 @@ def import_volume(vol: volume_mod.Volume, *, preset: str | None, iso: float | No
     tf = transfer.preset_for(vol, preset)
     level = tf.lowest_visible_value() if iso is None else float(iso)
     surface = isosurface.extract_isosurface(vol, level, min_component_voxels=min_component_voxels,
-                                            keep_level=max(level, tf.opaque_value()),
+                                            keep_level=tf.opaque_value(),
                                             max_vertices=max_vertices, refine=refine)
     vdb_path = Path(vdb_path)
     created_dir = not vdb_path.parent.exists()
