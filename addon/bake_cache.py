@@ -202,9 +202,11 @@ class BakeResult:
     ----------
     directions : (D, 3) float64, unit, from the surface towards the viewer
     mask : (V, D) bool, the baked (vertex, direction) pairs
-    packed : (n, 4) float32, premultiplied RGBA of the baked pairs in canonical order
-        ``np.flatnonzero(mask.ravel())``
-    values : (V, D, 4) float32 (property, built on first use), zeros where not baked
+    packed : (n, 4) float32 (property), premultiplied RGBA of the baked pairs in canonical
+        order ``np.flatnonzero(mask.ravel())``; once ``values`` is built it is a new copy
+        taken from it on every access
+    values : (V, D, 4) float32 (property, built on first use, after which the packed array
+        is let go), zeros where not baked
     heldout : HeldOut or None
     samples, seed, method : the bake's settings
     cache_dir : Path
@@ -222,6 +224,10 @@ class BakeResult:
     stats: dict = field(default_factory=dict)
     _values: np.ndarray | None = field(default=None, repr=False)
 
+    def __post_init__(self):
+        if self._packed is None and self._values is None:
+            raise ValueError("a bake result needs its packed or its dense values")
+
     @property
     def packed(self) -> np.ndarray:
         return self._packed if self._packed is not None else self._values[self.mask]
@@ -234,15 +240,6 @@ class BakeResult:
             # 70k-vertex bake, and ``packed`` is rebuilt from it when asked for.
             self._packed = None
         return self._values
-
-    def vertex_block(self, v0: int, v1: int) -> np.ndarray:
-        """Dense (v1 - v0, D, 4) values of vertices ``v0:v1`` (for fits in batches)."""
-        if self._values is not None:
-            return self._values[v0:v1]
-        counts = np.count_nonzero(self.mask, axis=1)
-        start = int(counts[:v0].sum())
-        stop = start + int(counts[v0:v1].sum())
-        return _dense(self.mask[v0:v1], self._packed[start:stop])
 
 
 def _dense(mask: np.ndarray, packed: np.ndarray) -> np.ndarray:

@@ -34,6 +34,17 @@ def _raw_options(args) -> dict:
     return opts
 
 
+def _add_extraction_options(p):
+    """The isosurface options that ``import`` and ``run`` share."""
+    p.add_argument("--max-vertices", type=int)
+    p.add_argument("--min-component-voxels", type=int, default=27,
+                   help="drop components with fewer visible voxels, unless they reach half "
+                        "the transfer function's peak opacity (default 27)")
+    p.add_argument("--refine", type=float, default=1.0,
+                   help="extract the isosurface on a grid this many times finer (about "
+                        "REFINE^2 as many vertices, for colours with sub-voxel detail)")
+
+
 def _add_raw_options(p):
     p.add_argument("--shape", help="raw files: X,Y,Z")
     p.add_argument("--dtype", help="raw files: uint8, int16, float32, ...")
@@ -273,13 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--preset", help="transfer function preset")
     p.add_argument("--iso", type=float, help="isosurface level (default: lowest visible value)")
-    p.add_argument("--max-vertices", type=int)
-    p.add_argument("--min-component-voxels", type=int, default=27,
-                   help="drop components with fewer visible voxels, unless they reach half "
-                        "the transfer function's peak opacity (default 27)")
-    p.add_argument("--refine", type=float, default=1.0,
-                   help="extract the isosurface on a grid this many times finer (about "
-                        "REFINE^2 as many vertices, for colours with sub-voxel detail)")
+    _add_extraction_options(p)
     _add_raw_options(p)
     p.set_defaults(func=cmd_import)
 
@@ -336,13 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--preset")
     p.add_argument("--iso", type=float)
-    p.add_argument("--max-vertices", type=int)
-    p.add_argument("--min-component-voxels", type=int, default=27,
-                   help="drop components with fewer visible voxels, unless they reach half "
-                        "the transfer function's peak opacity (default 27)")
-    p.add_argument("--refine", type=float, default=1.0,
-                   help="extract the isosurface on a grid this many times finer (about "
-                        "REFINE^2 as many vertices, for colours with sub-voxel detail)")
+    _add_extraction_options(p)
     p.add_argument("--directions", type=int, default=1000)
     p.add_argument("--samples", type=int, default=1)
     p.add_argument("--heldout", type=int, default=64)

@@ -94,6 +94,13 @@ def mask_groups(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mask[order[new]], inverse
 
 
+def group_members(inverse: np.ndarray, n_groups: int) -> list[np.ndarray]:
+    """Vertex indices of each of ``n_groups`` mask groups (``inverse`` from
+    :func:`mask_groups`), ascending within a group."""
+    sizes = np.bincount(inverse, minlength=n_groups)
+    return np.split(np.argsort(inverse, kind="stable"), np.cumsum(sizes)[:-1])
+
+
 def ridge_projector(basis: np.ndarray, row: np.ndarray, ridge: float):
     """Least-squares projector of one mask row.
 
@@ -186,7 +193,7 @@ def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders
     basis = sh.sh_basis(dirs, orders[-1])
     rows, inverse = mask_groups(mask)
     sizes = np.bincount(inverse, minlength=len(rows))
-    members = np.split(np.argsort(inverse, kind="stable"), np.cumsum(sizes)[:-1])
+    members = group_members(inverse, len(rows))
     dtype = np.float32 if values.dtype == np.float32 else np.float64
     ks = [(L + 1) ** 2 for L in orders]
     out = {k: np.zeros((values.shape[0], values.shape[2], k), dtype) for k in ks}
@@ -299,8 +306,7 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     w = 4.0 * np.pi / len(basis)
     full_inv = np.linalg.inv(w * (basis.T @ basis) + ridge * np.eye(k)).astype(np.float32)
     rows, inverse = mask_groups(mask)
-    members = np.split(np.argsort(inverse, kind="stable"),
-                       np.cumsum(np.bincount(inverse, minlength=len(rows)))[:-1])
+    members = group_members(inverse, len(rows))
 
     normals: list = []  # float32 normal matrix of each baked group, built on first use
 

@@ -26,7 +26,8 @@ from .models import Model, SHModel, check_dirs
 #: Order of the SH fill of unbaked entries. A held-out direction at the edge of a vertex's
 #: baked region lies in a triangle with unbaked corners; on the Neghip bake the held-out PSNR
 #: was 40.3 dB filled at order 6 and 41.0 dB at order 19 (the same 41.1 dB either way over
-#: the directions with n . d > 0). Order 19 is SH 400's fit, shared with that mode.
+#: the directions with n . d > 0). Order 19 is SH 400's fit, shared with that mode when
+#: both are fitted (else an extra order-19 fit: 450 MB of float32 at 70k vertices).
 DEFAULT_FILL_ORDER = 19
 
 
@@ -188,9 +189,10 @@ def fit_interpolated(values, mask, dirs, fill: SHModel | None = None,
         rows, inverse = fit.mask_groups(mask)
         basis = sh.sh_basis(dirs, fill.order).astype(np.float32)
         coeffs = np.asarray(fill.coeffs, np.float32)
+        members = fit.group_members(inverse, len(rows))
         for g in np.flatnonzero(~rows.all(axis=1)):
-            members, unbaked = np.flatnonzero(inverse == g), np.flatnonzero(~rows[g])
-            for start in range(0, len(members), fit.CHUNK):
-                v = members[start:start + fit.CHUNK]
+            unbaked = np.flatnonzero(~rows[g])
+            for start in range(0, len(members[g]), fit.CHUNK):
+                v = members[g][start:start + fit.CHUNK]
                 samples[v[:, None], unbaked] = (coeffs[v] @ basis[unbaked].T).transpose(0, 2, 1)
     return InterpModel(samples, dirs)

@@ -51,7 +51,7 @@ def _keep_reachable(mask: np.ndarray, min_voxels: int,
     sizes = np.bincount(labels.ravel())[1:]
     dense = np.zeros(n + 1, bool)
     if core is not None:
-        dense[np.unique(labels[core & mask])] = True
+        dense[labels[core & mask]] = True
     keep = np.flatnonzero((sizes >= max(min_voxels, 1)) | dense[1:]) + 1
     kept = np.isin(labels, keep)
     filled = ndimage.binary_fill_holes(kept)
@@ -89,7 +89,8 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
     min_component_voxels : int  components with fewer visible voxels are dropped, unless
         one of their voxels reaches ``keep_level``: small but dense is a feature, not noise
         (Neghip's four densest blobs are 16 voxels each)
-    keep_level : float, optional  in the volume's units; None drops by size alone
+    keep_level : float, optional  in the volume's units; None (or a level at or below
+        ``iso``) drops by size alone
     max_vertices : int, optional  decimate to at most this many vertices
     refine : float  >= 1; extract on a grid ``refine`` times finer than the volume's
     """
@@ -100,10 +101,13 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
     if not lo < iso < hi:
         raise SurfaceError(f"iso value {iso:g} lies outside the volume's range ({lo:g}, {hi:g}): "
                            "the isosurface would be empty")
-    core = None if keep_level is None else data >= keep_level
+    # A level at or below iso would make every component dense: size alone decides then.
+    core = None if keep_level is None or keep_level <= iso else data >= keep_level
     mask, specks, cavity_voxels = _keep_reachable(data >= iso, min_component_voxels, core)
     if not mask.any():
-        raise SurfaceError(f"no component of at least {min_component_voxels} voxels above {iso:g}")
+        dense = "" if core is None else f", and none reaching {keep_level:g}"
+        raise SurfaceError(f"no component of at least {min_component_voxels} voxels above "
+                           f"{iso:g}{dense}")
     # Cavity voxels are raised above iso and speck voxels lowered, so that marching cubes sees
     # only the reachable boundary while edges that cross it keep their true interpolation.
     work = np.where(mask & (data < iso), hi, np.where(~mask & (data >= iso), lo, data))

@@ -68,7 +68,10 @@ class TransferFunction:
         raise ValueError(f"transfer function {self.name} is fully transparent")
 
     def opaque_value(self, fraction: float = 0.5) -> float:
-        """The lowest value whose opacity reaches ``fraction`` of the ramp's peak opacity."""
+        """The lowest value whose opacity reaches ``fraction`` (in (0, 1]) of the ramp's peak
+        opacity."""
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"fraction must lie in (0, 1], got {fraction}")
         pos = np.array([p for p, _ in self.points])
         alpha = np.array([c[3] for _, c in self.points])
         goal = fraction * alpha.max()

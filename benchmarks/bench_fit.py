@@ -8,7 +8,7 @@
   ``NOISE_VERTICES`` random vertices: those vertices' rays baked again with another seed
   give the bake's noise variance ``sigma^2`` (half the mean squared difference), and baked
   once more towards every one of the 4,000 directions at ``CLEAN_SAMPLES`` spp (no unbaked
-  corner, ``sigma^2 / CLEAN_SAMPLES`` noise) they give the spacing term: the same
+  corner, ``sigma^2 samples / CLEAN_SAMPLES`` noise) they give the spacing term: the same
   barycentric interpolation of these nearly noise-free samples against the held-out truth.
   The limit adds the bake's noise carried by the interpolation weights
   (``sigma^2 sum w^2``); the held-out truth's own noise is in both sides. Both bakes are
@@ -84,7 +84,8 @@ def interp_limit(path: Path, bake, model, n: int = NOISE_VERTICES) -> dict:
     heldout_noise = sigma2 * bake.samples / h.samples
     terms = {"vertices": n, "clean_samples": CLEAN_SAMPLES, "bake_noise_variance": sigma2,
              "interpolated_noise_mse": sigma2 * carried, "heldout_noise_mse": heldout_noise,
-             "spacing_mse": clean_mse - sigma2 / CLEAN_SAMPLES * carried - heldout_noise}
+             "spacing_mse": clean_mse - sigma2 * bake.samples / CLEAN_SAMPLES * carried
+             - heldout_noise}
     limit = terms["spacing_mse"] + terms["interpolated_noise_mse"] + heldout_noise
     stored = model.quantized(16).evaluate_set(h.directions)[idx]
     peak = float(np.percentile(h.values[h.mask][:, :3], metrics.PEAK_PERCENTILE))

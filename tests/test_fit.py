@@ -242,13 +242,16 @@ def test_quantize_inverse_is_within_half_a_step():
 
 def test_quantize_in_blocks_matches_one_pass(monkeypatch):
     a = np.random.default_rng(6).normal(size=(37, 5, 4)).astype(np.float32)
-    whole = models.quantize(a, 16)
-    monkeypatch.setattr(models, "BLOCK_VALUES", 7)  # 1 row (20 values) per block
-    blocks = models.quantize(a, 16)
-    for x, y in zip(whole, blocks):
-        np.testing.assert_array_equal(x, y)
-    np.testing.assert_array_equal(models.dequantize(*blocks),
-                                  whole[0].astype(np.float32) * whole[1] + whole[2])
+    for bits in (16, 8):
+        monkeypatch.setattr(models, "BLOCK_VALUES", 1 << 24)  # one block
+        whole = models.quantize(a, bits)
+        for block_values in (7, 45):  # 1 row (20 values) per block; 2 rows, 1 left over
+            monkeypatch.setattr(models, "BLOCK_VALUES", block_values)
+            blocks = models.quantize(a, bits)
+            for x, y in zip(whole, blocks):
+                np.testing.assert_array_equal(x, y)
+            np.testing.assert_array_equal(models.dequantize(*blocks),
+                                          whole[0].astype(np.float32) * whole[1] + whole[2])
 
 
 def test_auto_order_picks_the_fewest_coefficients_that_meet_the_tolerance():

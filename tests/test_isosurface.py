@@ -71,6 +71,8 @@ def test_a_small_dense_component_is_kept_and_a_faint_one_dropped():
     by_size = isosurface.extract_isosurface(specks, 50.0, min_component_voxels=27)
     assert by_size.stats["specks_removed"] == 2
     assert by_size.stats["vertices"] == clean.stats["vertices"]
+    at_iso = isosurface.extract_isosurface(specks, 50.0, min_component_voxels=27, keep_level=50.0)
+    assert at_iso.stats["specks_removed"] == 2  # a level at iso keeps nothing by density
     dense = isosurface.extract_isosurface(specks, 50.0, min_component_voxels=27, keep_level=90.0)
     assert dense.stats["specks_removed"] == 1
     kept = dense.vertices[dense.vertices[:, 0] > clean.vertices[:, 0].max()]
