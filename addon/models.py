@@ -167,6 +167,11 @@ class Model:
         ``SHARED_BITS`` bits whatever ``bits`` is. Quantising an already quantised model starts
         again from its dequantised values.
         """
+        return type(self).from_arrays(self.quantized_arrays(bits))
+
+    def quantized_arrays(self, bits: int = 16) -> dict[str, np.ndarray]:
+        """What ``self.quantized(bits).to_arrays()`` returns, without the dequantised copy
+        (for saving: an interpolated model of 70k vertices is 4.5 GB in float32)."""
         arrays = {f: getattr(self, f) for f in self.per_vertex + self.indices + self.shared}
         for f in self.per_vertex:
             q, scale, offset = quantize(arrays[f], bits)
@@ -175,7 +180,8 @@ class Model:
             if arrays[f].ndim >= SHARED_QUANTISED_NDIM:
                 q, scale, offset = quantize_shared(arrays[f])
                 arrays.update({f: q, f + "_scale": scale, f + "_offset": offset})
-        return type(self).from_arrays(arrays)
+        arrays["kind"] = np.array(self.kind)
+        return arrays
 
     def bytes_per_vertex(self, dtype=None) -> float:
         """Bytes per vertex if the per-vertex arrays were stored as ``dtype``.

@@ -163,13 +163,19 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None) -> list[tupl
     return out
 
 
+#: Bits per stored per-vertex number in the fit folder: the bytes per vertex reported as
+#: ``bytes_per_vertex_16bit`` are then the bytes on disk, for a loss measured by ``measure``.
+SAVE_BITS = 16
+
+
 def save(fit_dir, fitted: list[tuple], inputs_hash: str = "") -> Path:
-    """Each model as ``<name>.npz`` and a ``summary.json`` of the measured rows."""
+    """Each model as ``<name>.npz`` (quantised to ``SAVE_BITS``) and a ``summary.json`` of
+    the measured rows."""
     fit_dir = Path(fit_dir)
     fit_dir.mkdir(parents=True, exist_ok=True)
     for model, row in fitted:
         tmp = fit_dir / f".{file_stem(row['spec'])}.tmp.npz"
-        np.savez(tmp, **model.to_arrays())
+        np.savez(tmp, **model.quantized_arrays(SAVE_BITS))
         tmp.replace(fit_dir / f"{file_stem(row['spec'])}.npz")
     summary = {"inputs_hash": inputs_hash, "modes": [row for _, row in fitted]}
     (fit_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))

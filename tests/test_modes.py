@@ -54,7 +54,10 @@ def test_save_and_load_round_trip(tmp_path):
     for model, row in fitted:
         again = modes.load(tmp_path, row["spec"])
         d = np.array([0.0, 0.6, 0.8])
-        np.testing.assert_allclose(again.evaluate(d), model.evaluate(d), rtol=1e-6, atol=1e-6)
+        stored = model.quantized(modes.SAVE_BITS)  # saved in 16 bits, as the table counts
+        assert again.bits == 16
+        np.testing.assert_allclose(again.evaluate(d), stored.evaluate(d), rtol=1e-6, atol=1e-6)
+        assert again.bytes_per_vertex() == pytest.approx(row["bytes_per_vertex_16bit"])
     with pytest.raises(ValueError, match="no fitted mode"):
         modes.load(tmp_path, "sh400")
 
