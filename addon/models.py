@@ -64,7 +64,9 @@ def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarr
     """Inverse of :func:`quantize`: ``q * scale + offset`` as float32, shape of ``q``."""
     out = np.empty(q.shape, np.float32)
     for part in _blocks(q):
-        out[part] = q[part].astype(np.float32) * scale + offset
+        block = out[part]
+        np.multiply(q[part], scale, out=block)
+        block += offset
     return out
 
 
