@@ -101,6 +101,12 @@ def group_members(inverse: np.ndarray, n_groups: int) -> list[np.ndarray]:
     return np.split(np.argsort(inverse, kind="stable"), np.cumsum(sizes)[:-1])
 
 
+def ridge_for(n: int, k: int, ridge: float) -> float:
+    """The ridge of a fit of ``k`` coefficients to ``n`` baked directions: raised to
+    ``UNDERDETERMINED_RIDGE`` when ``n < k``."""
+    return max(ridge, UNDERDETERMINED_RIDGE) if n < k else ridge
+
+
 def ridge_projector(basis: np.ndarray, row: np.ndarray, ridge: float):
     """Least-squares projector of one mask row.
 
@@ -117,7 +123,7 @@ def ridge_projector(basis: np.ndarray, row: np.ndarray, ridge: float):
     """
     b = basis[row]
     n, k = b.shape
-    lam = max(ridge, UNDERDETERMINED_RIDGE) if n < k else ridge
+    lam = ridge_for(n, k, ridge)
     w = 4.0 * np.pi / len(basis)
     gram = w * (b.T @ b) + lam * np.eye(k)
     return np.linalg.inv(gram) @ (w * b.T), lam
@@ -170,9 +176,10 @@ def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders
     """:func:`fit_sh` at several orders at once, for little more than the cost of the highest.
 
     The normal matrix of order ``L'`` is the leading block of that of order ``L`` (the SH
-    are ordered by band), and so is the right-hand side ``w B_S^T R``; so each mask group needs one Gram matrix (built from
-    the previous group's by the directions where the masks differ) and one product with the
-    baked values at the highest order, then one small solve per order.
+    are ordered by band), and so is the right-hand side ``w B_S^T R``; so each mask group
+    needs one Gram matrix (built from the previous group's by the directions where the masks
+    differ) and one product with the baked values at the highest order, then one small solve
+    per order.
 
     Parameters
     ----------
@@ -221,11 +228,10 @@ def _ridge_classes(ks, n: int, ridge: float):
     """[(lam, orders' K sharing it)] for a group of ``n`` baked directions (see
     :func:`ridge_projector`: orders with more coefficients than directions get a larger
     ridge, so they cannot share the other orders' factor)."""
-    under = max(ridge, UNDERDETERMINED_RIDGE)
-    classes = [(ridge, [k for k in ks if k <= n]), (under, [k for k in ks if k > n])]
-    if under == ridge:
-        classes = [(ridge, list(ks))]
-    return [(lam, group) for lam, group in classes if group]
+    classes: dict[float, list] = {}
+    for k in ks:
+        classes.setdefault(ridge_for(n, k, ridge), []).append(k)
+    return list(classes.items())
 
 
 def _group_grams(basis: np.ndarray, rows: np.ndarray, max_chain: int = 4096):
@@ -316,7 +322,7 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
         out = max(ridge, UNDERDETERMINED_RIDGE) * r  # vertices with no baked direction
         if not normals:
             for g, gram in _group_grams(basis, rows):
-                lam = max(ridge, UNDERDETERMINED_RIDGE) if rows[g].sum() < k else ridge
+                lam = ridge_for(rows[g].sum(), k, ridge)
                 normals.append((g, (w * gram + lam * np.eye(k)).astype(np.float32)))
         for g, normal in normals:
             idx = (shape[1] * members[g][:, None] + np.arange(shape[1])).ravel()

@@ -135,6 +135,13 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
                    np.ascontiguousarray(faces, dtype=np.int32), stats)
 
 
+def extract_visible(volume: Volume, tf, iso: float | None = None, **kwargs) -> Surface:
+    """:func:`extract_isosurface` at ``iso`` (default: the transfer function's lowest visible
+    value), keeping small components that reach half of ``tf``'s peak opacity."""
+    level = tf.lowest_visible_value() if iso is None else float(iso)
+    return extract_isosurface(volume, level, keep_level=tf.opaque_value(), **kwargs)
+
+
 def _march_resampled(work, iso, spacing, factor):
     """Marching cubes on ``work`` resampled by ``factor`` per axis, in ``work``'s mm."""
     small = ndimage.zoom(work, factor, order=1, grid_mode=True, mode="nearest")

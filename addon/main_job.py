@@ -28,9 +28,8 @@ def _log(message: str):
 
 def import_key(source, preset, iso, max_vertices, min_component_voxels, refine=1.0) -> str:
     """What the import depends on; a file made by an older extraction rule never matches."""
-    key = [str(source), preset, iso, max_vertices, min_component_voxels,
-           f"extraction {isosurface.EXTRACTION}"]
-    return json.dumps(key + [float(refine)] if refine != 1.0 else key)
+    return json.dumps([str(source), preset, iso, max_vertices, min_component_voxels,
+                       float(refine), f"extraction {isosurface.EXTRACTION}"])
 
 
 def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,

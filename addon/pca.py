@@ -265,20 +265,26 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
             break
         labels = new
         means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
-    weights = np.zeros((v, n_components))
-    for q in range(n_clusters):
-        idx = np.flatnonzero(labels == q)
-        weights[idx] = (x[idx] - means[q]) @ bases[q].T
-    return PCAModel(weights, labels, means.reshape(n_clusters, c, k),
+    return PCAModel(_weights(x, labels, means, bases), labels, means.reshape(n_clusters, c, k),
                     bases.reshape(n_clusters, n_components, c, k))
+
+
+def _weights(x, labels, means, bases):
+    """Every row of ``x`` on its cluster's basis: (V, M) weights."""
+    out = np.zeros((len(x), bases.shape[1]))
+    for q in range(len(means)):
+        idx = np.flatnonzero(labels == q)
+        out[idx] = (x[idx] - means[q]) @ bases[q].T
+    return out
 
 
 def _reconstruct(x, labels, means, bases):
     """Every row of ``x`` projected on its cluster's mean and basis."""
-    out = np.empty_like(x)
+    out = means[labels]  # a copy (fancy indexing)
+    w = _weights(x, labels, means, bases)
     for q in range(len(means)):
         idx = np.flatnonzero(labels == q)
-        out[idx] = means[q] + ((x[idx] - means[q]) @ bases[q].T) @ bases[q]
+        out[idx] += w[idx] @ bases[q]
     return out
 
 

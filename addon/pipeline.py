@@ -54,9 +54,8 @@ def import_volume(vol: volume_mod.Volume, *, preset: str | None, iso: float | No
     """
     tf = transfer.preset_for(vol, preset)
     level = tf.lowest_visible_value() if iso is None else float(iso)
-    surface = isosurface.extract_isosurface(vol, level, min_component_voxels=min_component_voxels,
-                                            keep_level=tf.opaque_value(),
-                                            max_vertices=max_vertices, refine=refine)
+    surface = isosurface.extract_visible(vol, tf, level, min_component_voxels=min_component_voxels,
+                                         max_vertices=max_vertices, refine=refine)
     vdb_path = Path(vdb_path)
     created_dir = not vdb_path.parent.exists()
     try:

@@ -79,7 +79,7 @@ def main():
     vol = load_neghip()
     tf = transfer.preset_for(vol, "electron_density")
     iso = tf.lowest_visible_value()
-    surf = isosurface.extract_isosurface(vol, iso, keep_level=tf.opaque_value())
+    surf = isosurface.extract_visible(vol, tf, iso)
     vobj = scene.create_volume_object(vol, tf, work / "neghip.vdb")
     sobj = scene.create_surface_object(surf)
     pos, nrm = scene.surface_arrays(sobj)

@@ -32,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from neghip_bake import neghip_bake  # noqa: E402
 
-from pvrt.addon import interp, main_job, metrics, modes  # noqa: E402
+from pvrt.addon import directions, interp, main_job, metrics, modes  # noqa: E402
 
 SH_CANDIDATES = ["sh9", "sh16", "sh25", "sh36", "sh49", "sh100", "sh196", "sh289", "sh400"]
 PCA_CANDIDATES = ["pca16x16", "pca32x16", "pca48x16", "pca64x16", "pca48x32",
@@ -49,15 +49,14 @@ def best_under(rows, family, budget):
 
 
 def subset_bake(path: Path, bake, idx, name: str, samples: int, seed: int,
-                margin: float | None = None):
+                margin: float = directions.DEFAULT_MARGIN):
     """The main bake's rays of vertices ``idx`` baked again (cached as ``name``)."""
     from pvrt.addon import bake as bake_mod, pipeline, scene
 
-    extra = {} if margin is None else {"margin": margin}
     return bake_mod.bake(scene.find_object("surface"), scene.find_object("volume"),
-                         bake.directions, samples, vertices=idx, seed=seed,
+                         bake.directions, samples, vertices=idx, seed=seed, margin=margin,
                          cache_dir=pipeline.cache_dir_for(path) / name, resume=True,
-                         log=lambda _m: None, **extra)
+                         log=lambda _m: None)
 
 
 def interp_limit(path: Path, bake, model, n: int = NOISE_VERTICES) -> dict:

@@ -211,8 +211,7 @@ def main(argv=None):
         from pvrt.addon.volume import phantom
         vol, dataset = phantom(64), "phantom"
     tf = transfer.preset_for(vol, "electron_density")
-    surf = isosurface.extract_isosurface(vol, tf.lowest_visible_value(),
-                                         keep_level=tf.opaque_value())
+    surf = isosurface.extract_visible(vol, tf)
     obj = scene.create_surface_object(surf)
     V = len(obj.data.vertices)
     cam = camera_setup(obj, (0.4, -0.8, 0.45))
