@@ -1,22 +1,36 @@
-# Every target creates .venv on first use (pinned versions) and reuses it after.
-PYTHON ?= python3.11
-VENV := .venv
+# Every target creates the venv of its Blender line on first use (pinned versions) and reuses it
+# after: .venv-<line>, from requirements/blender-<line>.txt (bpy, numpy) + requirements*.txt.
+#   make test                 the suite on the default line (BLENDER below)
+#   make test BLENDER=5.3     the suite on another line: 4.5, 5.0, 5.2 or 5.3
+#   make test-all             the suite on every line, one after the other
+# 4.5 and 5.0 run Python 3.11, 5.2 and 5.3 Python 3.13 (found on PATH or through pyenv).
+BLENDER ?= 5.0
+LINES := 4.5 5.0 5.2 5.3
+ifeq ($(filter $(BLENDER),$(LINES)),)
+$(error BLENDER=$(BLENDER) is not a supported Blender line; choose one of $(LINES))
+endif
+PYTHON_VERSION := $(if $(filter 4.5 5.0,$(BLENDER)),3.11,3.13)
+VENV := .venv-$(BLENDER)
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+REQUIREMENTS := requirements/blender-$(BLENDER).txt
 OUT ?= out
 export BENCH_OUT ?= bench-out
 
-.PHONY: demo test test-fast extension bench bench-bake bench-fit bench-live bench-sizes bench-scale venv clean
+.PHONY: demo test test-fast test-all extension bench bench-bake bench-fit bench-live bench-sizes \
+	bench-scale venv clean
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt requirements-dev.txt
-	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements-dev.txt
+$(STAMP): $(REQUIREMENTS) requirements.txt requirements-dev.txt
+	@test -x $(PY) || { python="$$(tools/find_python $(PYTHON_VERSION))" && \
+		"$$python" -m venv $(VENV); }
+	$(PY) -m pip install --quiet --disable-pip-version-check -r $(REQUIREMENTS) \
+		-r requirements-dev.txt
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	./pvrt run phantom -o $(OUT)/demo.blend
+	$(PY) tools/pvrt_main.py run phantom -o $(OUT)/demo.blend
 	@echo "The .blend: $(OUT)/demo.blend  The report: $(OUT)/demo_report/index.html"
 
 test: $(STAMP)
@@ -24,6 +38,10 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(PY) -m pytest tests -q -m "not slow"
+
+# Every line even if one fails; the last line adds up the counts of all lines.
+test-all:
+	@tools/test_all $(LINES)
 
 extension: $(STAMP)
 	$(PY) tools/build_extension.py --out dist

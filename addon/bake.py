@@ -21,6 +21,7 @@ same numbers as an uninterrupted one.
 from __future__ import annotations
 
 import inspect
+import json
 import math
 import shutil
 import tempfile
@@ -30,7 +31,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from . import bake_cache
+from . import bake_cache, compat
 from .bake_cache import BakeCache, BakeCacheError, BakeResult, Part
 from .directions import DEFAULT_MARGIN, faced_mask
 from .scene import surface_arrays
@@ -99,8 +100,9 @@ def default_chunk_rays(samples: int) -> int:
 
 
 def ray_layout(n: int) -> tuple[int, int]:
-    """Render size (W, H) for ``n`` rays: nearly square, at least 4 pixels high."""
-    w = max(1, math.ceil(math.sqrt(max(n, 1))))
+    """Render size (W, H) for ``n`` rays: nearly square, at least 4 pixels each way (Cycles
+    renders nothing smaller)."""
+    w = max(4, math.ceil(math.sqrt(max(n, 1))))
     h = max(4, math.ceil(max(n, 1) / w))
     return w, h
 
@@ -183,6 +185,9 @@ class _Renderer:
 
     def __init__(self, volume_obj, method: str, device: str, *, biased: bool,
                  step_rate: float, persistent: bool = False):
+        if not (biased or compat.CYCLES_NULL_SCATTERING):
+            raise BakeError("null-scattering volumes (biased=False) need Blender 5.0 or later; "
+                            f"Blender {bpy.app.version_string} ray-marches only")
         bundled_modules()
         import OpenImageIO as oiio
 
@@ -212,7 +217,8 @@ class _Renderer:
         cy.max_bounces = 0
         cy.volume_bounces = 0
         cy.transparent_max_bounces = 0
-        cy.volume_biased = biased
+        if compat.CYCLES_NULL_SCATTERING:
+            cy.volume_biased = biased
         cy.volume_step_rate = step_rate
         cy.use_animated_seed = False
         cy.pixel_filter_type = "BOX"
@@ -242,18 +248,14 @@ class _Renderer:
         cam.clip_start = 1e-6
         cam.clip_end = 1e5
         if method == "ray":
-            text = self.text = bpy.data.texts.new(BAKE_SCENE + " camera.osl")
-            text.from_string(SHADER_PATH.read_text())
+            self.text = bpy.data.texts.new(BAKE_SCENE + " camera.osl")
             cam.type = "CUSTOM"
             cam.custom_mode = "INTERNAL"
-            cam.custom_shader = text
-            if "origins" not in cam.cycles_custom:
-                # the update callback runs for the context scene's engine only: compile here
-                from cycles import osl as cycles_osl
-
-                cycles_osl.update_custom_camera_shader(cam, _report)
-            if "origins" not in cam.cycles_custom:
-                raise BakeError("the OSL bake camera did not compile (oslquery missing?)")
+            cam.custom_shader = self.text
+            if compat.OSL_CAMERA_CYCLES_IMAGES:
+                self._compile_camera(*self._texture_paths("fixed"))
+            else:
+                self._compile_camera()
         else:
             self.text = None
             cam.type = "ORTHO"
@@ -268,6 +270,25 @@ class _Renderer:
             self.camera.location = self.origin.tolist()
         sc.collection.objects.link(self.camera)
         sc.camera = self.camera
+
+    def _compile_camera(self, origins: Path | None = None, directions: Path | None = None):
+        """Compile the OSL bake camera, with the texture names as constants if given."""
+        source = SHADER_PATH.read_text()
+        if origins is not None:
+            source = ("#define CYCLES_IMAGES\n"
+                      f"#define ORIGINS_FILE {json.dumps(str(origins))}\n"
+                      f"#define DIRECTIONS_FILE {json.dumps(str(directions))}\n" + source)
+        self.text.from_string(source)
+        # the update callback runs for the context scene's engine only: compile here
+        from cycles import osl as cycles_osl
+
+        cam = self.camera_data
+        if not cycles_osl.update_custom_camera_shader(cam, _report) or \
+                "origins" not in cam.cycles_custom:
+            raise BakeError("the OSL bake camera did not compile (oslquery missing?)")
+
+    def _texture_paths(self, tag: str) -> tuple[Path, Path]:
+        return self.tmp / f"origins-{tag}.exr", self.tmp / f"directions-{tag}.exr"
 
     def alive(self) -> bool:
         try:
@@ -328,8 +349,9 @@ class _Renderer:
         org[:n, :3] = np.asarray(origins, np.float64) - self.origin
         org[:n, 3] = 1.0
         dirs[:n, :3] = directions
-        tag = f"{self.count + 1:06d}"
-        po, pd = self.tmp / f"origins-{tag}.exr", self.tmp / f"directions-{tag}.exr"
+        dirs[:, 3] = 1.0
+        po, pd = self._texture_paths("fixed" if compat.OSL_CAMERA_CYCLES_IMAGES
+                                     else f"{self.count + 1:06d}")
         self._write_exr(po, org.reshape(h, w, 4))
         self._write_exr(pd, dirs.reshape(h, w, 4))
         cc = self.camera_data.cycles_custom

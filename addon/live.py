@@ -38,7 +38,8 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from . import recolour, sh
+from . import compat, recolour, sh
+from .scene import replace_volume_objects
 from ..shaders import display
 
 ATTR = display.COLOR_ATTRIBUTE
@@ -442,21 +443,38 @@ def _native_key(ng) -> str:
 def _set_native(obj, K: int | None) -> None:
     """Put the native GN modifier for ``K`` SH coefficients on ``obj`` (None: remove it)."""
     mod = obj.modifiers.get(MODIFIER)
+    _remove_native_drivers(obj)
     if K is None:
         if mod is not None:
-            obj.driver_remove(f'modifiers["{MODIFIER}"]["{_native_key(mod.node_group)}"]') \
-                if mod.node_group else None
             obj.modifiers.remove(mod)
         return
     ng = display.build_native_group(K)
     if mod is None:
         mod = obj.modifiers.new(MODIFIER, "NODES")
     if mod.node_group is not ng:
-        if mod.node_group is not None:
-            obj.driver_remove(f'modifiers["{MODIFIER}"]["{_native_key(mod.node_group)}"]')
         mod.node_group = ng
-    key = _native_key(ng)
-    fc = obj.driver_add(f'modifiers["{MODIFIER}"]["{key}"]')
+    _add_native_driver(obj, ng)
+    mod.show_render = True
+    mod.show_viewport = not is_live(obj)
+    obj.update_tag()
+
+
+def _native_fcurves(obj) -> list:
+    ad = obj.animation_data
+    if ad is None:
+        return []
+    return [fc for fc in ad.drivers if fc.data_path.startswith(f'modifiers["{MODIFIER}"]')]
+
+
+def _remove_native_drivers(obj) -> None:
+    # by F-curve, not driver_remove(path): a path saved by another Blender may not resolve
+    for fc in _native_fcurves(obj):
+        obj.animation_data.drivers.remove(fc)
+
+
+def _add_native_driver(obj, ng) -> None:
+    """Drive the "Orthographic" input from the scene camera's type (no Python needed)."""
+    fc = obj.driver_add(compat.modifier_input_path(MODIFIER, _native_key(ng)))
     drv = fc.driver
     drv.type = "SCRIPTED"
     while drv.variables:
@@ -467,20 +485,32 @@ def _set_native(obj, K: int | None) -> None:
     var.targets[0].context_property = "ACTIVE_SCENE"
     var.targets[0].data_path = "camera.data.type"
     drv.expression = "cam_type == 1"   # Camera.type enum: PERSP 0, ORTHO 1, PANO 2
-    mod.show_render = True
-    mod.show_viewport = not is_live(obj)
-    obj.update_tag()
 
 
 def native_driver(obj):
     """The driver of the native modifier's Orthographic input (or None)."""
-    ad = obj.animation_data
-    if ad is None:
-        return None
-    for fc in ad.drivers:
-        if fc.data_path.startswith(f'modifiers["{MODIFIER}"]'):
-            return fc.driver
-    return None
+    fcurves = _native_fcurves(obj)
+    return fcurves[0].driver if fcurves else None
+
+
+def renew_native_drivers() -> list:
+    """Re-create native drivers whose path this Blender spells otherwise (files saved by a
+    line before 5.2 drive ``modifiers[..]["Socket_1"]``, which 5.2 cannot resolve)."""
+    renewed = []
+    for obj in bpy.data.objects:
+        mod = obj.modifiers.get(MODIFIER) if obj.type == "MESH" else None
+        if mod is None or mod.node_group is None or obj.get("pvrt_role") != "surface":
+            continue
+        try:
+            path = compat.modifier_input_path(MODIFIER, _native_key(mod.node_group))
+        except KeyError:
+            continue
+        if [fc.data_path for fc in _native_fcurves(obj)] != [path]:
+            _remove_native_drivers(obj)
+            _add_native_driver(obj, mod.node_group)
+            obj.update_tag()
+            renewed.append(obj)
+    return renewed
 
 
 # --------------------------------------------------------------------------- watcher
@@ -594,6 +624,8 @@ def on_load_post(*_args):
     _positions.clear()
     _stats.clear()
     _watch["last"].clear()
+    renew_native_drivers()
+    replace_volume_objects()
     if live_surfaces():
         for obj in live_surfaces():
             mod = obj.modifiers.get(MODIFIER)

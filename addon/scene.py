@@ -8,6 +8,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from . import compat
 from .isosurface import Surface
 from .transfer import TransferFunction
 from .volume import Volume
@@ -47,6 +48,7 @@ def create_volume_object(volume: Volume, tf: TransferFunction, vdb_path,
     data = bpy.data.volumes.new(name)
     data.filepath = bpy.path.relpath(str(path)) if bpy.data.filepath else str(path)
     obj = bpy.data.objects.new(name, data)
+    place_volume_object(obj, volume.world_matrix())
     data.materials.append(build_volume_material(tf, name))
     obj["pvrt_role"] = "volume"
     obj["pvrt_source"] = volume.source
@@ -54,6 +56,36 @@ def create_volume_object(volume: Volume, tf: TransferFunction, vdb_path,
     obj["pvrt_preset"] = tf.name
     bpy.context.scene.collection.objects.link(obj)
     return obj
+
+
+def place_volume_object(obj, grid_matrix) -> None:
+    """Locate ``obj`` so that Cycles shows voxel i at ``grid_matrix @ i`` on this Blender.
+
+    Records whether the half-voxel shift of Blender before 5.0 was applied
+    (``pvrt_half_voxel``), so that a file opened on another line is placed again
+    (:func:`replace_volume_objects`).
+    """
+    from mathutils import Matrix
+
+    # matrix_world, not location: it holds at once (location reaches matrix_world only when
+    # the depsgraph is evaluated), and the bake reads it
+    obj.matrix_world = Matrix.Translation(compat.volume_object_offset(grid_matrix))
+    obj["pvrt_half_voxel"] = int(compat.CYCLES_HALF_VOXEL_SHIFT)
+
+
+def replace_volume_objects() -> list:
+    """Place again the volume objects of a file saved on a line that places them otherwise."""
+    moved = []
+    for obj in bpy.data.objects:
+        if obj.get("pvrt_role") != "volume" or obj.type != "VOLUME" or \
+                bool(obj.get("pvrt_half_voxel", 0)) == compat.CYCLES_HALF_VOXEL_SHIFT:
+            continue
+        grids = obj.data.grids
+        if not grids.load() or len(grids) == 0:
+            continue
+        place_volume_object(obj, np.array(grids[0].matrix_object))
+        moved.append(obj)
+    return moved
 
 
 def create_surface_object(surface: Surface, name: str = SURFACE_NAME) -> bpy.types.Object:

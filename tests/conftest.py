@@ -47,6 +47,18 @@ _install_extension()
 
 def pytest_sessionfinish(session, exitstatus):
     shutil.rmtree(_ext_dir, ignore_errors=True)
+    session.config._pvrt_exitstatus = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """The last hook of the run, after the summary: free what keeps the process alive, then
+    end the process where ``bpy`` can hang at exit (Blender 4.5, ``compat.EXIT_MAY_HANG``)."""
+    from pvrt.addon import bake, compat
+
+    bake.release_renderer()
+    if compat.EXIT_MAY_HANG and hasattr(config, "_pvrt_exitstatus"):
+        compat.exit_process(config._pvrt_exitstatus)
 
 
 def pytest_configure(config):

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from pvrt.addon import (bake, bake_cache, directions, isosurface, metrics, scene, transfer,
-                        volume)
+from pvrt.addon import (bake, bake_cache, compat, directions, isosurface, metrics, scene,
+                        transfer, volume)
 
 
 @pytest.fixture(autouse=True)
@@ -18,11 +18,11 @@ def _release():
     bake.release_renderer()
 
 
-def _setup(tmp_path, n=24, max_vertices=150):
+def _setup(tmp_path, n=24, max_vertices=150, above_visible=1.0):
     vol = volume.phantom(n)
     tf = transfer.preset_for(vol, "electron_density")
     vobj = scene.create_volume_object(vol, tf, tmp_path / "volume.vdb")
-    surf = isosurface.extract_isosurface(vol, tf.lowest_visible_value() + 1.0,
+    surf = isosurface.extract_isosurface(vol, tf.lowest_visible_value() + above_visible,
                                          max_vertices=max_vertices)
     sobj = scene.create_surface_object(surf)
     return vol, tf, vobj, sobj
@@ -45,31 +45,82 @@ def _integrate(vol, tf, origins, dirs, step=0.002, length=4.0):
     return np.concatenate([rgb, 1.0 - np.exp(-tau[:, -1:])], axis=1)
 
 
-def test_osl_camera_traces_known_rays(tmp_path):
-    vol, tf, vobj, _ = _setup(tmp_path)
+def _known_rays():
     rng = np.random.default_rng(3)
     d = rng.normal(size=(40, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     origins = rng.uniform(-0.4, 0.4, (40, 3)) + 1.8 * d     # outside, aimed inwards
     origins = np.vstack([[[3.0, 0, 0], [3.0, 5.0, 0], [0.3, -0.3, -3.0]], origins])
     dirs = np.vstack([[[-1.0, 0, 0], [-1.0, 0, 0], [0, 0, 1.0]], -d])
-    got = bake.trace_rays(vobj, origins, dirs, samples=64, seed=1, biased=False)
-    assert got.shape == (43, 4) and got.dtype == np.float32
-    assert got[1, 3] == 0.0 and np.all(got[1, :3] == 0.0)          # misses the volume
-    assert got[0, 3] > 0.3                                           # through the centre
+    return origins, dirs
+
+
+def test_osl_camera_traces_known_rays(tmp_path):
+    """Ray-marched volumes (the default): a z sign, row-order, texel or half-voxel error would
+    scramble these."""
+    vol, tf, vobj, _ = _setup(tmp_path)
+    origins, dirs = _known_rays()
+    marched = bake.trace_rays(vobj, origins, dirs, samples=4, seed=1)
+    assert marched.shape == (43, 4) and marched.dtype == np.float32
+    assert marched[1, 3] == 0.0 and np.all(marched[1, :3] == 0.0)    # misses the volume
+    assert marched[0, 3] > 0.3                                         # through the centre
     truth = _integrate(vol, tf, origins, dirs)
-    # a z sign or row-order error would scramble these; noise at 64 spp is a few percent
+    for c in range(4):
+        assert np.corrcoef(marched[:, c], truth[:, c])[0, 1] > 0.99
+    assert np.abs(marched[:, 3] - truth[:, 3]).mean() < 0.01
+
+
+needs_null_scattering = pytest.mark.skipif(
+    not compat.CYCLES_NULL_SCATTERING, reason="Cycles before 5.0 has no null-scattering volumes")
+
+
+@needs_null_scattering
+def test_osl_camera_traces_known_rays_with_null_scattering(tmp_path):
+    vol, tf, vobj, _ = _setup(tmp_path)
+    origins, dirs = _known_rays()
+    got = bake.trace_rays(vobj, origins, dirs, samples=64, seed=1, biased=False)
+    assert got[1, 3] == 0.0 and np.all(got[1, :3] == 0.0)          # misses the volume
+    truth = _integrate(vol, tf, origins, dirs)
+    # noise at 64 spp is a few percent
     for c in range(4):
         assert np.corrcoef(got[:, c], truth[:, c])[0, 1] > 0.9
     assert np.abs(got[:, 3] - truth[:, 3]).mean() < 0.06
-    # the default, ray-marched ("biased") volumes: the same numbers with far less noise
-    marched = bake.trace_rays(vobj, origins, dirs, samples=4, seed=1)
-    assert marched[1, 3] == 0.0
-    for c in range(4):
-        assert np.corrcoef(marched[:, c], truth[:, c])[0, 1] > 0.95
-    assert np.abs(marched[:, 3] - truth[:, 3]).mean() < 0.06
 
 
+def test_null_scattering_before_5_0_is_a_clear_error(tmp_path):
+    _, _, vobj, _ = _setup(tmp_path)
+    scenes = len(bpy.data.scenes)
+    if compat.CYCLES_NULL_SCATTERING:
+        bake.trace_rays(vobj, [[3.0, 0, 0]], [[-1.0, 0, 0]], samples=1, biased=False)
+    else:
+        with pytest.raises(bake.BakeError, match="need Blender 5.0"):
+            bake.trace_rays(vobj, [[3.0, 0, 0]], [[-1.0, 0, 0]], samples=1, biased=False)
+    assert len(bpy.data.scenes) == scenes
+
+
+def test_ray_and_ortho_each_match_their_lines_with_ray_marching(tmp_path):
+    """Ray-marched volumes (every line) have so little noise that what the two methods
+    integrate shows: the ray method the line from just outside the vertex, the ortho method
+    the whole line from its camera (visible density in front of a vertex, e.g. past a dropped
+    speck, counts there). Each matches a numpy integration of its own lines."""
+    vol, tf, vobj, sobj = _setup(tmp_path, above_visible=0.0)
+    dirs = directions.fibonacci_sphere(6)
+    ray = bake.bake(sobj, vobj, dirs, 4, cache_dir=tmp_path / "ray", keep_renderer=True)
+    ortho = bake.bake(sobj, vobj, dirs, 4, method="ortho", ortho_pixel_voxels=0.125,
+                      cache_dir=tmp_path / "ortho", persistent=True)
+    m = ortho.mask
+    assert not np.any(m & ~ray.mask) and m.sum() > 0.6 * ray.mask.sum()
+    pos, _ = scene.surface_arrays(sobj)
+    v, k = np.nonzero(m)
+    eps = bake.EPS_VOXELS * bake.voxel_size(vobj)
+    from_vertex = _integrate(vol, tf, pos[v] + eps * dirs[k], -dirs[k])
+    whole_line = _integrate(vol, tf, pos[v] + 3.0 * dirs[k], -dirs[k], length=6.0)
+    rms = lambda a, b: np.sqrt(np.mean((a - b) ** 2, axis=0))  # noqa: E731
+    assert np.all(rms(ray.values[m], from_vertex) < 0.003), rms(ray.values[m], from_vertex)
+    assert np.all(rms(ortho.values[m], whole_line) < 0.004), rms(ortho.values[m], whole_line)
+
+
+@needs_null_scattering
 def test_ray_and_ortho_agree_within_noise(tmp_path):
     _, _, vobj, sobj = _setup(tmp_path)
     dirs = directions.fibonacci_sphere(12)
@@ -138,7 +189,7 @@ class _Killed(Exception):
 @pytest.mark.parametrize("biased", [
     pytest.param(True, id="ray-marched"),
     # null scattering pays ~4 s of set-up per render (6 renders here): slow
-    pytest.param(False, id="null-scattering", marks=pytest.mark.slow)])
+    pytest.param(False, id="null-scattering", marks=[pytest.mark.slow, needs_null_scattering])])
 def test_killed_bake_resumes_identically(tmp_path, biased):
     _, _, vobj, sobj = _setup(tmp_path)
     dirs = directions.fibonacci_sphere(6)
@@ -171,7 +222,7 @@ def test_killed_bake_resumes_identically(tmp_path, biased):
     assert all(e["rays_per_s"] > 0 and "eta_s" in e for e in events)
 
 
-def test_changed_input_marks_cache_stale(tmp_path):
+def test_changed_input_marks_cache_stale(tmp_path, monkeypatch):
     _, _, vobj, sobj = _setup(tmp_path)
     dirs = directions.fibonacci_sphere(6)
     msgs = []
@@ -190,6 +241,14 @@ def test_changed_input_marks_cache_stale(tmp_path):
     tf_changed = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "c", resume=True,
                            log=msgs.append)
     assert tf_changed.stats["status"] == "stale" and "tf changed" in msgs[-1]
+    # a bake made by another Blender line is stale here (Cycles' sampling differs between lines)
+    real = bake.input_hashes
+    monkeypatch.setattr(bake, "input_hashes",
+                        lambda *a, **k: {**real(*a, **k), "blender": "9.9.9 (another line)"})
+    other = bake.bake(sobj, vobj, dirs, 2, cache_dir=tmp_path / "c", resume=True,
+                      log=msgs.append)
+    assert other.stats["status"] == "stale" and "blender changed" in msgs[-1], msgs[-1]
+    monkeypatch.undo()
     with pytest.raises(bake.BakeCancelled):
         bake.bake(sobj, vobj, dirs, 3, cache_dir=tmp_path / "c", cancel=lambda: True)
 

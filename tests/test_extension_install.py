@@ -1,13 +1,15 @@
-"""The linux-x64 zip installs, enables, works and goes away again, the way a user installs it.
+"""The linux-x64 zip installs, enables, bakes and goes away again, the way a user installs it.
 
 The zip is built by ``tools/build_extension.py`` (Blender's own extension tool; reused when the
 sources and wheels are unchanged) exactly as ``make extension`` builds it for linux-x64, with
 the wheels of both Pythons (cp311 for Blender 4.5-5.0, cp313 for 5.1+), into
 ``build/test-extension``. It is installed with ``bpy.ops.extensions.package_install_files``
 into a private repository in a temporary folder, with ``BLENDER_USER_EXTENSIONS`` pointing to a
-temporary folder as well, so the wheels land in a private ``.local/lib/python3.11/site-packages``
+temporary folder as well, so the wheels land in a private ``.local/lib/python3.X/site-packages``
 and nothing is installed under ~/.config/blender. The test checks that Blender installed the
-cp311 wheels only, and that the bundled packages import from there (numpy from Blender's own).
+wheels of its own Python only (cp311 on 4.5 / 5.0, cp313 on 5.2 / 5.3), that the bundled
+packages import from there (numpy from Blender's own), and that the installed package imports
+a volume and bakes a few of its rays.
 
 The development copy that conftest enables (``bl_ext.pvrt_test.pvrt``) registers the same
 operator, panel and ``Scene.pvrt`` names; two enabled copies would overwrite each other's RNA
@@ -114,7 +116,8 @@ def test_linux_zip_installs_enables_imports_and_uninstalls(monkeypatch):
             installed
         assert "numpy" not in names
         so_files = [p.name for p in site.rglob("*.so")]
-        assert so_files and not [s for s in so_files if ".cpython-3" in s and "-311-" not in s]
+        tag = "-{}{}-".format(*sys.version_info[:2])
+        assert so_files and not [s for s in so_files if ".cpython-3" in s and tag not in s]
         check = subprocess.run([sys.executable, "-c", WHEEL_CHECK, str(site)],
                                capture_output=True, text=True, timeout=300)
         assert check.returncode == 0, check.stderr[-3000:]
@@ -140,6 +143,14 @@ def test_linux_zip_installs_enables_imports_and_uninstalls(monkeypatch):
         assert obj.type == "VOLUME" and obj["pvrt_role"] == "volume"
         assert (tmp / "phantom.vdb").stat().st_size > 0
         assert hasattr(bpy.types.Scene, "pvrt")
+        # ... and a little bake with the installed package's OSL camera
+        bake = importlib.import_module(PACKAGE + ".addon.bake")
+        directions = importlib.import_module(PACKAGE + ".addon.directions")
+        small = isosurface.extract_isosurface(vol, tf.lowest_visible_value(), max_vertices=60)
+        baked = bake.bake(scene.create_surface_object(small), obj,
+                          directions.fibonacci_sphere(6), 1, cache_dir=tmp / "bake")
+        assert baked.mask.shape == (len(small.vertices), 6) and baked.mask.any()
+        assert baked.packed.shape == (baked.mask.sum(), 4) and baked.packed[:, 3].max() > 0.05
 
         # Disable, uninstall: nothing of it stays.
         bpy.ops.preferences.addon_disable(module=PACKAGE)

@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -76,7 +77,8 @@ def test_cli_import_refine_gives_a_finer_mesh(tmp_path, capsys):
 def test_cli_bad_input_exits_2_with_one_line(tmp_path):
     out = tmp_path / "x.blend"
     proc = subprocess.run([str(ROOT / "pvrt"), "import", str(tmp_path / "nope.raw"), "-o",
-                           str(out)], capture_output=True, text=True)
+                           str(out)], capture_output=True, text=True,
+                          env={**os.environ, "PVRT_PYTHON": sys.executable})
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "nope.raw" in lines[0]

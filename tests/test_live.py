@@ -6,7 +6,7 @@ import bpy
 import numpy as np
 import pytest
 
-from pvrt.addon import live, recolour, sh
+from pvrt.addon import compat, live, recolour, sh
 from pvrt.addon.models import SHModel
 from pvrt.operators import live as ops_live
 from pvrt.shaders import display
@@ -540,7 +540,7 @@ def test_eevee_renders_display_and_gpu16_materials(tmp_path):
         if mode == "gpu16":
             assert live.set_model(obj, "gpu16")
         _render(tmp_path, "setup")
-        bpy.context.scene.render.engine = "BLENDER_EEVEE"
+        bpy.context.scene.render.engine = compat.EEVEE_ENGINE
         bpy.ops.render.render(write_still=True)
         img = bpy.data.images.load(bpy.context.scene.render.filepath)
         px = np.array(img.pixels[:], np.float32).reshape(24, 24, 4)

@@ -215,9 +215,10 @@ class WheelCache:
         log(f"{target.name}: downloaded {len(pins)} wheel(s) in {time.time() - t0:.1f} s")
 
 
-# The numpy that Blender bundles, where known: Blender 4.5-5.0 ship numpy 1.26.4 (as the bpy
-# module pins it). The bundled wheels' numpy requirements are checked against it.
-BLENDER_NUMPY = {"3.11": "1.26.4"}
+# The numpy of each Python's Blender lines, as their test venvs pin it (1.26 for 4.5-5.0, 2.x
+# for 5.2-5.3). The bundled wheels' numpy requirements are checked against it.
+BLENDER_NUMPY = {python: read_pins(ROOT / "requirements" / f"blender-{line}.txt")["numpy"]
+                 for python, line in (("3.11", "5.0"), ("3.13", "5.3"))}
 
 
 def resolve_target(target, pins, cache):

@@ -10,6 +10,10 @@ import load_pvrt  # noqa: E402
 # file as __mp_main__ and must not run the CLI again.
 if __name__ == "__main__":
     load_pvrt.load()
-    from pvrt.addon import cli  # noqa: E402
+    from pvrt.addon import cli, compat  # noqa: E402
 
-    sys.exit(cli.main(sys.argv[1:]))
+    try:
+        code = cli.main(sys.argv[1:])
+    except SystemExit as exc:       # argparse's usage errors
+        code = exc.code if isinstance(exc.code, int) else (exc.code is not None)
+    compat.exit_process(code)
