@@ -29,7 +29,7 @@ load_pvrt.load()
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pvrt.addon import bake, directions, isosurface, metrics, scene, transfer  # noqa: E402
+from pvrt.addon import bake, compat, directions, isosurface, metrics, scene, transfer  # noqa: E402
 from pvrt.addon.volume import Volume, axis_affine  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "neghip_64x64x64_uint8.raw"
@@ -105,14 +105,21 @@ def main():
             f"first chunk {r.stats['chunk_seconds'][0]:.1f} s")
         return r
 
-    ref = run("ray", args.reference_samples, seed=99, biased=False)
+    # null scattering where Cycles has it (5.0+); Cycles 4.5 ray-marches only, and there every
+    # run below ray-marches (the "_biased" runs)
+    null = compat.CYCLES_NULL_SCATTERING
+    out["blender"] = bpy.app.version_string
+    out["null_scattering"] = null
+    ref = run("ray", args.reference_samples, seed=99, biased=not null)
     out["reference"] = {"method": "ray", "samples": args.reference_samples,
                         "seconds": ref.stats["wall_s"], "rays": ref.stats["rays"]}
 
     # noise floor: two seeds, same rays; per-bake noise = rms(a - b) / sqrt(2)
     ray_runs, noise = {}, {}
-    variants = [(spp, False) for spp in sorted(set(args.ray_samples) | set(args.samples))]
-    variants += [(spp, True) for spp in args.biased_samples]
+    unbiased_spp = sorted(set(args.ray_samples) | set(args.samples))
+    variants = [(spp, False) for spp in unbiased_spp] if null else []
+    variants += [(spp, True) for spp in
+                 (args.biased_samples if null else sorted(set(unbiased_spp) | set(args.biased_samples)))]
     for spp, biased in variants:
         a, b = run("ray", spp, 0, biased=biased), run("ray", spp, 1, biased=biased)
         name = f"{spp}{'_biased' if biased else ''}"
@@ -126,17 +133,17 @@ def main():
                        "alpha_rmse": rmse(a.values[m][:, 3], b.values[m][:, 3]) / math.sqrt(2)}
     sig = ref.values[ref.mask]
     out["signal_rms_rgba"] = float(np.sqrt(np.mean(sig.astype(np.float64) ** 2)))
-    top = max(spp for spp, biased, _ in ray_runs.values() if not biased)
-    out["reference_noise_rgba"] = (noise[str(top)]["rgba_rmse"]
+    top = max(spp for spp, biased, _ in ray_runs.values() if biased != null)
+    out["reference_noise_rgba"] = (noise[f"{top}{'' if null else '_biased'}"]["rgba_rmse"]
                                    * math.sqrt(top / args.reference_samples))
     out["noise_floor"] = noise
 
     # ortho: persistent Cycles session (fast, not resumable bit-for-bit) for the errors,
     # and a fresh-session run (the resumable default) on a few directions for its cost
-    ortho_runs = {spp: run("ortho", spp, 0, persistent=True, biased=False)
+    ortho_runs = {spp: run("ortho", spp, 0, persistent=True, biased=not null)
                   for spp in args.samples}
     nf = args.fresh_ortho_directions
-    fresh = run("ortho", args.samples[0], 0, dirs_=dirs[:nf], biased=False)
+    fresh = run("ortho", args.samples[0], 0, dirs_=dirs[:nf], biased=not null)
     fresh_per_render = fresh.stats["seconds"] / nf
     ortho_biased = {spp: run("ortho", spp, 0, biased=True) for spp in args.biased_samples}
     common = ortho_runs[args.samples[0]].mask      # ortho's visible pairs (same for all spp)
@@ -181,8 +188,8 @@ def main():
         o = methods[key]
         o_fresh_s = fresh_per_render * args.directions
         ok = [m for m in methods.values() if m["method"] == "ray" and m["rmse"] <= o["rmse"]]
-        eq = {"ortho_rmse": o["rmse"],
-              "equal_samples": o["seconds"] / methods[f"ray_{spp}"]["seconds"]}
+        same = methods[f"ray_{spp}"] if null else methods[f"ray_{spp}_biased"]
+        eq = {"ortho_rmse": o["rmse"], "equal_samples": o["seconds"] / same["seconds"]}
         if ok:
             best = min(ok, key=lambda m: m["seconds"])
             eq.update(ray_samples=best["samples"], ray_biased=best["biased"],
@@ -195,7 +202,7 @@ def main():
     rate_dirs = directions.fibonacci_sphere(args.rate_directions)
     n_rate = int(directions.faced_mask(nrm, rate_dirs).sum())
     fixed_by_mode = {}
-    for biased in (False, True):
+    for biased in ((False, True) if null else (True,)):
         r = bake._Renderer(vobj, "ray", "CPU", biased=biased, step_rate=1.0)
         try:
             times = []
@@ -207,7 +214,7 @@ def main():
             r.close()
         fixed_by_mode[biased] = float(np.median(times))
     rates = {}
-    for biased, spp in ((False, args.rate_samples), (True, 1), (True, 4)):
+    for biased, spp in ((False, args.rate_samples), (True, 1), (True, 4))[0 if null else 1:]:
         fixed = fixed_by_mode[biased]
         big = bake.bake(sobj, vobj, rate_dirs, spp, cache_dir=work / f"rate-{biased}-{spp}",
                         chunk_rays=int(math.ceil(n_rate / 2)), biased=biased, log=say)
@@ -219,7 +226,7 @@ def main():
             "rays": n_rate, "samples": spp, "biased": biased, "chunk_seconds": cs,
             "sampling_rays_per_s": rate, "bake_rays_per_s": big.stats["rays_per_s"],
             "fixed_s_per_render": fixed}
-    out["fixed_s_per_render"] = {"unbiased": fixed_by_mode[False],
+    out["fixed_s_per_render"] = {"unbiased": fixed_by_mode.get(False),
                                  "biased": fixed_by_mode[True]}
     out["rate"] = rates
     full_dirs = directions.fibonacci_sphere(args.full_directions)
