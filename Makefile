@@ -4,7 +4,8 @@
 #   make test BLENDER=5.3     the suite on another line: 4.5, 5.0, 5.2 or 5.3
 #   make test-all             the suite on every line, one after the other
 # 4.5 and 5.0 run Python 3.11, 5.2 and 5.3 Python 3.13 (found on PATH or through pyenv).
-BLENDER ?= 5.0
+# Not ?=: a BLENDER in the environment (often a Blender binary's path) does not change it.
+BLENDER = 5.0
 LINES := 4.5 5.0 5.2 5.3
 ifeq ($(filter $(BLENDER),$(LINES)),)
 $(error BLENDER=$(BLENDER) is not a supported Blender line; choose one of $(LINES))

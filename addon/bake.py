@@ -21,7 +21,6 @@ same numbers as an uninterrupted one.
 from __future__ import annotations
 
 import inspect
-import json
 import math
 import shutil
 import tempfile
@@ -34,7 +33,7 @@ import numpy as np
 from . import bake_cache, compat
 from .bake_cache import BakeCache, BakeCacheError, BakeResult, Part
 from .directions import DEFAULT_MARGIN, faced_mask
-from .scene import surface_arrays
+from .scene import surface_arrays, world_matrix
 
 SHADER_PATH = Path(__file__).resolve().parent.parent / "shaders" / "bake_camera.osl"
 BAKE_SCENE = "PVRT Bake"
@@ -111,7 +110,7 @@ def voxel_size(volume_obj) -> float:
     """World size of the volume's smallest voxel edge."""
     grids = volume_obj.data.grids
     grids.load()
-    m = np.array(volume_obj.matrix_world) @ np.array(grids[0].matrix_object)
+    m = world_matrix(volume_obj) @ np.array(grids[0].matrix_object)
     return float(np.linalg.norm(m[:3, :3], axis=0).min())
 
 
@@ -167,7 +166,7 @@ def input_hashes(surface_obj, volume_obj, method: str, settings: dict) -> dict:
             raise BakeError(f"cannot read the volume file {path}: {exc.strerror}") from None
     grids = volume_obj.data.grids
     grids.load()
-    transform = np.array(volume_obj.matrix_world) @ np.array(grids[0].matrix_object)
+    transform = world_matrix(volume_obj) @ np.array(grids[0].matrix_object)
     mats = [m for m in volume_obj.data.materials if m is not None]
     tf = bake_cache.array_hash(repr([_node_signature(m.node_tree) for m in mats
                                      if m.node_tree is not None]))
@@ -192,9 +191,17 @@ class _Renderer:
         import OpenImageIO as oiio
 
         self.oiio = oiio
-        self.tmp = Path(tempfile.mkdtemp(prefix="pvrt-bake-"))
         self.count = 0
         self.method = method
+        self.scene = self.world = self.camera = self.camera_data = self.text = None
+        self.tmp = Path(tempfile.mkdtemp(prefix="pvrt-bake-"))
+        try:
+            self._build(volume_obj, method, device, biased, step_rate, persistent)
+        except BaseException:
+            self.close()             # nothing half-built stays in the file
+            raise
+
+    def _build(self, volume_obj, method, device, biased, step_rate, persistent):
         old = bpy.data.scenes.get(BAKE_SCENE)
         if old is not None:
             bpy.data.scenes.remove(old)
@@ -229,8 +236,11 @@ class _Renderer:
         # Persistent data saves the per-render scene sync (about 3-5 s here), but then a
         # render's noise depends on what the session rendered before: a resumed bake would
         # not repeat an uninterrupted one. Off by default; each render is then a pure
-        # function of its rays, samples and seed.
-        sc.render.use_persistent_data = bool(persistent)
+        # function of its rays, samples and seed. From 5.2 the ray camera reads its rays from
+        # fixed texture names through Cycles' image manager, which a persistent session would
+        # keep: always off there.
+        sc.render.use_persistent_data = bool(persistent) and not (
+            method == "ray" and compat.OSL_CAMERA_CYCLES_IMAGES)
         sc.render.resolution_percentage = 100
         sc.render.use_border = False
         sc.render.use_compositing = False
@@ -257,14 +267,13 @@ class _Renderer:
             else:
                 self._compile_camera()
         else:
-            self.text = None
             cam.type = "ORTHO"
         self.camera = bpy.data.objects.new(BAKE_SCENE, cam)
         # The ray camera sits inside the volume's box (unrotated, so camera space is world
         # space minus its location with z negated): Cycles then gives every camera ray a
         # volume stack found from the ray's own origin.
-        box = np.array(volume_obj.bound_box) @ np.array(volume_obj.matrix_world)[:3, :3].T \
-            + np.array(volume_obj.matrix_world)[:3, 3]
+        m = world_matrix(volume_obj)
+        box = np.array(volume_obj.bound_box) @ m[:3, :3].T + m[:3, 3]
         self.origin = 0.5 * (box.min(axis=0) + box.max(axis=0))
         if method == "ray":
             self.camera.location = self.origin.tolist()
@@ -276,8 +285,8 @@ class _Renderer:
         source = SHADER_PATH.read_text()
         if origins is not None:
             source = ("#define CYCLES_IMAGES\n"
-                      f"#define ORIGINS_FILE {json.dumps(str(origins))}\n"
-                      f"#define DIRECTIONS_FILE {json.dumps(str(directions))}\n" + source)
+                      f"#define ORIGINS_FILE {_osl_string(origins)}\n"
+                      f"#define DIRECTIONS_FILE {_osl_string(directions)}\n" + source)
         self.text.from_string(source)
         # the update callback runs for the context scene's engine only: compile here
         from cycles import osl as cycles_osl
@@ -398,6 +407,12 @@ def release_renderer():
     if _session is not None:
         _session[1].close()
         _session = None
+
+
+def _osl_string(path: Path) -> str:
+    """``path`` as an OSL string literal (forward slashes, which OpenImageIO and Cycles take
+    on Windows too; non-ASCII characters stay as they are)."""
+    return '"' + path.as_posix().replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
 def _report(kind, message):

@@ -47,28 +47,29 @@ GN_INPUTS_ARE_RNA = VERSION >= (5, 2)
 EXIT_MAY_HANG = VERSION < (5, 0)
 
 
-def volume_object_offset(world_matrix) -> tuple[float, float, float]:
+def volume_object_offset(world_matrix, shifted: bool = CYCLES_HALF_VOXEL_SHIFT
+                         ) -> tuple[float, float, float]:
     """Location for a volume object whose grid maps index to world by ``world_matrix``.
 
-    (0, 0, 0) from 5.0; before, minus half a voxel (in world units) so that Cycles samples
-    voxel i at ``world_matrix @ i`` as 5.0 does.
+    (0, 0, 0) from 5.0; before (``shifted``), minus half a voxel (in world units) so that
+    Cycles samples voxel i at ``world_matrix @ i`` as 5.0 does.
     """
-    if not CYCLES_HALF_VOXEL_SHIFT:
+    if not shifted:
         return (0.0, 0.0, 0.0)
     m = [list(row) for row in world_matrix]
     return tuple(-0.5 * sum(m[r][c] for c in range(3)) for r in range(3))
+
+
+def legacy_modifier_input_path(modifier_name: str, identifier: str) -> str:
+    """The data path of a Geometry Nodes modifier input before 5.2 (files of 4.5 / 5.0)."""
+    return f'modifiers["{modifier_name}"]["{identifier}"]'
 
 
 def modifier_input_path(modifier_name: str, identifier: str) -> str:
     """Data path (from the object) of a Geometry Nodes modifier input, for drivers."""
     if GN_INPUTS_ARE_RNA:
         return f'modifiers["{modifier_name}"].properties.inputs.{identifier}.value'
-    return f'modifiers["{modifier_name}"]["{identifier}"]'
-
-
-def legacy_modifier_input_path(modifier_name: str, identifier: str) -> str:
-    """The path :func:`modifier_input_path` gave before 5.2 (in files saved by 4.5 / 5.0)."""
-    return f'modifiers["{modifier_name}"]["{identifier}"]'
+    return legacy_modifier_input_path(modifier_name, identifier)
 
 
 def get_modifier_input(mod, identifier: str):

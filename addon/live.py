@@ -499,7 +499,8 @@ def renew_native_drivers() -> list:
     renewed = []
     for obj in bpy.data.objects:
         mod = obj.modifiers.get(MODIFIER) if obj.type == "MESH" else None
-        if mod is None or mod.node_group is None or obj.get("pvrt_role") != "surface":
+        if mod is None or mod.node_group is None or obj.get("pvrt_role") != "surface" or \
+                obj.library:
             continue
         try:
             path = compat.modifier_input_path(MODIFIER, _native_key(mod.node_group))
@@ -624,8 +625,11 @@ def on_load_post(*_args):
     _positions.clear()
     _stats.clear()
     _watch["last"].clear()
-    renew_native_drivers()
-    replace_volume_objects()
+    for bring_forward in (renew_native_drivers, replace_volume_objects):
+        try:
+            bring_forward()
+        except (RuntimeError, TypeError, AttributeError, ReferenceError) as exc:
+            print(f"PVRT: {bring_forward.__name__} on load: {exc}")
     if live_surfaces():
         for obj in live_surfaces():
             mod = obj.modifiers.get(MODIFIER)

@@ -17,13 +17,14 @@ import bpy
 import numpy as np
 
 from . import bake, live, metrics
+from .scene import world_matrix
 
 COMPARE_SCENE = "PVRT Compare"
 
 
 def _view(volume_obj) -> tuple[np.ndarray, float]:
     """Centre of the volume's box and an orthographic scale that frames it from any side."""
-    m = np.array(volume_obj.matrix_world)
+    m = world_matrix(volume_obj)
     box = np.array(volume_obj.bound_box) @ m[:3, :3].T + m[:3, 3]
     return 0.5 * (box.min(axis=0) + box.max(axis=0)), float(np.linalg.norm(np.ptp(box, axis=0)))
 

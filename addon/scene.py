@@ -58,18 +58,22 @@ def create_volume_object(volume: Volume, tf: TransferFunction, vdb_path,
     return obj
 
 
-def place_volume_object(obj, grid_matrix) -> None:
-    """Locate ``obj`` so that Cycles shows voxel i at ``grid_matrix @ i`` on this Blender.
+def place_volume_object(obj, grid_matrix, placed_before: bool | None = None) -> None:
+    """Move ``obj`` so that Cycles shows voxel i at ``grid_matrix @ i`` on this Blender.
 
-    Records whether the half-voxel shift of Blender before 5.0 was applied
-    (``pvrt_half_voxel``), so that a file opened on another line is placed again
-    (:func:`replace_volume_objects`).
+    ``placed_before``: whether it was placed for a line with the half-voxel shift of Blender
+    before 5.0 (None: never placed). Only the difference is applied, so a transform the user
+    gave the volume stays. Records what was applied (``pvrt_half_voxel``), so that a file
+    opened on another line is placed again (:func:`replace_volume_objects`).
     """
     from mathutils import Matrix
 
-    # matrix_world, not location: it holds at once (location reaches matrix_world only when
-    # the depsgraph is evaluated), and the bake reads it
-    obj.matrix_world = Matrix.Translation(compat.volume_object_offset(grid_matrix))
+    now = compat.volume_object_offset(grid_matrix)
+    before = compat.volume_object_offset(grid_matrix, bool(placed_before))
+    delta = [a - b for a, b in zip(now, before)]
+    # from the basis (location, rotation, scale): matrix_world is stale until the depsgraph
+    # is evaluated (right after a file is loaded, or after a change of location)
+    obj.matrix_basis = Matrix.Translation(delta) @ obj.matrix_basis
     obj["pvrt_half_voxel"] = int(compat.CYCLES_HALF_VOXEL_SHIFT)
 
 
@@ -77,13 +81,14 @@ def replace_volume_objects() -> list:
     """Place again the volume objects of a file saved on a line that places them otherwise."""
     moved = []
     for obj in bpy.data.objects:
-        if obj.get("pvrt_role") != "volume" or obj.type != "VOLUME" or \
+        if obj.get("pvrt_role") != "volume" or obj.type != "VOLUME" or obj.library or \
                 bool(obj.get("pvrt_half_voxel", 0)) == compat.CYCLES_HALF_VOXEL_SHIFT:
             continue
         grids = obj.data.grids
         if not grids.load() or len(grids) == 0:
             continue
-        place_volume_object(obj, np.array(grids[0].matrix_object))
+        place_volume_object(obj, np.array(grids[0].matrix_object),
+                            placed_before=bool(obj.get("pvrt_half_voxel", 0)))
         moved.append(obj)
     return moved
 
@@ -111,6 +116,15 @@ def create_surface_object(surface: Surface, name: str = SURFACE_NAME) -> bpy.typ
     return obj
 
 
+def world_matrix(obj) -> np.ndarray:
+    """(4, 4) float64 world matrix of ``obj`` from its basis and parents: unlike
+    ``obj.matrix_world``, right even before the depsgraph has been evaluated."""
+    m = np.array(obj.matrix_basis, dtype=np.float64)
+    if obj.parent is not None:
+        m = world_matrix(obj.parent) @ np.array(obj.matrix_parent_inverse) @ m
+    return m
+
+
 def find_object(role: str, scene=None) -> bpy.types.Object | None:
     """The scene's object with ``pvrt_role == role``, if any."""
     scene = scene or bpy.context.scene
@@ -128,7 +142,7 @@ def surface_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
     mesh.vertices.foreach_get("co", co)
     nrm = np.empty(3 * n, np.float32)
     mesh.attributes["pvrt_normal"].data.foreach_get("vector", nrm)
-    m = np.array(obj.matrix_world, dtype=np.float64)
+    m = world_matrix(obj)
     pos = co.reshape(n, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
     nw = nrm.reshape(n, 3).astype(np.float64) @ np.linalg.inv(m[:3, :3])
     nw /= np.linalg.norm(nw, axis=1, keepdims=True).clip(1e-12)

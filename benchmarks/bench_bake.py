@@ -161,7 +161,7 @@ def main():
     for spp, r in ortho_runs.items():
         cs = r.stats["chunk_seconds"]
         methods[f"ortho_{spp}"] = {
-            "method": "ortho", "samples": spp, "persistent": True,
+            "method": "ortho", "samples": spp, "persistent": True, "biased": not null,
             "seconds": r.stats["wall_s"], "rmse": rmse(r.values[common], rv),
             "renders": args.directions, "pairs": int(r.mask.sum()),
             "seconds_per_render_after_first_chunk": float(np.sum(cs[1:]) / max(1, len(cs) - 1)

@@ -1,12 +1,11 @@
 """Files move forward between Blender lines (issue 12): a file saved by an older line keeps its
 live preview, its native scene-camera colours and its volume's placement when opened here.
 
-Two ways: the older layout written by this Blender (every line), and a file written by an
+Two ways: each line's layout written by this Blender (every line), and a file written by an
 older line's own venv (``.venv-<line>``, present when ``make test-all`` runs the older lines
 first; the test of a line whose venv is absent says so and is skipped).
 """
 
-import json
 import subprocess
 from pathlib import Path
 
@@ -32,6 +31,7 @@ sys.path.insert(0, {tests!r})
 import test_compat
 test_compat.write_file({path!r})
 from pvrt.addon import compat
+print("VERSION", *compat.VERSION)
 compat.exit_process(0)     # 4.5's bpy can hang or crash at exit
 """
 
@@ -119,7 +119,7 @@ def _check_opened(path: Path) -> None:
 
 
 @pytest.mark.parametrize("line", LINES)
-def test_older_layout_written_here_opens_with_native_colours(tmp_path, line):
+def test_each_lines_layout_written_here_opens_with_native_colours(tmp_path, line):
     path = tmp_path / "old.blend"
     write_file(path)
     _as_saved_by(line, path)
@@ -135,16 +135,34 @@ def test_file_saved_by_an_older_line_opens_with_native_colours(tmp_path, line):
     code = WRITER.format(tools=str(ROOT / "tools"), tests=str(ROOT / "tests"), path=str(path))
     proc = subprocess.run([str(python), "-c", code], capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0 and path.is_file(), proc.stderr[-3000:]
-    version = subprocess.run([str(python), "-c", "import bpy, json; print(json.dumps("
-                              "bpy.app.version[:2]))"], capture_output=True, text=True)
-    assert tuple(json.loads(version.stdout.strip().splitlines()[-1])) < compat.VERSION
+    written_by = [line.split()[1:] for line in proc.stdout.splitlines()
+                  if line.startswith("VERSION ")]
+    assert written_by == [line.split(".")], proc.stdout[-2000:]
     _check_opened(path)
 
 
 def test_volume_offset_is_minus_half_a_voxel_before_5_0_only():
-    m = np.diag([0.2, 0.3, 0.5, 1.0])
+    m = np.eye(4)
+    m[:3, :3] = [[0.2, 0.1, 0.0], [0.0, 0.3, 0.0], [0.05, 0.0, 0.5]]  # rows: world axes
     m[:3, 3] = (1.0, 2.0, 3.0)
     got = compat.volume_object_offset(m)
-    want = (-0.1, -0.15, -0.25) if compat.VERSION < (5, 0) else (0.0, 0.0, 0.0)
+    want = (-0.15, -0.15, -0.275) if compat.VERSION < (5, 0) else (0.0, 0.0, 0.0)
     np.testing.assert_allclose(got, want)
     assert compat.CYCLES_HALF_VOXEL_SHIFT == (HERE == "4.5")
+
+
+def test_placing_again_keeps_the_users_transform(tmp_path):
+    vol = volume.phantom(8)
+    vobj = scene.create_volume_object(vol, transfer.preset_for(vol), tmp_path / "v.vdb")
+    grid = vol.world_matrix()
+    here = np.array(compat.volume_object_offset(grid))
+    other = np.array(compat.volume_object_offset(grid, not compat.CYCLES_HALF_VOXEL_SHIFT))
+    # as a file of the other kind of line has it, after the user moved the volume by (1, 2, 3)
+    vobj.location = tuple(other + (1.0, 2.0, 3.0))
+    vobj.scale = (2.0, 2.0, 2.0)
+    vobj["pvrt_half_voxel"] = int(not compat.CYCLES_HALF_VOXEL_SHIFT)
+    bpy.context.view_layer.update()
+    assert scene.replace_volume_objects() == [vobj]
+    np.testing.assert_allclose(vobj.location, here + (1.0, 2.0, 3.0), atol=1e-6)
+    np.testing.assert_allclose(vobj.scale, (2.0, 2.0, 2.0))
+    assert scene.replace_volume_objects() == []          # placed once

@@ -15,5 +15,12 @@ if __name__ == "__main__":
     try:
         code = cli.main(sys.argv[1:])
     except SystemExit as exc:       # argparse's usage errors
-        code = exc.code if isinstance(exc.code, int) else (exc.code is not None)
+        if isinstance(exc.code, str):
+            print(exc.code, file=sys.stderr)
+        code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+    except BaseException:           # noqa: BLE001 - a traceback, then the same exit path
+        import traceback
+
+        traceback.print_exc()
+        code = 1
     compat.exit_process(code)
