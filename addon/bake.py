@@ -582,7 +582,7 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
          margin: float = DEFAULT_MARGIN, progress=None, cancel=None, heldout=None,
          heldout_samples: int | None = None, biased: bool = True, step_rate: float = 1.0,
          ortho_pixel_voxels: float = 0.5, vertices=None, keep_renderer: bool = False,
-         persistent: bool = False, log=None, cluster=None) -> BakeResult:
+         persistent: bool = False, log=None, render_chunks=None) -> BakeResult:
     """Bake R[v, d] for the surface's vertices and ``directions``; returns a BakeResult.
 
     Parameters
@@ -615,11 +615,12 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         the same volume, TF and settings (saves the first render's set-up); free it with
         ``release_renderer()``
     log : callable(str) for one-line messages (stale cache, method fallback); default print
-    cluster : render the pending chunks on a Dask cluster instead of in this process:
-        ``"tcp://host:port"`` (a running ``dask scheduler``), ``"local:N"`` (N local worker
-        processes) or a ``distributed.Client``. Workers open the saved .blend
-        (``bpy.data.filepath``) and write into ``cache_dir``, which must be a folder they all
-        reach; see :mod:`.distributed`. Same numbers as without, chunk for chunk.
+    render_chunks : renders the pending chunks elsewhere instead of in this process:
+        ``render_chunks(pending, cache, *, inputs, settings, ortho_pixel_voxels, check_cancel,
+        log, stats)`` yields ``(part, i, rays, seconds, worker)`` as chunks finish and puts
+        its figures into ``stats``. ``distributed.on_cluster(cluster)`` makes one for a Dask
+        cluster (:mod:`.distributed`, which sits above this module). Same numbers as without,
+        chunk for chunk.
 
     Raises BakeError (bad inputs, render failure), BakeCacheError (cache not writable),
     BakeCancelled.
@@ -709,15 +710,12 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
             yield part, i, n, time.perf_counter() - tc, None
 
     cluster_stats = {}
-    if cluster is None:
+    if render_chunks is None:
         chunks = render_locally()
     else:
-        from . import distributed
-
-        chunks = distributed.render_on_cluster(
-            cluster, pending, cache, inputs=inputs, settings=settings,
-            ortho_pixel_voxels=ortho_pixel_voxels, check_cancel=check_cancel, log=log,
-            stats=cluster_stats)
+        chunks = render_chunks(pending, cache, inputs=inputs, settings=settings,
+                               ortho_pixel_voxels=ortho_pixel_voxels, check_cancel=check_cancel,
+                               log=log, stats=cluster_stats)
     try:
         for part, i, n, chunk_s, _worker in chunks:
             chunk_seconds.append(chunk_s)

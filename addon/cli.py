@@ -122,58 +122,24 @@ def mode_specs(sh_arg: str, pca_args, interpolated: bool) -> list[str]:
     return specs
 
 
-def _progress_line(kind: str, done, total, extra=None):
-    record = {"progress": kind, "done": done, "total": total, **(extra or {})}
-    print("PVRT-PROGRESS " + json.dumps(record, default=float), file=sys.stderr, flush=True)
-
-
-def _bake_progress(done, total, info):
-    extra = {k: info.get(k) for k in ("part", "chunk", "chunks", "rays_per_s", "eta_s")}
-    _progress_line("bake", done, total, extra)
-
-
-def bake_blend(path, *, directions: int, samples: int, heldout: int, heldout_samples=None,
-               method: str = "ray", resume: bool = False, seed: int = 0,
-               progress=_bake_progress, cluster=None, chunk_rays=None,
-               step_rate: float = 1.0) -> dict:
-    """Bake the open .blend's surface into its cache; returns the bake's figures."""
-    from . import bake, directions as dirs, pipeline
-
-    if directions < 1 or samples < 1:
-        raise CliError("--directions and --samples must be at least 1")
-    if not step_rate > 0:
-        raise CliError("--step-rate must be positive")
-    result = bake.bake_scene(
-        directions=dirs.fibonacci_sphere(directions), samples=samples, method=method,
-        cache_dir=pipeline.bake_dir(path), resume=resume, seed=seed,
-        heldout=dirs.heldout_directions(heldout) if heldout else None,
-        heldout_samples=heldout_samples, progress=progress, cluster=cluster,
-        chunk_rays=chunk_rays, step_rate=step_rate,
-        log=lambda message: print(f"pvrt bake: {message}", file=sys.stderr))
-    st = result.stats
-    return {key: st.get(key) for key in (
-        "rays", "rays_rendered", "samples", "seconds", "rays_per_s", "chunks", "chunks_reused",
-        "method", "device", "status", "cache", "heldout_rays", "heldout_samples", "vertices",
-        "directions") + (("cluster", "dashboard", "workers") if cluster else ())}
-
-
 def cmd_bake(args) -> dict:
-    from . import bake
+    from . import bake, pipeline
 
     path = _open(args.blend)
     _surface(path)
     try:
-        return bake_blend(path, directions=args.directions, samples=args.samples,
-                          heldout=args.heldout, heldout_samples=args.heldout_samples,
-                          method=args.method, resume=args.resume, seed=args.seed,
-                          cluster=args.cluster, chunk_rays=args.chunk_rays,
-                          step_rate=args.step_rate)
+        return pipeline.bake_blend(path, directions=args.directions, samples=args.samples,
+                                   heldout=args.heldout, heldout_samples=args.heldout_samples,
+                                   method=args.method, resume=args.resume, seed=args.seed,
+                                   cluster=args.cluster, chunk_rays=args.chunk_rays,
+                                   step_rate=args.step_rate)
     except bake.BakeError as exc:
         raise CliError(f"{path}: {exc}") from None
 
 
 def cmd_fit(args) -> dict:
     from . import pipeline
+    from .worker import progress_line
 
     path = _open(args.blend)
     surface = _surface(path)
@@ -181,7 +147,7 @@ def cmd_fit(args) -> dict:
     started = time.perf_counter()
     rows = pipeline.fit_surface(
         surface, path, specs, tolerance_db=args.tolerance,
-        progress=lambda i, n, row: _progress_line("fit", i, n, {"mode": row["spec"],
+        progress=lambda i, n, row: progress_line("fit", i, n, {"mode": row["spec"],
                                                                  "psnr": row["psnr"]}))
     if not args.no_save:
         pipeline.save_blend(path)

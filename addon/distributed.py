@@ -1,6 +1,7 @@
 """The bake on a Dask cluster: one task per pending chunk, written into the shared chunk cache.
 
-``bake(..., cluster=...)`` (and ``./pvrt bake FILE.blend --cluster ADDRESS``) prepares the bake
+``bake(..., render_chunks=on_cluster(cluster))`` (and ``./pvrt bake FILE.blend --cluster
+ADDRESS``) prepares the bake
 as usual (parts, chunk layout, cache index) and then, instead of rendering the pending chunks
 itself, submits each one as a task to Dask's distributed scheduler:
 
@@ -516,6 +517,16 @@ def check_shared(client, job) -> list[dict]:
                 f.unlink()
             except OSError:
                 pass
+
+
+def on_cluster(cluster):
+    """The ``render_chunks`` of :func:`.bake.bake` for ``cluster``: ``"tcp://host:port"`` (a
+    running ``dask scheduler``), ``"local:N"`` (N local worker processes) or a
+    ``distributed.Client``. Workers open the saved .blend (``bpy.data.filepath``) and write
+    into the bake's cache folder, which must be a folder they all reach."""
+    def render_chunks(pending, cache, **kwargs):
+        return render_on_cluster(cluster, pending, cache, **kwargs)
+    return render_chunks
 
 
 def render_on_cluster(cluster, pending, cache, *, inputs, settings, ortho_pixel_voxels=0.5,

@@ -38,7 +38,7 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from . import compat, recolour, sh
+from . import compat, recolour
 from .scene import replace_volume_objects
 from ..shaders import display
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from . import directions as dirs_mod, isosurface, live, pipeline, render_compare, scene
+from . import directions as dirs_mod, isosurface, live, pipeline, render_compare, scene, worker
 
 DEFAULT_MODES = "sh49,sh100,sh196,sh400,pca16x32,pca49x32,interp"
 
@@ -123,7 +123,7 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
             resolution: int = 512, image_views: int = 2, render_samples: int = 32,
             raw_options=None, bake_progress=None, fit_progress=None) -> dict:
     """The whole pipeline; returns the figures that the CLI prints."""
-    from . import cli, report
+    from . import report
 
     started = time.perf_counter()
     out = Path(out).resolve()
@@ -135,9 +135,9 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
     volume = scene.find_object("volume")
     _log(f"bake {len(surface.data.vertices)} vertices x {n_directions} directions, "
          f"{samples} spp" + (" (resuming)" if reused else ""))
-    baked = cli.bake_blend(out, directions=n_directions, samples=samples, heldout=n_heldout,
-                           heldout_samples=heldout_samples, resume=True,
-                           progress=bake_progress or cli._bake_progress)
+    baked = pipeline.bake_blend(out, directions=n_directions, samples=samples,
+                                heldout=n_heldout, heldout_samples=heldout_samples, resume=True,
+                                progress=bake_progress or worker.bake_progress)
     if baked["rays_rendered"]:  # seconds of this bake, resumed parts added up
         earlier = surface.get("pvrt_bake_seconds", 0.0) if baked["status"] == "resumed" else 0.0
         surface["pvrt_bake_seconds"] = earlier + baked["seconds"]

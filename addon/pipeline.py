@@ -9,6 +9,7 @@ from pathlib import Path
 import bpy
 
 from . import isosurface, scene, transfer, volume as volume_mod
+from .worker import bake_progress
 
 PHANTOM_PREFIX = "phantom"
 
@@ -115,3 +116,37 @@ def attach_fitted(surface_obj, blend_path) -> list[dict]:
     if rows:
         live.set_model(surface_obj, rows[0]["spec"])
     return rows
+
+
+def bake_blend(path, *, directions: int, samples: int, heldout: int, heldout_samples=None,
+               method: str = "ray", resume: bool = False, seed: int = 0,
+               progress=bake_progress, cluster=None, chunk_rays=None,
+               step_rate: float = 1.0) -> dict:
+    """Bake the open .blend's surface into its cache (on ``cluster`` if given: see
+    :func:`.distributed.on_cluster`); returns the bake's figures. Bad settings raise
+    BakeError."""
+    import sys
+
+    from . import bake, directions as dirs
+
+    if directions < 1 or samples < 1:
+        raise bake.BakeError("--directions and --samples must be at least 1")
+    if not step_rate > 0:
+        raise bake.BakeError("--step-rate must be positive")
+    render_chunks = None
+    if cluster:
+        from . import distributed
+
+        render_chunks = distributed.on_cluster(cluster)
+    result = bake.bake_scene(
+        directions=dirs.fibonacci_sphere(directions), samples=samples, method=method,
+        cache_dir=bake_dir(path), resume=resume, seed=seed,
+        heldout=dirs.heldout_directions(heldout) if heldout else None,
+        heldout_samples=heldout_samples, progress=progress, render_chunks=render_chunks,
+        chunk_rays=chunk_rays, step_rate=step_rate,
+        log=lambda message: print(f"pvrt bake: {message}", file=sys.stderr))
+    st = result.stats
+    return {key: st.get(key) for key in (
+        "rays", "rays_rendered", "samples", "seconds", "rays_per_s", "chunks", "chunks_reused",
+        "method", "device", "status", "cache", "heldout_rays", "heldout_samples", "vertices",
+        "directions") + (("cluster", "dashboard", "workers") if cluster else ())}

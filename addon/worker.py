@@ -21,6 +21,18 @@ PROGRESS_PREFIX = "PVRT-PROGRESS "
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def progress_line(kind: str, done, total, extra=None) -> None:
+    """Report progress as a worker does: one ``PVRT-PROGRESS {json}`` line on stderr."""
+    record = {"progress": kind, "done": done, "total": total, **(extra or {})}
+    print(PROGRESS_PREFIX + json.dumps(record, default=float), file=sys.stderr, flush=True)
+
+
+def bake_progress(done, total, info) -> None:
+    """A bake's ``progress`` callback that reports as :func:`progress_line`."""
+    extra = {k: info.get(k) for k in ("part", "chunk", "chunks", "rays_per_s", "eta_s")}
+    progress_line("bake", done, total, extra)
+
+
 def worker_command(args: list[str], binary_path: str | None = None) -> list[str]:
     """The command line of a worker running ``pvrt ARGS``.
 

@@ -97,7 +97,8 @@ def main():
     def run(tag, cluster=None):
         cache = work / f"cache-{tag}"
         t = time.perf_counter()
-        r = bake.bake_scene(cache_dir=cache, cluster=cluster, **kw)
+        r = bake.bake_scene(cache_dir=cache, render_chunks=distributed.on_cluster(cluster)
+                            if cluster is not None else None, **kw)
         wall = time.perf_counter() - t
         say(f"{tag}: {r.stats['rays']} rays in {r.stats['chunks']} chunks, {wall:.1f} s")
         return r, wall, cache

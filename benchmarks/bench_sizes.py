@@ -35,7 +35,7 @@ import load_pvrt  # noqa: E402
 load_pvrt.load()
 
 
-from pvrt.addon import bake, cli, main_job, metrics, pipeline, report, scene  # noqa: E402
+from pvrt.addon import bake, main_job, metrics, pipeline, report, scene  # noqa: E402
 
 
 def step_error(surface, volume, step_rate: float, rays: int = 4096) -> float:
@@ -62,8 +62,8 @@ def one_size(n: int, directions: int, samples: int, out_dir: Path, step: str) ->
     bake.trace_rays(volume, np.zeros((1024, 3)), np.tile([0.0, 0.0, -1.0], (1024, 1)), samples)
     setup_s = time.perf_counter() - t0
     step_rate = n / 64 if step == "world" else 1.0
-    figures = cli.bake_blend(blend, directions=directions, samples=samples, heldout=16,
-                             resume=False, progress=None, step_rate=step_rate)
+    figures = pipeline.bake_blend(blend, directions=directions, samples=samples, heldout=16,
+                                  resume=False, progress=None, step_rate=step_rate)
     t0 = time.perf_counter()
     pipeline.fit_surface(surface, blend, ["sh49"])
     fit_s = time.perf_counter() - t0

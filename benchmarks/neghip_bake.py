@@ -37,8 +37,8 @@ def neghip_bake(directions: int = 4000, samples: int = 1, heldout: int = 64,
     """(blend path, bake figures, BakeResult) of the full Neghip bake, resumed if cached."""
     path = neghip_blend(out)
     cli._open(str(path))
-    figures = cli.bake_blend(path, directions=directions, samples=samples, heldout=heldout,
-                             heldout_samples=heldout_samples, resume=True)
+    figures = pipeline.bake_blend(path, directions=directions, samples=samples, heldout=heldout,
+                                  heldout_samples=heldout_samples, resume=True)
     return path, figures, bake_cache.load_result(pipeline.bake_dir(path))
 
 

@@ -107,7 +107,8 @@ def test_sigkilled_worker_chunk_reruns_identically(template, tmp_path, client):
         killed.update(worker=victim, pid=pids[victim], busy=bool(busy))
         os.kill(pids[victim], signal.SIGKILL)
 
-    result = bake.bake_scene(cache_dir=pipeline.bake_dir(path), cluster=client,
+    result = bake.bake_scene(cache_dir=pipeline.bake_dir(path),
+                             render_chunks=pvrt_dask.on_cluster(client),
                              progress=kill_one, **_bake_kwargs())
     assert killed and killed["busy"], killed
     with pytest.raises(ProcessLookupError):
@@ -139,7 +140,7 @@ def test_killed_client_resumes_and_failing_chunk_stops(template, tmp_path, clien
         raise _ClientDied()
 
     with pytest.raises(_ClientDied):
-        bake.bake_scene(cache_dir=cache, cluster=client, progress=die, **_bake_kwargs())
+        bake.bake_scene(cache_dir=cache, render_chunks=pvrt_dask.on_cluster(client), progress=die, **_bake_kwargs())
     _settle(client)
     done = sorted(p.name for p in cache.glob("main.0*.npy"))
     index = json.loads((cache / "index.json").read_text())
@@ -152,7 +153,7 @@ def test_killed_client_resumes_and_failing_chunk_stops(template, tmp_path, clien
     blocker = cache / bake_cache.BakeCache.chunk_name("main", missing)
     blocker.mkdir()
     with pytest.raises(bake.BakeError) as info:
-        bake.bake_scene(cache_dir=cache, cluster=client, resume=True, **_bake_kwargs())
+        bake.bake_scene(cache_dir=cache, render_chunks=pvrt_dask.on_cluster(client), resume=True, **_bake_kwargs())
     msg = str(info.value)
     assert "\n" not in msg
     assert f"chunk {missing} of main failed 2 times" in msg and "Is a directory" in msg, msg
@@ -161,7 +162,7 @@ def test_killed_client_resumes_and_failing_chunk_stops(template, tmp_path, clien
 
     # resumed: only the missing chunks are submitted, and the result is the same
     reused = len(list(cache.glob("*.0*.npy")))
-    result = bake.bake_scene(cache_dir=cache, cluster=client, resume=True, **_bake_kwargs())
+    result = bake.bake_scene(cache_dir=cache, render_chunks=pvrt_dask.on_cluster(client), resume=True, **_bake_kwargs())
     st = result.stats
     assert st["status"] == "resumed" and st["chunks_reused"] == reused >= 1
     assert sum(w["chunks"] for w in st["workers"].values()) == chunks - reused
@@ -190,7 +191,7 @@ def test_unreachable_cache_fails_clearly(template, tmp_path, client):
     client.run(set_env, "PVRT_PATH_MAP", f"{cache.resolve()}={elsewhere}")
     try:
         with pytest.raises(bake.BakeError) as info:
-            bake.bake_scene(cache_dir=cache, cluster=client, **_bake_kwargs())
+            bake.bake_scene(cache_dir=cache, render_chunks=pvrt_dask.on_cluster(client), **_bake_kwargs())
     finally:
         client.run(set_env, "PVRT_PATH_MAP", None)
     msg = str(info.value)
