@@ -43,7 +43,8 @@ GN_INPUTS_ARE_RNA = VERSION >= (5, 2)
 #: 4.5: the ``bpy`` module can hang at process exit: a static destructor of its sound module
 #: destroys a condition variable its delayed-device-close thread still waits on (gdb: main
 #: thread in ``GlobalState::~GlobalState`` / ``pthread_cond_destroy``, the other in
-#: ``delayed_close_thread_run``). Fixed in 5.0, where the destructor joins the thread first.
+#: ``delayed_close_thread_run``). Blender's source now joins the thread in that destructor
+#: (Blender #146640); 5.0.1 did not hang in any run here.
 EXIT_MAY_HANG = VERSION < (5, 0)
 
 
@@ -70,12 +71,6 @@ def modifier_input_path(modifier_name: str, identifier: str) -> str:
     if GN_INPUTS_ARE_RNA:
         return f'modifiers["{modifier_name}"].properties.inputs.{identifier}.value'
     return legacy_modifier_input_path(modifier_name, identifier)
-
-
-def get_modifier_input(mod, identifier: str):
-    if GN_INPUTS_ARE_RNA:
-        return getattr(mod.properties.inputs, identifier).value
-    return mod[identifier]
 
 
 def exit_process(code: int) -> None:
