@@ -29,10 +29,11 @@ CYCLES_HALF_VOXEL_SHIFT = VERSION < (5, 0)
 #: 5.0 renamed EEVEE Next back to EEVEE.
 EEVEE_ENGINE = "BLENDER_EEVEE" if VERSION >= (5, 0) else "BLENDER_EEVEE_NEXT"
 
-#: 5.2 (seen on 5.2.4 and 5.3.1; 5.1.2 still reads as 5.0 does): ``texture()`` in a custom OSL camera reads through Cycles'
-#: own image manager, not OpenImageIO's texture system: only file names that are constants of
-#: the compiled shader are loaded (a name passed as a shader parameter reads zeros), t runs up
-#: from the last scanline, and lookups are bilinear with periodic wrap whatever "interp" says.
+#: 5.2 (seen on 5.2.4 and 5.3.1; 5.1.2 still reads as 5.0 does): ``texture()`` in a custom
+#: OSL camera reads through Cycles' own image manager, not OpenImageIO's texture system: only
+#: file names that are constants of the compiled shader are loaded (a name passed as a shader
+#: parameter reads zeros), t runs up from the last scanline, and lookups are bilinear with
+#: periodic wrap whatever "interp" says.
 #: The bake camera then gets its texture names compiled in and reads texel centres.
 OSL_CAMERA_CYCLES_IMAGES = VERSION >= (5, 2)
 

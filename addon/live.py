@@ -497,10 +497,8 @@ def renew_native_drivers() -> list:
     """Re-create native drivers whose path this Blender spells otherwise (files saved by a
     line before 5.2 drive ``modifiers[..]["Socket_1"]``, which 5.2 cannot resolve)."""
     renewed = []
-    for obj in bpy.data.objects:
-        mod = obj.modifiers.get(MODIFIER) if obj.type == "MESH" else None
-        if mod is None or mod.node_group is None or obj.get("pvrt_role") != "surface" or \
-                obj.library:
+    for obj, mod in native_surfaces():
+        if mod.node_group is None or obj.library:
             continue
         try:
             path = compat.modifier_input_path(MODIFIER, _native_key(mod.node_group))
@@ -517,6 +515,16 @@ def renew_native_drivers() -> list:
 # --------------------------------------------------------------------------- watcher
 def is_live(obj) -> bool:
     return bool(obj.get("pvrt_live", 0))
+
+
+def native_surfaces() -> list:
+    """(object, native modifier) of every PVRT surface that has one."""
+    out = []
+    for obj in bpy.data.objects:
+        mod = obj.modifiers.get(MODIFIER) if obj.type == "MESH" else None
+        if mod is not None and obj.get("pvrt_role") == "surface":
+            out.append((obj, mod))
+    return out
 
 
 def live_surfaces() -> list:
@@ -643,10 +651,8 @@ def on_load_post(*_args):
 @persistent
 def on_save_pre(*_args):
     """Save native modifiers visible in the viewport: without the add-on the file shows them."""
-    for obj in bpy.data.objects:
-        mod = obj.modifiers.get(MODIFIER) if obj.type == "MESH" else None
-        if mod is not None and obj.get("pvrt_role") == "surface":
-            mod.show_viewport = True
+    for _obj, mod in native_surfaces():
+        mod.show_viewport = True
 
 
 @persistent

@@ -58,18 +58,18 @@ def create_volume_object(volume: Volume, tf: TransferFunction, vdb_path,
     return obj
 
 
-def place_volume_object(obj, grid_matrix, placed_before: bool | None = None) -> None:
+def place_volume_object(obj, grid_matrix, placed_before: bool = False) -> None:
     """Move ``obj`` so that Cycles shows voxel i at ``grid_matrix @ i`` on this Blender.
 
     ``placed_before``: whether it was placed for a line with the half-voxel shift of Blender
-    before 5.0 (None: never placed). Only the difference is applied, so a transform the user
-    gave the volume stays. Records what was applied (``pvrt_half_voxel``), so that a file
-    opened on another line is placed again (:func:`replace_volume_objects`).
+    before 5.0 (False also when never placed). Only the difference is applied, so a transform
+    the user gave the volume stays. Records what was applied (``pvrt_half_voxel``), so that a
+    file opened on another line is placed again (:func:`replace_volume_objects`).
     """
     from mathutils import Matrix
 
     now = compat.volume_object_offset(grid_matrix)
-    before = compat.volume_object_offset(grid_matrix, bool(placed_before))
+    before = compat.volume_object_offset(grid_matrix, placed_before)
     delta = [a - b for a, b in zip(now, before)]
     # from the basis (location, rotation, scale): matrix_world is stale until the depsgraph
     # is evaluated (right after a file is loaded, or after a change of location)
@@ -81,14 +81,14 @@ def replace_volume_objects() -> list:
     """Place again the volume objects of a file saved on a line that places them otherwise."""
     moved = []
     for obj in bpy.data.objects:
+        placed_before = bool(obj.get("pvrt_half_voxel", 0))
         if obj.get("pvrt_role") != "volume" or obj.type != "VOLUME" or obj.library or \
-                bool(obj.get("pvrt_half_voxel", 0)) == compat.CYCLES_HALF_VOXEL_SHIFT:
+                placed_before == compat.CYCLES_HALF_VOXEL_SHIFT:
             continue
         grids = obj.data.grids
         if not grids.load() or len(grids) == 0:
             continue
-        place_volume_object(obj, np.array(grids[0].matrix_object),
-                            placed_before=bool(obj.get("pvrt_half_voxel", 0)))
+        place_volume_object(obj, np.array(grids[0].matrix_object), placed_before)
         moved.append(obj)
     return moved
 

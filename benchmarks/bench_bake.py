@@ -118,8 +118,9 @@ def main():
     ray_runs, noise = {}, {}
     unbiased_spp = sorted(set(args.ray_samples) | set(args.samples))
     variants = [(spp, False) for spp in unbiased_spp] if null else []
-    variants += [(spp, True) for spp in
-                 (args.biased_samples if null else sorted(set(unbiased_spp) | set(args.biased_samples)))]
+    marched_spp = args.biased_samples if null else sorted(set(unbiased_spp) |
+                                                          set(args.biased_samples))
+    variants += [(spp, True) for spp in marched_spp]
     for spp, biased in variants:
         a, b = run("ray", spp, 0, biased=biased), run("ray", spp, 1, biased=biased)
         name = f"{spp}{'_biased' if biased else ''}"

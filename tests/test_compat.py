@@ -78,7 +78,7 @@ def _as_saved_by(line: str, path: Path) -> None:
     shifted = old < (5, 0)
     assert vobj.data.grids.load()
     grid = np.array(vobj.data.grids[0].matrix_object)
-    vobj.location = (-0.5 * grid[:3, :3].sum(axis=1)).tolist() if shifted else (0.0, 0.0, 0.0)
+    vobj.location = compat.volume_object_offset(grid, shifted)
     vobj["pvrt_half_voxel"] = int(shifted)
     bpy.ops.wm.save_mainfile()
     live.stop_watcher()
