@@ -30,10 +30,11 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from . import bake_cache, compat
+from . import bake_cache, compat, element_colours
 from .bake_cache import BakeCache, BakeCacheError, BakeResult, Part
 from .directions import DEFAULT_MARGIN, faced_mask
 from .scene import surface_arrays, world_matrix
+from ..shaders import volume_material
 
 SHADER_PATH = Path(__file__).resolve().parent.parent / "shaders" / "bake_camera.osl"
 BAKE_SCENE = "PVRT Bake"
@@ -114,7 +115,9 @@ def voxel_size(volume_obj) -> float:
     return float(np.linalg.norm(m[:3, :3], axis=0).min())
 
 
-def _node_signature(tree) -> list:
+def _node_signature(tree, colours: bool = True) -> list:
+    """What the renders depend on in a node tree; ``colours=False`` leaves out the colours of
+    the Transfer Function ramp (an editable-colours bake does not depend on them)."""
     out = []
     for node in sorted(tree.nodes, key=lambda n: n.name):
         item = [node.bl_idname, node.name]
@@ -129,7 +132,11 @@ def _node_signature(tree) -> list:
         if node.bl_idname == "ShaderNodeValToRGB":
             ramp = node.color_ramp
             item.append(ramp.interpolation)
-            item.extend((round(e.position, 7), tuple(e.color)) for e in ramp.elements)
+            if colours or node.name != volume_material.RAMP_NODE:
+                item.extend((round(e.position, 7), tuple(e.color)) for e in ramp.elements)
+            else:
+                item.append(ramp.color_mode)
+                item.extend((round(e.position, 7), e.color[3]) for e in ramp.elements)
         out.append(item)
     out.extend(sorted((l.from_node.name, l.from_socket.identifier, l.to_node.name,
                        l.to_socket.identifier) for l in tree.links))
@@ -168,7 +175,8 @@ def input_hashes(surface_obj, volume_obj, method: str, settings: dict) -> dict:
     grids.load()
     transform = world_matrix(volume_obj) @ np.array(grids[0].matrix_object)
     mats = [m for m in volume_obj.data.materials if m is not None]
-    tf = bake_cache.array_hash(repr([_node_signature(m.node_tree) for m in mats
+    colours = not settings.get("editable_colours")
+    tf = bake_cache.array_hash(repr([_node_signature(m.node_tree, colours) for m in mats
                                      if m.node_tree is not None]))
     pos, nrm = surface_arrays(surface_obj)
     return {"volume": bake_cache.array_hash(vdb, transform.astype(np.float64)),
@@ -193,6 +201,7 @@ class _Renderer:
         self.oiio = oiio
         self.count = 0
         self.method = method
+        self.volume_obj = volume_obj
         self.scene = self.world = self.camera = self.camera_data = self.text = None
         self.tmp = Path(tempfile.mkdtemp(prefix="pvrt-bake-"))
         try:
@@ -295,6 +304,16 @@ class _Renderer:
         if not cycles_osl.update_custom_camera_shader(cam, _report) or \
                 "origins" not in cam.cycles_custom:
             raise BakeError("the OSL bake camera did not compile (oslquery missing?)")
+
+    def set_element_colours(self, colours: np.ndarray) -> None:
+        """Render with these (E, 3) Transfer Function element colours from now on."""
+        node = volume_material.volume_ramp_node(self.volume_obj)
+        if node is None:
+            raise BakeError("an editable-colours bake needs the volume's PVRT material (its "
+                            "Transfer Function colour ramp)")
+        now = np.array(volume_material.element_colours(node), np.float32)
+        if now.shape != np.shape(colours) or not np.array_equal(now, np.float32(colours)):
+            volume_material.set_element_colours(node, colours)
 
     def _texture_paths(self, tag: str) -> tuple[Path, Path]:
         return self.tmp / f"origins-{tag}.exr", self.tmp / f"directions-{tag}.exr"
@@ -559,6 +578,8 @@ def render_chunk(renderer, cache: BakeCache, part: Part, i: int, pos: np.ndarray
     """
     v, d = part.chunk_pairs(i)
     seed_i = part.chunk_seed(i)
+    if part.colours is not None:
+        renderer.set_element_colours(part.colours)
     if renderer.method == "ray":
         dirs = part.directions[d]
         values = renderer.trace(pos[v] + eps * dirs, -dirs, part.samples, seed_i)
@@ -582,7 +603,8 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
          margin: float = DEFAULT_MARGIN, progress=None, cancel=None, heldout=None,
          heldout_samples: int | None = None, biased: bool = True, step_rate: float = 1.0,
          ortho_pixel_voxels: float = 0.5, vertices=None, keep_renderer: bool = False,
-         persistent: bool = False, log=None, render_chunks=None) -> BakeResult:
+         persistent: bool = False, log=None, render_chunks=None,
+         editable_colours: bool = False) -> BakeResult:
     """Bake R[v, d] for the surface's vertices and ``directions``; returns a BakeResult.
 
     Parameters
@@ -621,6 +643,11 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         its figures into ``stats``. ``distributed.on_cluster(cluster)`` makes one for a Dask
         cluster (:mod:`.distributed`, which sits above this module). Same numbers as without,
         chunk for chunk.
+    editable_colours : bake one channel per element of the volume material's Transfer Function
+        ramp instead of RGB (:mod:`.element_colours`): ``ceil((E - 1) / 3)`` renders per ray,
+        the same rays and seeds in each; the result's values then are (V, D, E + 1) and its
+        ``ramp`` the ramp baked. The ramp's colours are restored afterwards; changing them
+        later does not make this cache stale (changing its positions or alphas does).
 
     Raises BakeError (bad inputs, render failure), BakeCacheError (cache not writable),
     BakeCancelled.
@@ -648,6 +675,11 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
     eps = EPS_VOXELS * voxel
     ortho = _OrthoSetup(surface_obj, pos, voxel, ortho_pixel_voxels) if method == "ortho" else None
 
+    ramp = _editable_ramp(volume_obj) if editable_colours else None
+    passes = [None] if ramp is None else [
+        element_colours.pass_colours(ramp.n_elements, p)
+        for p in range(element_colours.n_passes(ramp.n_elements))]
+
     specs = [("main", directions, int(samples), int(seed))]
     if heldout is not None and len(heldout):
         hs = int(heldout_samples or max(16, 4 * int(samples)))
@@ -662,19 +694,25 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         if keep is not None:
             mask &= keep[:, None]
         if method == "ray":
+            kind = "rays"
             bounds = bake_cache.ray_bounds(int(mask.sum()), chunk_rays or default_chunk_rays(spp))
-            parts.append(Part(name, dirs, mask, spp, sd, "rays", bounds))
         else:
+            kind = "directions"
             mask &= ortho.visible_mask(dirs)
             bounds = bake_cache.direction_bounds(len(dirs), ORTHO_CHUNK_DIRECTIONS)
-            parts.append(Part(name, dirs, mask, spp, sd, "directions", bounds))
+        for p, colours in enumerate(passes):
+            parts.append(Part(name if p == 0 else f"{name}.p{p}", dirs, mask, spp, sd, kind,
+                              bounds, colours))
+    parts.sort(key=lambda part: part.colour_pass)    # pass by pass: main, heldout, main.p1 ...
     settings = {"eps_voxels": EPS_VOXELS, "margin": float(margin), "biased": bool(biased),
                 "shading": "svm",
                 "step_rate": float(step_rate), "device": device, "persistent": bool(persistent)}
+    if ramp is not None:
+        settings["editable_colours"] = ramp.n_elements
     if method == "ortho":
         settings.update(ortho_res=ortho.res, ortho_scale=round(ortho.scale, 9))
     inputs = input_hashes(surface_obj, volume_obj, method, settings)
-    cache = BakeCache(cache_dir, inputs, parts)
+    cache = BakeCache(cache_dir, inputs, parts, ramp=ramp)
     status = cache.open(resume=resume)
     if status in ("stale", "resumed") or resume:
         log(cache.message)
@@ -732,6 +770,9 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
                 "reused": reused, "samples": part.samples})
     finally:
         chunks.close()
+        if ramp is not None:     # the user's colours back, whatever the passes left
+            volume_material.set_element_colours(volume_material.volume_ramp_node(volume_obj),
+                                                ramp.colours)
         if not keep_renderer:
             release_renderer()
     seconds = time.perf_counter() - t0
@@ -742,13 +783,29 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         "chunks": sum(p.n_chunks for p in parts), "chunks_reused": reused,
         "chunk_seconds": chunk_seconds, "method": method, "device": device,
         "status": status, "message": cache.message, "cache": str(cache_dir),
-        "heldout_rays": parts[1].n_rays if len(parts) > 1 else 0,
-        "heldout_samples": parts[1].samples if len(parts) > 1 else 0,
-        "vertices": len(pos), "directions": len(directions), "eps": eps})
+        "heldout_rays": sum(p.n_rays for p in parts if p.base == "heldout"),
+        "heldout_samples": next((p.samples for p in parts if p.base == "heldout"), 0),
+        "vertices": len(pos), "directions": len(directions), "eps": eps,
+        "colour_passes": len(passes) if ramp is not None else 0,
+        "colour_elements": ramp.n_elements if ramp is not None else 0})
     result.stats.update(cluster_stats)
     if note:
         result.stats["note"] = note
     return result
+
+
+def _editable_ramp(volume_obj) -> element_colours.Ramp:
+    """The volume material's ramp, checked for an editable-colours bake (else BakeError)."""
+    node = volume_material.volume_ramp_node(volume_obj)
+    if node is None:
+        raise BakeError("an editable-colours bake needs the volume's PVRT material with its "
+                        f"{volume_material.RAMP_NODE!r} colour ramp")
+    ramp = volume_material.read_ramp(node)
+    try:
+        element_colours.check_editable(ramp)
+    except ValueError as exc:
+        raise BakeError(str(exc)) from None
+    return ramp
 
 
 def bake_scene(scene=None, **kwargs) -> BakeResult:

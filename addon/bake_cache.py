@@ -8,6 +8,12 @@ Layout of ``<blend stem>_pvrt/bake/``::
     main.00000.npy        (n, 4) float32 premultiplied RGBA of the rays of chunk 0
     ...
     heldout.*             the same for the held-out part (higher sample count), if any
+    main.p1.*, heldout.p1.*, ...   an editable-colours bake's further passes (below)
+
+An editable-colours bake (:mod:`.element_colours`) renders every ray once per pass, each pass
+with other element colours (``Part.colours``): pass 0 is part ``main`` itself, pass ``p`` part
+``main.p<p>``, with the same rays and the same chunk seeds; the index's ``ramp`` holds the
+ramp it was baked with, and :func:`load_result` assembles the passes into element channels.
 
 Rays are numbered in the canonical order ``np.flatnonzero(mask.ravel())`` (vertex-major).
 A chunk is either a contiguous range of rays (``kind="rays"``, the ray method) or every ray
@@ -34,6 +40,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from . import element_colours
 
 FORMAT = 1
 INDEX = "index.json"
@@ -79,10 +87,12 @@ def default_cache_dir(blend_path) -> Path:
 
 @dataclass
 class Part:
-    """One set of rays baked at one sample count: "main" or "heldout".
+    """One set of rays baked at one sample count: "main" or "heldout" (or a further pass of
+    an editable-colours bake, ``main.p1``, ...).
 
     ``bounds`` are chunk boundaries: ray offsets (kind "rays") or direction indices (kind
-    "directions"), increasing, from 0 to the number of rays or directions.
+    "directions"), increasing, from 0 to the number of rays or directions. ``colours``: the
+    (E, 3) ramp element colours this part renders with (editable-colours bakes), else None.
     """
 
     name: str
@@ -92,10 +102,15 @@ class Part:
     seed: int
     kind: str = "rays"
     bounds: np.ndarray | None = None
+    colours: np.ndarray | None = None
 
     def __post_init__(self):
-        if self.name not in PART_NAMES:
-            raise ValueError(f"part name must be one of {PART_NAMES}")
+        base, _, rest = self.name.partition(".")
+        if base not in PART_NAMES or (rest and not (rest[:1] == "p" and rest[1:].isdigit()
+                                                    and int(rest[1:]) > 0)):
+            raise ValueError(f"part name must be one of {PART_NAMES}, with .p<N> for a pass")
+        if self.colours is not None:
+            self.colours = np.asarray(self.colours, np.float64).reshape(-1, 3)
         self.directions = np.asarray(self.directions, np.float64).reshape(-1, 3)
         self.mask = np.asarray(self.mask, bool)
         if self.mask.ndim != 2 or self.mask.shape[1] != len(self.directions):
@@ -109,6 +124,15 @@ class Part:
         end = self.n_rays if self.kind == "rays" else self.n_directions
         if self.bounds[0] != 0 or self.bounds[-1] != end or np.any(np.diff(self.bounds) < 0):
             raise ValueError(f"chunk bounds must increase from 0 to {end}")
+
+    @property
+    def base(self) -> str:
+        """"main" or "heldout": what the part measures, whichever pass it is."""
+        return self.name.split(".")[0]
+
+    @property
+    def colour_pass(self) -> int:
+        return int(self.name.partition(".p")[2] or 0)
 
     @property
     def n_vertices(self) -> int:
@@ -128,11 +152,28 @@ class Part:
 
     def spec(self) -> dict:
         """What identifies this part's results (goes into the index)."""
-        return {"directions": array_hash(self.directions), "mask": array_hash(self.mask),
+        spec = {"directions": array_hash(self.directions), "mask": array_hash(self.mask),
                 "samples": int(self.samples), "seed": int(self.seed), "kind": self.kind,
                 "bounds": [int(b) for b in self.bounds], "n_vertices": self.n_vertices,
                 "n_directions": self.n_directions, "n_rays": self.n_rays,
                 "n_chunks": self.n_chunks}
+        if self.colours is not None:
+            spec["colours"] = self.colours.tolist()
+        return spec
+
+    @classmethod
+    def from_spec(cls, path, name: str, spec: dict) -> "Part":
+        """The part ``name`` of the cache folder ``path`` as its index ``spec`` describes it.
+
+        Raises ValueError when the stored arrays do not match the spec, OSError when missing.
+        """
+        path = Path(path)
+        part = cls(name, np.load(path / f"{name}.directions.npy"),
+                   np.load(path / f"{name}.mask.npy"), spec["samples"], spec["seed"],
+                   spec["kind"], np.asarray(spec["bounds"], np.int64), spec.get("colours"))
+        if part.spec() != spec:
+            raise ValueError("the index does not match the stored arrays")
+        return part
 
     def _row_starts(self) -> np.ndarray:
         """(V + 1,) offset of each vertex's first ray in canonical order (cached)."""
@@ -160,8 +201,9 @@ class Part:
         return int(np.count_nonzero(self.mask[:, lo:hi]))
 
     def chunk_seed(self, i: int) -> int:
-        """The Cycles seed of chunk ``i``: fixed by the bake seed, the part and the chunk."""
-        salt = PART_NAMES.index(self.name)
+        """The Cycles seed of chunk ``i``: fixed by the bake seed, the part and the chunk (the
+        same in every pass of an editable-colours bake, so the passes trace the same paths)."""
+        salt = PART_NAMES.index(self.base)
         h = hashlib.sha256(f"{self.seed}:{salt}:{i}".encode()).digest()
         return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
 
@@ -202,15 +244,17 @@ class BakeResult:
     ----------
     directions : (D, 3) float64, unit, from the surface towards the viewer
     mask : (V, D) bool, the baked (vertex, direction) pairs
-    packed : (n, 4) float32 (property), premultiplied RGBA of the baked pairs in canonical
-        order ``np.flatnonzero(mask.ravel())``; once ``values`` is built it is a new copy
-        taken from it on every access
-    values : (V, D, 4) float32 (property, built on first use, after which the packed array
+    packed : (n, C) float32 (property), premultiplied RGBA (C = 4) of the baked pairs in
+        canonical order ``np.flatnonzero(mask.ravel())``, or an editable-colours bake's
+        element channels (C = E + 1, :mod:`.element_colours`); once ``values`` is built it
+        is a new copy taken from it on every access
+    values : (V, D, C) float32 (property, built on first use, after which the packed array
         is let go), zeros where not baked
     heldout : HeldOut or None
     samples, seed, method : the bake's settings
     cache_dir : Path
     stats : dict  rays, seconds, rays_per_s, chunks, chunks_reused, status, ...
+    ramp : element_colours.Ramp of an editable-colours bake, else None
     """
 
     directions: np.ndarray
@@ -223,6 +267,7 @@ class BakeResult:
     cache_dir: Path | None = None
     stats: dict = field(default_factory=dict)
     _values: np.ndarray | None = field(default=None, repr=False)
+    ramp: element_colours.Ramp | None = None
 
     def __post_init__(self):
         if self._packed is None and self._values is None:
@@ -243,7 +288,7 @@ class BakeResult:
 
 
 def _dense(mask: np.ndarray, packed: np.ndarray) -> np.ndarray:
-    out = np.zeros(mask.shape + (4,), np.float32)
+    out = np.zeros(mask.shape + packed.shape[1:], np.float32)
     out[mask] = packed
     return out
 
@@ -269,12 +314,15 @@ class BakeCache:
     inputs : dict of str -> str  hashes and settings shared by all parts (volume, tf, mesh,
         method, renderer, blender ...)
     parts : list of Part
+    ramp : element_colours.Ramp of an editable-colours bake (written into the index, not part
+        of its key: the colours it records may change without making the cache stale)
     """
 
-    def __init__(self, path, inputs: dict, parts: list[Part]):
+    def __init__(self, path, inputs: dict, parts: list[Part], ramp=None):
         self.path = Path(path)
         self.inputs = {str(k): str(v) for k, v in inputs.items()}
         self.parts = {p.name: p for p in parts}
+        self.ramp = ramp
         self.status = None        # "new", "resumed", "restarted", "stale"
         self.message = ""
 
@@ -385,6 +433,8 @@ class BakeCache:
             self._save(f"{name}.mask.npy", part.mask)
         index = self.key()
         index["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        if self.ramp is not None:
+            index["ramp"] = json.loads(self.ramp.to_json())
         self._atomic_write(INDEX, json.dumps(index, indent=1).encode())
 
     # -- files
@@ -484,19 +534,17 @@ def load_result(path, *, stats: dict | None = None) -> BakeResult:
     parts = {}
     for name, spec in index.get("parts", {}).items():
         try:
-            directions = np.load(path / f"{name}.directions.npy")
-            mask = np.load(path / f"{name}.mask.npy")
-            bounds = _bounds_from_spec(spec, mask)
-            part = Part(name, directions, mask, spec["samples"], spec["seed"], spec["kind"],
-                        bounds)
-            if part.spec() != spec:
-                raise ValueError("the index does not match the stored arrays")
+            part = Part.from_spec(path, name, spec)
             parts[name] = (part, _assemble(path, part))
         except (OSError, ValueError, KeyError) as exc:
             raise BakeCacheError(f"the bake in {path} is incomplete or damaged ({name}: "
                                  f"{exc}); bake again with resume") from None
     if "main" not in parts:
         raise BakeCacheError(f"no main part in the bake in {path}")
+    ramp = None
+    if "ramp" in index:
+        ramp = element_colours.Ramp.from_json(json.dumps(index["ramp"]))
+        parts = _element_channels(parts, ramp, path)
     main, packed = parts["main"]
     heldout = None
     if "heldout" in parts:
@@ -504,8 +552,21 @@ def load_result(path, *, stats: dict | None = None) -> BakeResult:
         heldout = HeldOut(h.directions, h.mask, hp, h.samples)
     return BakeResult(main.directions, main.mask, packed, main.samples, main.seed,
                       index.get("inputs", {}).get("method", ""), heldout, path,
-                      dict(stats or {}))
+                      dict(stats or {}), ramp=ramp)
 
 
-def _bounds_from_spec(spec: dict, mask: np.ndarray) -> np.ndarray:
-    return np.asarray(spec["bounds"], np.int64)
+def _element_channels(parts: dict, ramp, path) -> dict:
+    """``{base: (pass 0's Part, (n, E + 1) element channels)}`` of an editable bake's passes."""
+    out = {}
+    n = element_colours.n_passes(ramp.n_elements)
+    for base in PART_NAMES:
+        if base not in parts:
+            continue
+        names = [base] + [f"{base}.p{p}" for p in range(1, n)]
+        missing = [name for name in names if name not in parts]
+        if missing:
+            raise BakeCacheError(f"the editable-colours bake in {path} lacks pass "
+                                 f"{', '.join(missing)}; bake again")
+        out[base] = (parts[base][0], element_colours.assemble_channels(
+            [parts[name][1] for name in names], ramp.n_elements, ramp.emission_per_density))
+    return out

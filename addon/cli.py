@@ -132,7 +132,8 @@ def cmd_bake(args) -> dict:
                                    heldout=args.heldout, heldout_samples=args.heldout_samples,
                                    method=args.method, resume=args.resume, seed=args.seed,
                                    cluster=args.cluster, chunk_rays=args.chunk_rays,
-                                   step_rate=args.step_rate)
+                                   step_rate=args.step_rate,
+                                   editable_colours=args.editable_colours)
     except bake.BakeError as exc:
         raise CliError(f"{path}: {exc}") from None
 
@@ -152,6 +153,25 @@ def cmd_fit(args) -> dict:
     if not args.no_save:
         pipeline.save_blend(path)
     return {"blend": str(path), "modes": rows, "seconds": round(time.perf_counter() - started, 3)}
+
+
+def cmd_colours(args) -> dict:
+    from . import pipeline
+
+    if len(args.element) != len(args.colour):
+        raise CliError("give one --colour R,G,B for each --element I")
+    changes = {}
+    for i, text in zip(args.element, args.colour):
+        try:
+            changes[i] = [float(v) for v in text.split(",")]
+        except ValueError:
+            raise CliError(f"--colour must be three numbers R,G,B: {text!r}") from None
+    path = _open(args.blend)
+    surface = _surface(path)
+    out = pipeline.set_colours(surface, changes)
+    if not args.no_save:
+        pipeline.save_blend(path)
+    return {"blend": str(path), **out}
 
 
 def _vector(text: str, what: str) -> list[float]:
@@ -275,7 +295,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chunk-rays", type=int,
                    help="rays per render, one task each on a cluster (default: about 8 M "
                         "ray-samples per chunk)")
+    p.add_argument("--editable-colours", action="store_true",
+                   help="bake one channel per colour of the Transfer Function ramp, so that "
+                        "'pvrt colours' (or the sidebar) recolours without a new bake; "
+                        "ceil((colours - 1) / 3) renders per ray")
     p.set_defaults(func=cmd_bake)
+
+    p = sub.add_parser("colours", help="set Transfer Function colours and recolour the "
+                                       "preview (editable-colours bakes), no new bake")
+    p.add_argument("blend")
+    p.add_argument("--element", type=int, action="append", default=[], required=True,
+                   help="the ramp element to change (0 is the leftmost); may repeat")
+    p.add_argument("--colour", action="append", default=[], required=True,
+                   help="its new linear colour R,G,B; one per --element")
+    p.add_argument("--no-save", action="store_true", help="do not save the .blend")
+    p.set_defaults(func=cmd_colours)
 
     p = sub.add_parser("fit", help="fit SH / clustered PCA / interpolated modes to the bake")
     p.add_argument("blend")

@@ -333,13 +333,11 @@ class _WorkerBake:
                                "on a cluster")
         parts = []
         for name, spec in index["parts"].items():
-            part = Part(name, np.load(cache_dir / f"{name}.directions.npy"),
-                        np.load(cache_dir / f"{name}.mask.npy"), spec["samples"],
-                        spec["seed"], spec["kind"], np.asarray(spec["bounds"], np.int64))
-            if part.spec() != spec:
+            try:
+                parts.append(Part.from_spec(cache_dir, name, spec))
+            except (OSError, ValueError, KeyError):
                 raise ClusterError(f"the layout of part {name} in {cache_dir} does not match "
-                                   "its index")
-            parts.append(part)
+                                   "its index") from None
         self.parts = {p.name: p for p in parts}
         self.cache = BakeCache(cache_dir, inputs, parts)
         self.pos, _ = surface_arrays(surface)

@@ -333,13 +333,17 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
 
 
 def heldout_psnr(model, heldout_values: np.ndarray, heldout_mask: np.ndarray,
-                 heldout_dirs: np.ndarray) -> float:
-    """:func:`metrics.psnr` of ``model`` against held-out samples (V, H, C) / (V, H)."""
+                 heldout_dirs: np.ndarray, mix: np.ndarray | None = None) -> float:
+    """:func:`metrics.psnr` of ``model`` against held-out samples (V, H, C) / (V, H); with
+    ``mix`` (C', C) the model's channels are mixed first (``Model.mix_channels``)."""
+    if mix is not None:
+        model = model.mix_channels(mix)
     return metrics.psnr(model.evaluate_set(heldout_dirs), heldout_values, heldout_mask)
 
 
 def auto_order(values, mask, dirs, heldout_values, heldout_mask, heldout_dirs,
-               tolerance_db: float, orders=DEFAULT_ORDERS, ridge: float = DEFAULT_RIDGE):
+               tolerance_db: float, orders=DEFAULT_ORDERS, ridge: float = DEFAULT_RIDGE,
+               mix: np.ndarray | None = None):
     """The fewest SH coefficients whose held-out PSNR is at least ``tolerance_db``.
 
     Parameters
@@ -348,6 +352,8 @@ def auto_order(values, mask, dirs, heldout_values, heldout_mask, heldout_dirs,
     heldout_values : (V, H, C), heldout_mask : (V, H) bool, heldout_dirs : (H, 3)
     tolerance_db : float, required held-out PSNR in dB
     orders : coefficient counts ``K`` to try (squares), tried in increasing order
+    mix : optional (C, C') channel mix applied to each fitted model before it is measured
+        (editable-colours bakes: element channels to RGBA, ``heldout_values`` then RGBA)
 
     Returns
     -------
@@ -358,7 +364,7 @@ def auto_order(values, mask, dirs, heldout_values, heldout_mask, heldout_dirs,
     table = []
     for k in sorted(orders):
         model = fit_sh(values, mask, dirs, sh.sh_order(k), ridge=ridge)
-        table.append((k, heldout_psnr(model, heldout_values, heldout_mask, heldout_dirs)))
+        table.append((k, heldout_psnr(model, heldout_values, heldout_mask, heldout_dirs, mix)))
         if table[-1][1] >= tolerance_db:
             return model, table
     message = (f"no SH order met {tolerance_db:g} dB on the held-out directions; best was "

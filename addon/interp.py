@@ -142,6 +142,7 @@ class InterpModel(Model):
     kind = "interp"
     per_vertex = ("samples",)
     shared = ("dirs",)
+    channel_axes = {"samples": 2}
 
     def __init__(self, samples: np.ndarray, dirs: np.ndarray):
         self.samples = np.ascontiguousarray(samples, dtype=np.float32)

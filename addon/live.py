@@ -7,7 +7,12 @@ registered class to be read:
 - ``obj["pvrt_live_model"]``: the shown model's name (``sh49``, ``pca8``, ``interp``), or
   ``gpu9`` / ``gpu16`` for the GPU per-pixel material over ``sh9`` / ``sh16``;
 - ``obj["pvrt_live_models"]``: ``{name: path of its .npz ('' if in memory only)}``;
-- ``obj["pvrt_live_status"]``: what the panel shows (e.g. a mode that cannot fit).
+- ``obj["pvrt_live_status"]``: what the panel shows (e.g. a mode that cannot fit);
+- ``obj["pvrt_editable_colours"]`` (0/1): some attached model was fitted to an
+  editable-colours bake (:mod:`.element_colours`): it is shown mixed with the current colours
+  of the volume's Transfer Function ramp (:func:`display_colours`; edits are followed by
+  :mod:`.live_colours`), and ``obj["pvrt_colours_stale"]`` says why when the ramp's positions
+  or alphas no longer match the bake (the colours last valid are shown then).
 
 Three ways the colour gets made:
 
@@ -38,9 +43,9 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from . import compat, recolour
-from .scene import replace_volume_objects
-from ..shaders import display
+from . import compat, element_colours, recolour
+from .scene import find_object, replace_volume_objects
+from ..shaders import display, volume_material
 
 ATTR = display.COLOR_ATTRIBUTE
 MODIFIER = "PVRT Native"
@@ -63,6 +68,10 @@ _positions: dict[int, tuple[tuple, np.ndarray]] = {}  # uid -> (matrix key, (V, 
 _watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0}
 _stats: dict[int, dict] = {}                      # uid -> {"times": deque, "ms": float}
 _blas = {}                                        # "libs": threadpoolctl's BLAS controllers
+_editable: dict[int, dict[str, element_colours.EditableModel]] = {}   # uid -> {name: model}
+_mixed: dict[tuple[int, str], tuple] = {}         # (uid, name) -> colours its model was mixed with
+_last_dirs: dict[int, np.ndarray] = {}            # uid -> directions of the last recolour
+_valid_colours: dict[int, tuple] = {}             # uid -> ramp colours last matching its bake
 
 
 # ------------------------------------------------------------------------- models
@@ -88,28 +97,77 @@ def model_names(obj) -> list[str]:
 
 def get_model(obj, name: str):
     """Model ``name`` of ``obj``: in memory, else loaded from its recorded .npz, else (SH)
-    rebuilt from packed coefficient attributes. KeyError if none of these has it."""
+    rebuilt from packed coefficient attributes. KeyError if none of these has it.
+
+    An editable-colours model comes mixed into RGBA with the current ramp colours
+    (:func:`display_colours`), mixed again when they changed since.
+    """
+    _load(obj, name)
+    editable = editable_model(obj, name)
+    if editable is None:
+        return models_of(obj)[name]
     loaded = models_of(obj)
-    if name in loaded:
-        return loaded[name]
-    from .models import load_model
+    colours = display_colours(obj, editable)
+    if name not in loaded or _mixed.get((_uid(obj), name)) != colours:
+        loaded[name] = editable.mixed(colours)
+        _mixed[(_uid(obj), name)] = colours
+    return loaded[name]
+
+
+def _load(obj, name: str) -> None:
+    """Bring model ``name`` into memory (an editable-colours one unmixed); KeyError if none."""
+    if name in models_of(obj) or editable_model(obj, name) is not None:
+        return
+    from .modes import load_arrays
     path = _record(obj).get(name, "")
     full = bpy.path.abspath(path) if path else ""
     if full and os.path.isfile(full):
         with np.load(full) as f:
-            loaded[name] = load_model({k: f[k] for k in f.files})
-        return loaded[name]
+            model = load_arrays({k: f[k] for k in f.files})
+        if isinstance(model, element_colours.EditableModel):
+            _editable.setdefault(_uid(obj), {})[name] = model
+        else:
+            models_of(obj)[name] = model
+        return
     model = _model_from_attributes(obj, name)
     if model is not None:
-        loaded[name] = model
-        return model
+        models_of(obj)[name] = model
+        return
     where = f"file {full} not found" if path else "not attached in this session"
     raise KeyError(f"model {name!r} of {obj.name!r}: {where} (known: {model_names(obj)})")
 
 
+def editable_model(obj, name: str) -> element_colours.EditableModel | None:
+    """The editable-colours model ``name`` of ``obj`` if it is one and is loaded."""
+    return _editable.get(_uid(obj), {}).get(name)
+
+
+def volume_ramp(scene=None):
+    """The Transfer Function ramp node of the scene's PVRT volume, or None."""
+    return volume_material.volume_ramp_node(find_object("volume", scene or bpy.context.scene))
+
+
+def display_colours(obj, editable: element_colours.EditableModel) -> tuple:
+    """The element colours to mix ``editable`` with: the ramp's, if its layout still matches
+    the bake; else those last shown (the bake's at first), with the reason in
+    ``obj["pvrt_colours_stale"]``."""
+    node = volume_ramp()
+    changes = ["the scene has no PVRT volume with a Transfer Function ramp"] if node is None \
+        else editable.ramp.layout_changes(volume_material.read_ramp(node))
+    stale = "" if not changes else (f"bake again: {'; '.join(changes)} since the bake; the "
+                                    "preview shows the last colours that matched it")
+    if obj.get("pvrt_colours_stale", "") != stale:   # written only when it changes
+        obj["pvrt_colours_stale"] = stale
+    if stale:
+        return _valid_colours.get(_uid(obj), editable.ramp.colours)
+    colours = volume_material.element_colours(node)
+    _valid_colours[_uid(obj)] = colours
+    return colours
+
+
 def has_model(obj, name: str) -> bool:
     try:
-        get_model(obj, name)
+        _load(obj, name)
     except KeyError:
         return False
     return True
@@ -149,8 +207,15 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
     budgets share a model name). SH names must stay ``sh<K>``.
     """
     name = name or model.name
-    models_of(obj)[name] = model
     _recolourers.pop((_uid(obj), name), None)
+    if isinstance(model, element_colours.EditableModel):
+        _editable.setdefault(_uid(obj), {})[name] = model
+        models_of(obj).pop(name, None)
+        _mixed.pop((_uid(obj), name), None)
+        obj["pvrt_editable_colours"] = 1
+    else:
+        _editable.get(_uid(obj), {}).pop(name, None)
+        models_of(obj)[name] = model
     rec = _record(obj)
     if path is not None:
         path = os.fspath(path)
@@ -163,8 +228,8 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
     else:
         rec.setdefault(name, "")
     obj["pvrt_live_models"] = rec
-    if store_attributes and getattr(model, "kind", "") == "sh":
-        write_packed_coefficients(obj, model.coeffs)
+    if store_attributes and getattr(get_model(obj, name), "kind", "") == "sh":
+        write_packed_coefficients(obj, get_model(obj, name).coeffs)
     return name
 
 
@@ -203,14 +268,18 @@ def rgba_coeffs(coeffs: np.ndarray) -> np.ndarray:
     return out
 
 
-def recolourer(obj, name: str | None = None) -> recolour.Recolourer:
-    """The cached :class:`recolour.Recolourer` of ``obj``'s model ``name`` (default: shown)."""
+def recolourer(obj, name: str | None = None):
+    """The cached :class:`recolour.Recolourer` of ``obj``'s model ``name`` (default: shown);
+    a :class:`recolour.MixingRecolourer` of an editable-colours model's element channels."""
     name = name or model_name(obj)
     if name.startswith("gpu"):
         name = "sh" + name[3:]
     key = (_uid(obj), name)
     if key not in _recolourers:
-        _recolourers[key] = recolour.Recolourer(get_model(obj, name))
+        _load(obj, name)
+        editable = editable_model(obj, name)
+        _recolourers[key] = recolour.Recolourer(get_model(obj, name)) if editable is None \
+            else recolour.MixingRecolourer(editable.model, display_colours(obj, editable))
     return _recolourers[key]
 
 
@@ -320,6 +389,7 @@ def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
     with _blas_threads(rec.stored_values):
         colours = rec.colours(dirs)
     write_colours(obj, colours, update)
+    _last_dirs[_uid(obj)] = dirs
     _note(obj, time.perf_counter() - t0)
     return colours
 
@@ -628,10 +698,7 @@ def watcher_running() -> bool:
 @persistent
 def on_load_post(*_args):
     """Resume live recolour in a file that has live PVRT surfaces."""
-    _models.clear()
-    _recolourers.clear()
-    _positions.clear()
-    _stats.clear()
+    forget_models()
     _watch["last"].clear()
     for bring_forward in (renew_native_drivers, replace_volume_objects):
         try:
@@ -708,10 +775,14 @@ def unregister() -> None:
             if h is fn or (getattr(h, "__name__", "") == fn.__name__ and
                            getattr(h, "__module__", "") == fn.__module__):
                 lst.remove(h)
-    _models.clear()
-    _recolourers.clear()
-    _positions.clear()
-    _stats.clear()
+    forget_models()
+
+
+def forget_models() -> None:
+    """Drop every model, recolourer and cache of this session (a new file, or unregister)."""
+    for cache in (_models, _recolourers, _positions, _stats, _editable, _mixed, _last_dirs,
+                  _valid_colours):
+        cache.clear()
 
 
 def handlers_installed() -> list[str]:

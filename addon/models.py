@@ -115,6 +115,8 @@ class Model:
     bits: int | None = None
     #: Quantised per-vertex arrays, ``{field: (q, scale, offset)}``; empty unless quantised.
     _packed: dict = {}
+    #: ``{field: axis}`` of every array that holds the colour channels (:meth:`mix_channels`).
+    channel_axes: dict[str, int] = {}
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
@@ -134,6 +136,19 @@ class Model:
     def evaluate_set(self, dirs: np.ndarray) -> np.ndarray:
         """Radiance of every vertex towards each of ``dirs`` (H, 3); returns (V, H, C)."""
         return np.stack([self.evaluate(d) for d in np.asarray(dirs, np.float64)], axis=1)
+
+    def mix_channels(self, matrix: np.ndarray) -> "Model":
+        """The same model with channels ``C`` mixed into ``matrix.shape[1]`` new ones.
+
+        Every mode is linear in its channels, so the new model evaluates to
+        ``self.evaluate(d) @ matrix`` (to float32 rounding). ``matrix`` is (C, C'); the new
+        model is float32 (not quantised).
+        """
+        matrix = np.asarray(matrix, np.float32)
+        fields = {f: getattr(self, f) for f in self.per_vertex + self.indices + self.shared}
+        for f, axis in self.channel_axes.items():
+            fields[f] = _mix_axis(fields[f], matrix, axis)
+        return type(self)(**fields)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Every stored array plus ``kind``; the arrays are the model's own (not copies).
@@ -215,6 +230,19 @@ class Model:
         return total
 
 
+def _mix_axis(a: np.ndarray, matrix: np.ndarray, axis: int) -> np.ndarray:
+    """``a`` with its ``axis`` (C entries) replaced by ``a @ matrix`` along it, float32, in
+    blocks of axis 0 (axis > 0)."""
+    shape = list(a.shape)
+    shape[axis] = matrix.shape[1]
+    out = np.empty(shape, np.float32)
+    for part in _blocks(a):
+        block = np.moveaxis(np.asarray(a[part], np.float32), axis, -1)
+        mixed = block.reshape(-1, block.shape[-1]) @ matrix
+        out[part] = np.moveaxis(mixed.reshape(block.shape[:-1] + (matrix.shape[1],)), -1, axis)
+    return out
+
+
 def load_model(arrays: dict) -> Model:
     """Rebuild whichever model :meth:`Model.to_arrays` saved, dispatching on ``kind``."""
     from . import interp, pca  # noqa: F401  (their models register on import)
@@ -243,6 +271,7 @@ class SHModel(Model):
 
     kind = "sh"
     per_vertex = ("coeffs",)
+    channel_axes = {"coeffs": 1}
 
     def __init__(self, coeffs: np.ndarray):
         self.coeffs = np.ascontiguousarray(coeffs, dtype=np.float32)

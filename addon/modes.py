@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import fit, metrics, models, sh
+from . import element_colours, fit, metrics, models, sh
 
 DEFAULT_CLUSTERS = 16
 #: Rounds of fitting the PCA to the baked directions only (``pca.fit_pca``'s ``em_rounds``):
@@ -60,8 +60,12 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
     if m.group(2):
         return _sh(bake, sh.sh_order(int(m.group(2))), sh_cache)
     if spec == "sh:auto":
-        model, _ = fit.auto_order(bake.values, bake.mask, bake.directions, *_held(bake),
-                                  tolerance_db)
+        held = _held(bake)
+        mix = None if bake.ramp is None else element_colours.mix_matrix(bake.ramp.colours)
+        if mix is not None:
+            held = (element_colours.mix(held[0], bake.ramp.colours),) + held[1:]
+        model, _ = fit.auto_order(bake.values, bake.mask, bake.directions, *held,
+                                  tolerance_db, mix=mix)
         return model
     if m.group(3):
         from . import pca
@@ -111,7 +115,7 @@ def _sh(bake, L: int, cache: dict):
 
 
 def _held(bake) -> tuple:
-    """(values (V, H, 4), mask (V, H), directions (H, 3)) of the bake's held-out part."""
+    """(values (V, H, C), mask (V, H), directions (H, 3)) of the bake's held-out part."""
     if bake.heldout is None:
         raise ValueError("the bake has no held-out directions to measure error on; bake again "
                          "with held-out directions")
@@ -120,26 +124,38 @@ def _held(bake) -> tuple:
 
 
 def measure(model, bake) -> dict:
-    """Held-out PSNR over faced directions, alpha RMSE, bytes per vertex, 16/8-bit losses."""
+    """Held-out PSNR over faced directions, alpha RMSE, bytes per vertex, 16/8-bit losses.
+
+    An editable-colours model (:class:`element_colours.EditableModel`) is measured in RGBA
+    at the colours it was baked with; its bytes are those of its element channels.
+    """
     held = _held(bake)
-    pred = model.evaluate_set(held[2])
-    row = {"name": model.name, "bytes_per_vertex": model.bytes_per_vertex(np.float32),
-           "psnr": metrics.psnr(pred, held[0], held[1]),
-           "alpha_rmse": metrics.alpha_rmse(pred, held[0], held[1])}
+    stored = model.model if isinstance(model, element_colours.EditableModel) else model
+
+    def rgba(m):
+        return m if bake.ramp is None else m.mix_channels(
+            element_colours.mix_matrix(bake.ramp.colours))
+
+    truth = held[0] if bake.ramp is None else element_colours.mix(held[0], bake.ramp.colours)
+    pred = rgba(stored).evaluate_set(held[2])
+    row = {"name": stored.name, "bytes_per_vertex": stored.bytes_per_vertex(np.float32),
+           "psnr": metrics.psnr(pred, truth, held[1]),
+           "alpha_rmse": metrics.alpha_rmse(pred, truth, held[1])}
+    del pred
     for bits in (16, 8):
-        q = model.quantized(bits)
+        q = stored.quantized(bits)
         row[f"bytes_per_vertex_{bits}bit"] = q.bytes_per_vertex()
-        row[f"psnr_{bits}bit"] = metrics.psnr(q.evaluate_set(held[2]), held[0], held[1])
+        row[f"psnr_{bits}bit"] = metrics.psnr(rgba(q).evaluate_set(held[2]), truth, held[1])
         del q  # before the next copy: an interpolated model's is gigabytes
-    row["coefficients"] = _coefficients(model)
-    row["warnings"] = list(getattr(model, "warnings", []))
+    row["coefficients"] = _coefficients(stored)
+    row["warnings"] = list(getattr(stored, "warnings", []))
+    if bake.ramp is not None:
+        row["editable_colours"] = bake.ramp.n_elements
     return row
 
 
 def _coefficients(model) -> int:
-    arrays = model.to_arrays()
-    first = arrays[model.per_vertex[0]]
-    return int(first[0].size)
+    return int(getattr(model, model.per_vertex[0])[0].size)
 
 
 def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None) -> list[tuple]:
@@ -154,6 +170,8 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None) -> list[tupl
     for i, spec in enumerate(specs):
         started = time.perf_counter()
         model = fit_mode(spec, bake, tolerance_db, cache)
+        if bake.ramp is not None:
+            model = element_colours.EditableModel(model, bake.ramp)
         seconds = time.perf_counter() - started
         row = measure(model, bake)
         row.update(spec=spec, fit_seconds=round(seconds, 3))
@@ -192,7 +210,14 @@ def load(fit_dir, spec: str):
     if not path.exists():
         raise ValueError(f"{path}: no fitted mode {spec}; run ./pvrt fit first")
     with np.load(path) as arrays:
-        return models.load_model(dict(arrays))
+        return load_arrays(dict(arrays))
+
+
+def load_arrays(arrays: dict):
+    """The model of saved arrays: an ``EditableModel`` when they hold a ramp, else a Model."""
+    model = models.load_model(arrays)
+    ramp = element_colours.ramp_of(arrays)
+    return model if ramp is None else element_colours.EditableModel(model, ramp)
 
 
 def load_summary(fit_dir) -> dict:

@@ -150,6 +150,7 @@ class PCAModel(Model):
     per_vertex = ("weights",)
     indices = ("labels",)
     shared = ("means", "bases")
+    channel_axes = {"means": 1, "bases": 2}
 
     def __init__(self, weights, labels, means, bases):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)

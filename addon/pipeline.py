@@ -121,7 +121,7 @@ def attach_fitted(surface_obj, blend_path) -> list[dict]:
 def bake_blend(path, *, directions: int, samples: int, heldout: int, heldout_samples=None,
                method: str = "ray", resume: bool = False, seed: int = 0,
                progress=bake_progress, cluster=None, chunk_rays=None,
-               step_rate: float = 1.0) -> dict:
+               step_rate: float = 1.0, editable_colours: bool = False) -> dict:
     """Bake the open .blend's surface into its cache (on ``cluster`` if given: see
     :func:`.distributed.on_cluster`); returns the bake's figures. Bad settings raise
     BakeError."""
@@ -143,10 +143,41 @@ def bake_blend(path, *, directions: int, samples: int, heldout: int, heldout_sam
         cache_dir=bake_dir(path), resume=resume, seed=seed,
         heldout=dirs.heldout_directions(heldout) if heldout else None,
         heldout_samples=heldout_samples, progress=progress, render_chunks=render_chunks,
-        chunk_rays=chunk_rays, step_rate=step_rate,
+        chunk_rays=chunk_rays, step_rate=step_rate, editable_colours=editable_colours,
         log=lambda message: print(f"pvrt bake: {message}", file=sys.stderr))
     st = result.stats
     return {key: st.get(key) for key in (
         "rays", "rays_rendered", "samples", "seconds", "rays_per_s", "chunks", "chunks_reused",
         "method", "device", "status", "cache", "heldout_rays", "heldout_samples", "vertices",
-        "directions") + (("cluster", "dashboard", "workers") if cluster else ())}
+        "directions", "colour_elements", "colour_passes")
+        + (("cluster", "dashboard", "workers") if cluster else ())}
+
+
+def set_colours(surface_obj, changes: dict) -> dict:
+    """Set Transfer Function element colours ``{index: (r, g, b)}`` and recolour the surface's
+    editable-colours preview for them (viewport colours and native coefficients).
+
+    Raises ValueError for a bad element index or colour, or a surface without an editable
+    model shown. Returns the ramp's colours, the stale reason ('' if none) and the seconds.
+    """
+    from . import live, live_colours
+    from ..shaders import volume_material
+
+    node = live.volume_ramp()
+    if node is None:
+        raise ValueError("the scene has no PVRT volume with a Transfer Function ramp")
+    name, editable = live_colours.shown_editable(surface_obj)
+    if editable is None:
+        raise ValueError(f"the shown model {name or '(none)'} was not fitted to an "
+                         "editable-colours bake: bake with --editable-colours, then fit")
+    colours = [list(c) for c in volume_material.element_colours(node)]
+    for i, rgb in changes.items():
+        if not 0 <= int(i) < len(colours):
+            raise ValueError(f"element {i}: the ramp has elements 0 to {len(colours) - 1}")
+        if len(rgb) != 3 or not all(v >= 0 for v in rgb):
+            raise ValueError(f"element {i}: a colour is three numbers R,G,B, each >= 0")
+        colours[int(i)] = [float(v) for v in rgb]
+    volume_material.set_element_colours(node, colours)
+    seconds = live_colours.apply_colours(surface_obj, force=True)
+    return {"mode": name, "colours": colours, "seconds": seconds,
+            "stale": str(surface_obj.get("pvrt_colours_stale", ""))}

@@ -304,6 +304,45 @@ class Recolourer:
         return np.asarray(self.model.evaluate(d), dtype=np.float32)
 
 
+class MixingRecolourer:
+    """A :class:`Recolourer` of an editable-colours model's element channels (E + 1), mixed
+    into RGBA with the current element colours (:mod:`.element_colours`).
+
+    A camera move costs the element channels' recolour plus one (V, E + 1) @ (E + 1, 4)
+    product; a colour change for the last directions only that product (the channels of the
+    last call are kept).
+    """
+
+    def __init__(self, model, colours):
+        self.inner = Recolourer(model)
+        self.name = self.inner.name
+        self.n_vertices = self.inner.n_vertices
+        self.stored_values = self.inner.stored_values
+        self._last = None                        # (dirs, channels) of the last call
+        self.set_colours(colours)
+
+    def set_colours(self, colours) -> None:
+        """Mix with these element colours (E, 3) from now on."""
+        from .element_colours import mix_matrix
+
+        self.colours_now = tuple(map(tuple, np.asarray(colours, np.float64).tolist()))
+        self.matrix = mix_matrix(colours)
+
+    def channels(self, dirs: np.ndarray) -> np.ndarray:
+        """(V, E + 1) element channels towards ``dirs``, kept for the same ``dirs`` again."""
+        d = np.asarray(dirs, dtype=np.float64)
+        if self._last is not None and self._last[0].shape == d.shape and \
+                np.array_equal(self._last[0], d):
+            return self._last[1]
+        out = self.inner.colours(d)
+        self._last = (d.copy(), out)
+        return out
+
+    def colours(self, dirs: np.ndarray) -> np.ndarray:
+        """Premultiplied RGBA (V, 4) float32 towards ``dirs`` (3,) or (V, 3)."""
+        return self.channels(dirs) @ self.matrix
+
+
 def rgba(colours: np.ndarray) -> np.ndarray:
     """(V, 4) C-contiguous float32 from (V, C) colours (C = 3 gets alpha 1, C = 1 grey)."""
     c = np.asarray(colours, dtype=np.float32)

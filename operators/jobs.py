@@ -8,9 +8,10 @@ from .preferences import cluster_args
 _job = {"job": None, "steps": [], "label": ""}
 
 
-def _bake_args(props, path):
+def _bake_args(props, path, editable: bool = False):
     return ["bake", path, "--directions", str(props.directions), "--samples",
-            str(props.samples), "--heldout", str(props.heldout), "--resume"] + cluster_args()
+            str(props.samples), "--heldout", str(props.heldout), "--resume"] + \
+        (["--editable-colours"] if editable or props.editable_colours else []) + cluster_args()
 
 
 def _fit_args(props, path):
@@ -38,6 +39,9 @@ class PVRT_OT_background_job(bpy.types.Operator):
     what: bpy.props.EnumProperty(items=[("BAKE_FIT", "Bake and Fit", ""),
                                         ("BAKE", "Bake", ""), ("FIT", "Fit", "")],
                                  default="BAKE_FIT")
+    editable_colours: bpy.props.BoolProperty(
+        name="Editable Colours", default=False,
+        description="Bake with editable colours whatever the panel's option says")
     _timer = None
 
     @classmethod
@@ -54,7 +58,7 @@ class PVRT_OT_background_job(bpy.types.Operator):
         path = bpy.data.filepath
         steps = []
         if "BAKE" in self.what:
-            steps.append(("bake", _bake_args(props, path)))
+            steps.append(("bake", _bake_args(props, path, self.editable_colours)))
         if "FIT" in self.what:
             steps.append(("fit", _fit_args(props, path)))
         _job["steps"] = steps
@@ -142,6 +146,9 @@ def draw_jobs(layout, context):
     col.prop(props, "directions")
     col.prop(props, "samples")
     col.prop(props, "heldout")
+    box.prop(props, "editable_colours")
+    if props.editable_colours:
+        box.label(text=_editable_cost(context), icon="INFO")
     box.prop(props, "modes")
     if running():
         box.progress(factor=props.job_progress, type="BAR", text=props.status or "working")
@@ -153,6 +160,19 @@ def draw_jobs(layout, context):
         row.operator("pvrt.background_job", text="Fit Only", icon="FILE_REFRESH").what = "FIT"
         if props.status:
             box.label(text=props.status)
+
+
+def _editable_cost(context) -> str:
+    """What an editable-colours bake costs for the scene's ramp, in renders per ray."""
+    from ..addon import element_colours, live
+
+    node = live.volume_ramp(context.scene)
+    if node is None:
+        return "Needs the PVRT volume's Transfer Function ramp"
+    n = len(node.color_ramp.elements)
+    passes = element_colours.n_passes(n)
+    return (f"{n} colours: {passes} render{'s' if passes > 1 else ''} per ray "
+            f"({passes}x a plain bake)")
 
 
 def unregister_extra():

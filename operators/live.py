@@ -6,7 +6,7 @@ property group ``Object.pvrt_preview`` only picks mode and order and forwards th
 
 import bpy
 
-from ..addon import live
+from ..addon import live, live_colours
 from ..addon import scene as pvrt_scene
 
 MODES = (
@@ -119,6 +119,7 @@ def draw_live(layout, context) -> None:
     status = obj.get("pvrt_live_status", "")
     if status:
         col.label(text=str(status), icon="INFO")
+    _draw_colours(box, context, obj)
     mod = obj.modifiers.get(live.MODIFIER)
     if mod is not None and mod.node_group is not None:
         col.label(text=f"Renders: native SH{mod.node_group.get('pvrt_K', '?')} "
@@ -129,15 +130,44 @@ def draw_live(layout, context) -> None:
         col.label(text="Renders: colours for the scene camera (add-on) or last colours")
 
 
+def _draw_colours(layout, context, obj) -> None:
+    """The Transfer Function's colour ramp, when the shown model's colours are editable."""
+    _, editable = live_colours.shown_editable(obj)
+    if editable is None:
+        return
+    node = live.volume_ramp(context.scene)
+    col = layout.column()
+    col.label(text="Colours (the preview follows as you edit):", icon="COLOR")
+    if node is not None:
+        col.template_color_ramp(node, "color_ramp", expand=True)
+    stale = obj.get("pvrt_colours_stale", "")
+    if stale:
+        warn = col.column(align=True)
+        warn.alert = True
+        for i, line in enumerate(_wrap(str(stale), 48)):
+            warn.label(text=line, icon="ERROR" if i == 0 else "BLANK1")
+        op = col.operator("pvrt.background_job", text="Bake Again", icon="FILE_REFRESH")
+        op.what = "BAKE_FIT"
+        op.editable_colours = True
+
+
+def _wrap(text: str, width: int) -> list[str]:
+    import textwrap
+
+    return textwrap.wrap(text, width) or [text]
+
+
 CLASSES = (PVRT_LiveProperties, PVRT_OT_live_toggle)
 
 
 def register_extra():
     bpy.types.Object.pvrt_preview = bpy.props.PointerProperty(type=PVRT_LiveProperties)
     live.register()
+    live_colours.register()
 
 
 def unregister_extra():
+    live_colours.unregister()
     live.unregister()
     del bpy.types.Object.pvrt_preview
 

@@ -38,6 +38,12 @@ class PVRT_SceneProperties(bpy.types.PropertyGroup):
     heldout: bpy.props.IntProperty(name="Held-out Directions", default=64, min=0, max=1024,
                                    description="Directions baked at more samples to measure "
                                                "the fit's error (never fitted)")
+    editable_colours: bpy.props.BoolProperty(
+        name="Editable Colours", default=False,
+        description="Bake one channel per colour of the Transfer Function ramp, so that its "
+                    "colours can be edited on the preview without a new bake (the ramp's "
+                    "positions and alphas stay fixed); costs ceil((colours - 1) / 3) renders "
+                    "per ray")
     modes: bpy.props.StringProperty(name="Modes", default="sh49,sh100,pca16x32,interp",
                                     description="Modes to fit: sh<K>, pca<M>x<Q>, interp")
     job_progress: bpy.props.FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")

@@ -7,6 +7,7 @@ density scale. No OSL, so Cycles and EEVEE render it on every device.
 
 import bpy
 
+from ..addon.element_colours import Ramp
 from ..addon.transfer import TransferFunction
 
 GRID_NAME = "density"
@@ -42,7 +43,7 @@ def build_volume_material(tf: TransferFunction, name: str = "PVRT Volume") -> bp
     remap.inputs["From Max"].default_value = tf.domain[1]
     remap.clamp = True
     ramp = n("ShaderNodeValToRGB")
-    ramp.name = "Transfer Function"
+    ramp.name = RAMP_NODE
     _set_ramp(ramp, tf)
     emit_strength = n("ShaderNodeMath")
     emit_strength.operation = "MULTIPLY"
@@ -74,3 +75,49 @@ def build_volume_material(tf: TransferFunction, name: str = "PVRT Volume") -> bp
     absorption.location = (400, -220)
     mat["pvrt_tf"] = tf.name
     return mat
+
+
+# ----------------------------------------------------------------------------- the ramp
+RAMP_NODE = "Transfer Function"
+
+
+def transfer_ramp(mat):
+    """The material's "Transfer Function" Color Ramp node, or None."""
+    tree = getattr(mat, "node_tree", None)
+    node = tree.nodes.get(RAMP_NODE) if tree is not None else None
+    return node if node is not None and node.bl_idname == "ShaderNodeValToRGB" else None
+
+
+def volume_ramp_node(volume_obj):
+    """The Transfer Function ramp of the volume object's first material, or None."""
+    mats = [m for m in volume_obj.data.materials if m is not None] if volume_obj else []
+    return transfer_ramp(mats[0]) if mats else None
+
+
+def _scale(tree, name: str) -> float:
+    node = tree.nodes.get(name)
+    return float(node.inputs[1].default_value) if node is not None else 1.0
+
+
+def read_ramp(node) -> Ramp:
+    """The ramp of a Transfer Function node: positions, alphas, colours, mode and scales."""
+    ramp = node.color_ramp
+    tree = node.id_data
+    elements = list(ramp.elements)
+    return Ramp(tuple(e.position for e in elements), tuple(e.color[3] for e in elements),
+                tuple(tuple(e.color[:3]) for e in elements), ramp.interpolation,
+                ramp.color_mode, _scale(tree, "Emission Scale"), _scale(tree, "Density Scale"))
+
+
+def element_colours(node) -> tuple:
+    """The ramp's element colours as a tuple of (r, g, b) (cheap: for change checks)."""
+    return tuple(tuple(e.color[:3]) for e in node.color_ramp.elements)
+
+
+def set_element_colours(node, colours) -> None:
+    """Set the ramp's element colours (E, 3); the alphas stay."""
+    elements = node.color_ramp.elements
+    if len(colours) != len(elements):
+        raise ValueError(f"{len(colours)} colours for a ramp of {len(elements)} elements")
+    for element, c in zip(elements, colours):
+        element.color = (float(c[0]), float(c[1]), float(c[2]), element.color[3])
