@@ -19,7 +19,7 @@ OUT ?= out
 export BENCH_OUT ?= bench-out
 
 .PHONY: demo test test-fast test-all extension bench bench-bake bench-fit bench-live bench-sizes \
-	bench-scale venv clean
+	bench-scale bench-colour-edit venv clean
 
 venv: $(STAMP)
 
@@ -61,6 +61,9 @@ bench-sizes: $(STAMP)
 
 bench-scale: $(STAMP)
 	$(PY) benchmarks/bench_scale.py
+
+bench-colour-edit: $(STAMP)
+	$(PY) benchmarks/bench_colour_edit.py
 
 # Every benchmark, each writing its JSON into bench-out/.
 bench: bench-bake bench-fit bench-live bench-sizes

@@ -210,7 +210,8 @@ def cmd_run(args) -> dict:
         n_directions=args.directions,
         samples=args.samples, n_heldout=args.heldout, heldout_samples=args.heldout_samples,
         modes=args.modes or main_job.DEFAULT_MODES, report_dir=args.report,
-        resolution=args.resolution, image_views=args.views, raw_options=_raw_options(args))
+        resolution=args.resolution, image_views=args.views, raw_options=_raw_options(args),
+        editable_colours=args.editable_colours)
 
 
 def cmd_report(args) -> dict:
@@ -350,6 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", help="report folder (default OUT_report next to OUT)")
     p.add_argument("--resolution", type=int, default=512, help="comparison image size")
     p.add_argument("--views", type=int, default=2, help="held-out views for image PSNR")
+    p.add_argument("--editable-colours", action="store_true",
+                   help="bake per colour of the Transfer Function ramp (see 'pvrt bake')")
     _add_raw_options(p)
     p.set_defaults(func=cmd_run)
 

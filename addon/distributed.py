@@ -50,7 +50,6 @@ import uuid
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
 
 #: ``distributed.scheduler.allowed-failures`` of local clusters: a chunk whose worker died
 #: (SIGKILL, out of memory) is re-run; one that kills ``ALLOWED_FAILURES + 1`` workers stops

@@ -755,26 +755,32 @@ _HANDLERS = (("load_post", on_load_post), ("save_pre", on_save_pre),
              ("save_post", on_save_post), ("frame_change_post", on_frame_change_post))
 
 
-def register() -> None:
-    for attr, fn in _HANDLERS:
+def install_handlers(handlers) -> None:
+    """Append ``(bpy.app.handlers attribute, function)`` pairs, replacing any copy left by an
+    earlier load of the same module (a reloaded add-on has new function objects)."""
+    remove_handlers(handlers)
+    for attr, fn in handlers:
+        getattr(bpy.app.handlers, attr).append(fn)
+
+
+def remove_handlers(handlers) -> None:
+    for attr, fn in handlers:
         lst = getattr(bpy.app.handlers, attr)
         for h in list(lst):
-            if getattr(h, "__name__", "") == fn.__name__ and \
-                    getattr(h, "__module__", "") == fn.__module__:
+            if h is fn or (getattr(h, "__name__", "") == fn.__name__ and
+                           getattr(h, "__module__", "") == fn.__module__):
                 lst.remove(h)
-        lst.append(fn)
+
+
+def register() -> None:
+    install_handlers(_HANDLERS)
     if live_surfaces():
         start_watcher()
 
 
 def unregister() -> None:
     stop_watcher()
-    for attr, fn in _HANDLERS:
-        lst = getattr(bpy.app.handlers, attr)
-        for h in list(lst):
-            if h is fn or (getattr(h, "__name__", "") == fn.__name__ and
-                           getattr(h, "__module__", "") == fn.__module__):
-                lst.remove(h)
+    remove_handlers(_HANDLERS)
     forget_models()
 
 

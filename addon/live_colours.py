@@ -106,20 +106,9 @@ _HANDLERS = (("depsgraph_update_post", on_depsgraph_update_post), ("undo_post", 
 
 
 def register() -> None:
-    for attr, fn in _HANDLERS:
-        handlers = getattr(bpy.app.handlers, attr)
-        for h in list(handlers):
-            if getattr(h, "__name__", "") == fn.__name__ and \
-                    getattr(h, "__module__", "") == fn.__module__:
-                handlers.remove(h)
-        handlers.append(fn)
+    live.install_handlers(_HANDLERS)
 
 
 def unregister() -> None:
-    for attr, fn in _HANDLERS:
-        handlers = getattr(bpy.app.handlers, attr)
-        for h in list(handlers):
-            if getattr(h, "__name__", "") == fn.__name__ and \
-                    getattr(h, "__module__", "") == fn.__module__:
-                handlers.remove(h)
+    live.remove_handlers(_HANDLERS)
     _applied.clear()

@@ -121,8 +121,10 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
             n_heldout: int = 64, heldout_samples: int | None = None,
             modes: str = DEFAULT_MODES, report_dir: Path | None = None,
             resolution: int = 512, image_views: int = 2, render_samples: int = 32,
-            raw_options=None, bake_progress=None, fit_progress=None) -> dict:
-    """The whole pipeline; returns the figures that the CLI prints."""
+            raw_options=None, bake_progress=None, fit_progress=None,
+            editable_colours: bool = False) -> dict:
+    """The whole pipeline; returns the figures that the CLI prints. ``editable_colours``:
+    bake per ramp element (``bake.bake``), so the preview's colours stay editable."""
     from . import report
 
     started = time.perf_counter()
@@ -137,7 +139,8 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
          f"{samples} spp" + (" (resuming)" if reused else ""))
     baked = pipeline.bake_blend(out, directions=n_directions, samples=samples,
                                 heldout=n_heldout, heldout_samples=heldout_samples, resume=True,
-                                progress=bake_progress or worker.bake_progress)
+                                progress=bake_progress or worker.bake_progress,
+                                editable_colours=editable_colours)
     if baked["rays_rendered"]:  # seconds of this bake, resumed parts added up
         earlier = surface.get("pvrt_bake_seconds", 0.0) if baked["status"] == "resumed" else 0.0
         surface["pvrt_bake_seconds"] = earlier + baked["seconds"]

@@ -12,6 +12,7 @@ from pvrt.addon import (bake, bake_cache, cli, directions, element_colours, inte
 from pvrt.addon.bake import BakeError
 from pvrt.addon.models import SHModel
 from pvrt.shaders import volume_material
+from test_live import _FakeLayout
 
 
 @pytest.fixture(autouse=True)
@@ -327,3 +328,30 @@ def test_colours_command_refuses_a_plain_bake(tmp_path, capsys):
     pipeline.save_blend(blend)
     assert cli.main(["colours", str(blend), "--element", "1", "--colour", "1,1,1"]) == 2
     assert "--editable-colours" in capsys.readouterr().err
+
+
+class _RampLayout(_FakeLayout):
+    alert = False
+
+    def template_color_ramp(self, data, name, **kw):
+        assert data.bl_idname == "ShaderNodeValToRGB" and name == "color_ramp"
+        self.log.append(("ramp", data.name))
+
+
+def test_live_box_shows_the_ramp_and_offers_a_rebake_when_stale(tmp_path):
+    import types
+
+    from pvrt.operators import live as ops_live
+
+    blend, vobj, sobj, _ = _fitted(tmp_path, "sh16")
+    ctx = types.SimpleNamespace(object=sobj, scene=bpy.context.scene)
+    log = []
+    ops_live.draw_live(_RampLayout(log), ctx)
+    assert ("ramp", volume_material.RAMP_NODE) in log
+    assert ("operator", "Bake Again") not in log
+    _ramp_node(vobj).color_ramp.elements[1].position = 0.2
+    bpy.context.view_layer.update()
+    log.clear()
+    ops_live.draw_live(_RampLayout(log), ctx)
+    assert ("operator", "Bake Again") in log
+    assert any(k == "label" and "positions changed" in t for k, t in log)

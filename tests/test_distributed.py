@@ -120,6 +120,20 @@ def test_sigkilled_worker_chunk_reruns_identically(template, tmp_path, client):
     client.wait_for_workers(2, timeout=60)      # the nanny restarted it
 
 
+def test_editable_colours_bake_on_the_cluster_equals_the_local_one(template, tmp_path, client):
+    """Workers set each pass's element colours on their own copy of the volume's ramp."""
+    local = cli._open(str(_copy(template, tmp_path, "local")))
+    kw = dict(_bake_kwargs(), editable_colours=True)
+    want = bake.bake_scene(cache_dir=pipeline.bake_dir(local), **kw)
+    path = cli._open(str(_copy(template, tmp_path, "cluster")))
+    got = bake.bake_scene(cache_dir=pipeline.bake_dir(path),
+                          render_chunks=pvrt_dask.on_cluster(client), **kw)
+    assert got.stats["colour_passes"] == 2 and got.packed.shape[1] == got.ramp.n_elements + 1
+    _same_chunks(pipeline.bake_dir(local), pipeline.bake_dir(path))
+    np.testing.assert_array_equal(got.packed, want.packed)
+    np.testing.assert_array_equal(got.heldout.packed, want.heldout.packed)
+
+
 class _ClientDied(Exception):
     pass
 
