@@ -7,7 +7,7 @@ vertex:
   view), (V, 3) one direction per vertex (perspective); returns (V, C) float32.
 - ``bytes_per_vertex(dtype)``: storage per vertex counting everything stored, shared arrays
   (a CPCA basis, quantisation scales) amortised over the vertices.
-- ``to_arrays()`` / ``Model.from_arrays(arrays)`` / ``load_model(arrays)``: a dict of arrays
+- ``to_arrays()`` / ``Model.from_arrays(arrays)`` / ``modes.load_model(arrays)``: a dict of arrays
   for an ``.npz``; ``arrays['kind']`` names the class.
 - ``quantized(bits)``: a copy whose per-vertex arrays are stored quantised (:func:`quantize`,
   saved as integers by ``to_arrays``) and evaluated dequantised, so the loss of storing
@@ -243,13 +243,12 @@ def _mix_axis(a: np.ndarray, matrix: np.ndarray, axis: int) -> np.ndarray:
     return out
 
 
-def load_model(arrays: dict) -> Model:
-    """Rebuild whichever model :meth:`Model.to_arrays` saved, dispatching on ``kind``."""
-    from . import interp, pca  # noqa: F401  (their models register on import)
-    kind = str(np.asarray(arrays["kind"]))
+def model_class(kind: str) -> type:
+    """The Model subclass saved as ``kind`` (its module must be imported: :mod:`.modes`, which
+    sits above every mode module, imports them all and loads saved models)."""
     if kind not in _KINDS:
         raise ValueError(f"unknown model kind {kind!r}")
-    return _KINDS[kind].from_arrays(arrays)
+    return _KINDS[kind]
 
 
 def check_dirs(dirs: np.ndarray, n_vertices: int) -> np.ndarray:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import element_colours, fit, metrics, models, sh
+from . import element_colours, fit, interp, metrics, models, pca, sh
 
 DEFAULT_CLUSTERS = 16
 #: Rounds of fitting the PCA to the baked directions only (``pca.fit_pca``'s ``em_rounds``):
@@ -68,8 +68,6 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
                                   tolerance_db, mix=mix)
         return model
     if m.group(3):
-        from . import pca
-
         L = _pca_order(m)
         clusters = int(m.group(4) or DEFAULT_CLUSTERS)
         shared = sh_cache.setdefault(("pca", L), {})
@@ -78,22 +76,16 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
                            sh_model=_sh(bake, L, sh_cache), shared=shared,
                            complete=shared["complete"], em_rounds=PCA_EM_ROUNDS)
-    from . import interp
-
     fill = None if bake.mask.all() else _sh(bake, interp.DEFAULT_FILL_ORDER, sh_cache)
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
 
 
 def _pca_order(match) -> int:
-    from . import pca
-
     return sh.sh_order(int(match.group(5))) if match.group(5) else pca.DEFAULT_SH_ORDER
 
 
 def sh_orders_needed(specs) -> set[int]:
     """SH orders ``L`` that fitting ``specs`` uses (modes, PCA bases, interpolation fill)."""
-    from . import interp
-
     out = set()
     for spec in parse_modes(specs):
         m = _SPEC.match(spec)
@@ -213,9 +205,14 @@ def load(fit_dir, spec: str):
         return load_arrays(dict(arrays))
 
 
+def load_model(arrays: dict) -> models.Model:
+    """Rebuild whichever model :meth:`Model.to_arrays` saved, dispatching on ``kind``."""
+    return models.model_class(str(np.asarray(arrays["kind"]))).from_arrays(arrays)
+
+
 def load_arrays(arrays: dict):
     """The model of saved arrays: an ``EditableModel`` when they hold a ramp, else a Model."""
-    model = models.load_model(arrays)
+    model = load_model(arrays)
     ramp = element_colours.ramp_of(arrays)
     return model if ramp is None else element_colours.EditableModel(model, ramp)
 

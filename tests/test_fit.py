@@ -3,7 +3,7 @@ import logging
 import numpy as np
 import pytest
 
-from pvrt.addon import directions, fit, metrics, models, sh
+from pvrt.addon import directions, fit, metrics, models, modes, sh
 
 DIRS = directions.fibonacci_sphere(600)
 UPPER = DIRS[:, 2] > 0
@@ -196,7 +196,7 @@ def test_evaluate_single_and_per_vertex_match_direct_sum():
 def test_to_arrays_round_trip_through_npz(tmp_path):
     model = fit.fit_sh(lobes(3), full_mask(3), DIRS, 4)
     np.savez(tmp_path / "m.npz", **model.to_arrays())
-    back = models.load_model(np.load(tmp_path / "m.npz"))
+    back = modes.load_model(np.load(tmp_path / "m.npz"))
     assert isinstance(back, models.SHModel) and back.name == "sh25"
     np.testing.assert_array_equal(back.coeffs, model.coeffs)
 
@@ -224,7 +224,7 @@ def test_quantized_model_saves_its_integers(tmp_path):
     saved = np.load(tmp_path / "q.npz")
     assert saved["coeffs"].dtype == np.uint8 and saved["coeffs_scale"].shape == (4, 49)
     assert (tmp_path / "q.npz").stat().st_size < 0.4 * (tmp_path / "f.npz").stat().st_size
-    back = models.load_model(saved)
+    back = modes.load_model(saved)
     assert back.bits == 8 and back.bytes_per_vertex() == q8.bytes_per_vertex()
     np.testing.assert_array_equal(back.evaluate(DIRS[9]), q8.evaluate(DIRS[9]))
     np.testing.assert_allclose(back.quantized(8).coeffs, q8.coeffs, atol=1e-6)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pvrt.addon import directions, fit, interp, metrics, models
+from pvrt.addon import directions, fit, interp, metrics, modes
 
 DIRS = directions.fibonacci_sphere(400)
 
@@ -97,7 +97,7 @@ def test_bytes_round_trip_and_quantisation():
     model = interp.fit_interpolated(values, np.ones(values.shape[:2], bool), DIRS)
     assert model.name == "interp"
     assert model.bytes_per_vertex() == pytest.approx(400 * 4 * 4 + 400 * 3 * 4 / 6)
-    back = models.load_model(model.to_arrays())
+    back = modes.load_model(model.to_arrays())
     np.testing.assert_array_equal(back.evaluate(DIRS[3]), model.evaluate(DIRS[3]))
     q = model.quantized(16)
     held = directions.heldout_directions(100)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pvrt.addon import directions, fit, metrics, models, pca, sh
+from pvrt.addon import directions, fit, metrics, models, modes, pca, sh
 
 DIRS = directions.fibonacci_sphere(900)
 HELD = directions.heldout_directions(300)
@@ -100,7 +100,7 @@ def test_bytes_round_trip_and_quantisation():
     shared16 = (2 * (1 + 4) * 4 * 49 * 2 + 2 * (1 + 4) * 2 * 4) / 50
     assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared16 + 4 * 8 / 50)
     assert q.bases.dtype == np.float32  # evaluated dequantised
-    again = models.load_model(q.to_arrays())
+    again = modes.load_model(q.to_arrays())
     assert again.to_arrays()["bases"].dtype == np.uint16
     np.testing.assert_allclose(again.evaluate_set(HELD), q.evaluate_set(HELD), atol=1e-6)
     ref = model.evaluate_set(HELD)
@@ -108,7 +108,7 @@ def test_bytes_round_trip_and_quantisation():
     np.testing.assert_array_equal(q.labels, model.labels)
     with pytest.raises(ValueError, match="clusters"):
         pca.fit_pca(None, None, None, 4, 70000, sh_model=models.SHModel(np.zeros((5, 1, 4))))
-    back = models.load_model(model.to_arrays())
+    back = modes.load_model(model.to_arrays())
     assert isinstance(back, pca.PCAModel)
     np.testing.assert_array_equal(back.evaluate(HELD[0]), model.evaluate(HELD[0]))
 
