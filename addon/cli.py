@@ -210,7 +210,7 @@ def cmd_run(args) -> dict:
         n_directions=args.directions,
         samples=args.samples, n_heldout=args.heldout, heldout_samples=args.heldout_samples,
         modes=args.modes or main_job.DEFAULT_MODES, report_dir=args.report,
-        resolution=args.resolution, image_views=args.views, raw_options=_raw_options(args),
+        resolution=args.resolution, n_views=args.views, raw_options=_raw_options(args),
         editable_colours=args.editable_colours)
 
 
@@ -350,7 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--modes", default=None, help="e.g. sh49,sh400,pca49x32,interp")
     p.add_argument("--report", help="report folder (default OUT_report next to OUT)")
     p.add_argument("--resolution", type=int, default=512, help="comparison image size")
-    p.add_argument("--views", type=int, default=2, help="held-out views for image PSNR")
+    p.add_argument("--views", type=int, default=8,
+                   help="random views for image PSNR (their squared errors pooled)")
     p.add_argument("--editable-colours", action="store_true",
                    help="bake per colour of the Transfer Function ramp (see 'pvrt bake')")
     _add_raw_options(p)

@@ -41,10 +41,26 @@ def random_rotation(seed: int) -> np.ndarray:
 def heldout_directions(n: int, seed: int = 1234) -> np.ndarray:
     """A held-out set of ``n`` directions, never used for fitting.
 
-    A randomly rotated Fibonacci sphere: as uniform as the training set, but its points fall
-    between the training directions rather than on them.
+    A randomly rotated Fibonacci sphere: as uniform as the training set and placed at random
+    relative to it, so a held-out direction lies anywhere from a fraction of a degree to
+    about the training spacing from its nearest training direction (on 4,000 training
+    directions: 0.2 to 3.7 degrees, as random directions would), not "between" them. None
+    lies on one (:func:`nearest_angles`; tested for the sets the pipeline bakes).
     """
     return fibonacci_sphere(n) @ random_rotation(seed).T
+
+
+def random_directions(n: int, seed: int) -> np.ndarray:
+    """``n`` independent uniformly random unit vectors (n, 3), deterministic in ``seed``:
+    the views that image PSNR is measured from."""
+    d = np.random.default_rng(seed).normal(size=(int(n), 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def nearest_angles(dirs: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Angle in radians from each of ``dirs`` (N, 3) to its nearest in ``reference`` (M, 3)."""
+    cos = np.asarray(dirs, np.float64) @ np.asarray(reference, np.float64).T
+    return np.arccos(np.clip(cos.max(axis=1), -1.0, 1.0))
 
 
 #: Normals are snapped to this many bins before deciding which directions to bake, so that

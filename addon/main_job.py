@@ -15,7 +15,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from . import directions as dirs_mod, isosurface, live, pipeline, render_compare, scene, worker
+from . import (directions as dirs_mod, isosurface, live, metrics, pipeline, render_compare, scene,
+               worker)
 
 DEFAULT_MODES = "sh49,sh100,sh196,sh400,pca16x32,pca49x32,interp"
 
@@ -74,11 +75,29 @@ def recolour_rate(surface, name: str, perspective: bool = False, repeats: int = 
     return float(1.0 / np.median(times[3:]))
 
 
+#: Views that image PSNR is measured from (seeded random directions, see
+#: :func:`image_views`).
+IMAGE_VIEWS = 8
+IMAGE_VIEW_SEED = 99
+
+
+def image_views(n: int = IMAGE_VIEWS, seed: int = IMAGE_VIEW_SEED) -> np.ndarray:
+    """The (n, 3) view directions of the report's image PSNR: independent random directions,
+    so they fall anywhere relative to the baked ones, as a user's views do."""
+    return dirs_mod.random_directions(n, seed)
+
+
 def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
                   views, resolution: int, samples: int, out_dir: Path) -> tuple[list, list]:
-    """Table 1 rows (one per mode plus Cycles) and the comparison images written."""
+    """Table 1 rows (one per mode plus Cycles) and the comparison images written.
+
+    A mode's ``psnr_image`` pools the squared errors of the covered pixels of every view
+    (:func:`metrics.psnr_pooled`); ``psnr_image_min`` / ``_max`` are the spread of the views'
+    own PSNRs beside it.
+    """
     table, images = [], []
     volume_seconds = []
+    pixels: dict[str, list] = {}
     for i, d in enumerate(views):
         volume_render = render_compare.render_volume(volume, d, samples=samples,
                                                      resolution=resolution, seed=i)
@@ -91,6 +110,9 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
             except ValueError:  # a mode the preview cannot show
                 continue
             row.setdefault("image_psnrs", []).append(result["psnr"])
+            covered = render_compare.image_mask(result["volume"], result["mesh"])
+            pixels.setdefault(row["spec"], []).append((result["mesh"][covered],
+                                                       result["volume"][covered]))
             if i == 0:
                 path = out_dir / f"view0_{row['spec'].replace(':', '_')}.png"
                 render_compare.save_side_by_side(result, path)
@@ -103,6 +125,8 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
                   "psnr_vertex": None, "psnr_image": None})
     for row in rows:
         live.set_model(surface, row["spec"])
+        views_psnr = row.get("image_psnrs") or []
+        pooled = pixels.get(row["spec"])
         table.append({
             "mode": row["spec"], "bytes_per_vertex": row["bytes_per_vertex_16bit"],
             "bytes_per_vertex_float32": row["bytes_per_vertex"],
@@ -110,8 +134,11 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
             "recolours_per_s_perspective": recolour_rate(surface, row["spec"], True, 10),
             "bake_s": bake_seconds, "fit_s": row["fit_seconds"],
             "psnr_vertex": row["psnr_16bit"], "psnr_vertex_float32": row["psnr"],
-            "psnr_image": float(np.mean(row["image_psnrs"])) if row.get("image_psnrs") else None,
-            "alpha_rmse": row["alpha_rmse"]})
+            "psnr_image": metrics.psnr_pooled([p for p, _ in pooled], [t for _, t in pooled])
+            if pooled else None,
+            "psnr_image_min": min(views_psnr) if views_psnr else None,
+            "psnr_image_max": max(views_psnr) if views_psnr else None,
+            "image_views": len(views_psnr), "alpha_rmse": row["alpha_rmse"]})
     return table, images
 
 
@@ -120,7 +147,7 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
             n_directions: int = 1000, samples: int = 1,
             n_heldout: int = 64, heldout_samples: int | None = None,
             modes: str = DEFAULT_MODES, report_dir: Path | None = None,
-            resolution: int = 512, image_views: int = 2, render_samples: int = 32,
+            resolution: int = 512, n_views: int = IMAGE_VIEWS, render_samples: int = 32,
             raw_options=None, bake_progress=None, fit_progress=None,
             editable_colours: bool = False) -> dict:
     """The whole pipeline; returns the figures that the CLI prints. ``editable_colours``:
@@ -151,7 +178,7 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
     report_dir = Path(report_dir) if report_dir else out.with_name(out.stem + "_report")
     report_dir.mkdir(parents=True, exist_ok=True)
     _log(f"measure and report into {report_dir}")
-    views = dirs_mod.heldout_directions(max(image_views, 1), seed=99)[:image_views]
+    views = image_views(n_views)
     table, images = measure_table(surface, volume, rows, bake_seconds, views=views,
                                   resolution=resolution, samples=render_samples,
                                   out_dir=report_dir)
@@ -166,6 +193,7 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
         "rows": table, "images": images, "bake": baked, "fit": rows})
     return {"output": str(out), "report": str(html), "vertices": len(surface.data.vertices),
             "reused_import": reused, "bake": baked,
-            "modes": [{k: r[k] for k in ("mode", "bytes_per_vertex", "recolours_per_s",
-                                         "psnr_vertex", "psnr_image")} for r in table],
+            "modes": [{k: r.get(k) for k in ("mode", "bytes_per_vertex", "recolours_per_s",
+                                             "psnr_vertex", "psnr_image", "psnr_image_min",
+                                             "psnr_image_max")} for r in table],
             "seconds": round(time.perf_counter() - started, 2)}

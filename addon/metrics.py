@@ -53,6 +53,23 @@ def psnr(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) ->
     return float("inf") if rmse == 0.0 else 20.0 * np.log10(peak / rmse)
 
 
+def psnr_pooled(preds, truths, masks=None) -> float:
+    """:func:`psnr` of several images (or sets) taken as one: the squared errors of every
+    selected entry of all of them, over one peak from all their truths. Not the mean of their
+    dB, which a single near-perfect view (a view that replays a baked direction) inflates.
+
+    Parameters
+    ----------
+    preds, truths : sequences of (..., C) arrays, pairwise of one shape
+    masks : sequence of bool arrays (or None for all entries of each)
+    """
+    masks = [None] * len(preds) if masks is None else masks
+    pairs = [_selected(p, t, m, slice(0, 4)) for p, t, m in zip(preds, truths, masks)]
+    if not pairs:
+        raise ValueError("no images to pool")
+    return psnr(np.concatenate([p for p, _ in pairs]), np.concatenate([t for _, t in pairs]))
+
+
 def alpha_rmse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
     """RMSE of alpha (channel 3) over the selected entries.
 

@@ -26,7 +26,8 @@ REPORT_KEYS = ("title", "machine", "command", "vertices", "rows", "images", "sca
 
 COLUMNS = (("mode", "mode"), ("bytes_per_vertex", "bytes/vertex"),
            ("recolours_per_s", "recolours/s"), ("bake_s", "bake s"), ("fit_s", "fit s"),
-           ("psnr_vertex", "per-vertex PSNR dB"), ("psnr_image", "image PSNR dB"),
+           ("psnr_vertex", "per-vertex PSNR dB"), ("psnr_image", "image PSNR dB (pooled)"),
+           ("psnr_image_min", "worst view dB"), ("psnr_image_max", "best view dB"),
            ("paper_bytes_per_vertex", "paper bytes/vertex"), ("paper_fps", "paper frames/s"))
 
 

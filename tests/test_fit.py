@@ -285,6 +285,20 @@ def test_psnr_and_alpha_rmse_definition():
         metrics.psnr(pred, truth, np.zeros((50, 40), bool))
 
 
+def test_pooled_psnr_pools_squared_errors_not_decibels():
+    rng = np.random.default_rng(0)
+    truths = [rng.uniform(0, 1, (50, 4)), rng.uniform(0, 1, (80, 4))]
+    preds = [truths[0] + 1e-4, truths[1] + rng.normal(0, 0.05, (80, 4))]
+    pooled = metrics.psnr_pooled(preds, truths)
+    assert pooled == pytest.approx(metrics.psnr(np.concatenate(preds), np.concatenate(truths)))
+    each = [metrics.psnr(p, t) for p, t in zip(preds, truths)]
+    assert min(each) < pooled < np.mean(each) - 10      # the near-perfect view does not count
+    masks = [np.ones(50, bool), np.arange(80) < 40]
+    assert metrics.psnr_pooled(preds, truths, masks) == pytest.approx(
+        metrics.psnr(np.concatenate([preds[0], preds[1][:40]]),
+                     np.concatenate([truths[0], truths[1][:40]])))
+
+
 def test_orders_fitted_together_match_each_fitted_alone():
     values = lobes(12)
     mask = np.stack([UPPER if v % 3 else ~UPPER for v in range(12)])

@@ -13,7 +13,7 @@ def test_run_end_to_end_then_resume(tmp_path, capsys):
     out = tmp_path / "job.blend"
     args = ["run", "phantom:16", "-o", str(out), "--max-vertices", "300", "--directions", "64",
             "--heldout", "16", "--modes", "sh9,sh16,interp", "--resolution", "64",
-            "--views", "1"]
+            "--views", "2"]
     assert cli.main(args) == 0
     first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert first["bake"]["status"] == "new" and first["bake"]["rays"] > 0
@@ -21,6 +21,10 @@ def test_run_end_to_end_then_resume(tmp_path, capsys):
     assert set(modes) == {"cycles", "sh9", "sh16", "interp"}
     for name in ("sh9", "sh16", "interp"):
         assert modes[name]["psnr_vertex"] > 10 and modes[name]["psnr_image"] > 10
+        # two views, their squared errors pooled; the spread beside it
+        assert modes[name]["psnr_image_min"] <= modes[name]["psnr_image_max"]
+        assert modes[name]["psnr_image_min"] - 3 < modes[name]["psnr_image"] \
+            < modes[name]["psnr_image_max"] + 3
         assert modes[name]["recolours_per_s"] > modes["cycles"]["recolours_per_s"]
     report = tmp_path / "job_report" / "index.html"
     assert report.exists() and "Table 1" in report.read_text()
