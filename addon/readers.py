@@ -597,11 +597,24 @@ def _slice_geometry(path, iop, pixel_spacing, positions, names) -> tuple[np.ndar
 
 
 def _pixels(path, ds) -> np.ndarray:
+    """The pixel data, decoded by pydicom (compressed syntaxes through the pylibjpeg plugins
+    bundled with the extension); a one-line VolumeError that names the syntax and the
+    decoders' reasons when it cannot be."""
     try:
         return ds.pixel_array
     except (NotImplementedError, RuntimeError, ValueError, AttributeError) as exc:
-        syntax = getattr(ds.get("file_meta", {}), "TransferSyntaxUID", "unknown syntax")
-        raise _error(path, f"cannot decode the DICOM pixel data ({syntax}: {exc})") from None
+        uid = getattr(ds.get("file_meta", {}), "TransferSyntaxUID", None)
+        syntax = f"{uid.name}, {uid}" if uid else "no transfer syntax"
+        raise _error(path, f"cannot decode the DICOM pixel data ({syntax}): "
+                           f"{_decoder_reasons(exc)}") from None
+
+
+def _decoder_reasons(exc) -> str:
+    """pydicom's "all plugins failed" message as one line: each plugin's reason."""
+    lines = [" ".join(line.split()) for line in str(exc).splitlines() if line.strip()]
+    if len(lines) > 1 and lines[0].rstrip().endswith(":"):
+        lines = lines[1:]
+    return "; ".join(lines) or type(exc).__name__
 
 
 def _dicom_decoded(ds, data, affine, dtype, warnings) -> _Decoded:

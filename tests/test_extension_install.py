@@ -48,8 +48,16 @@ site = sys.argv[1]
 sys.path.insert(0, site)
 mods = ["skimage", "skimage.measure", "scipy.ndimage", "imageio", "tifffile", "networkx",
         "lazy_loader", "PIL.Image", "packaging.version", "nibabel", "pydicom", "nrrd",
-        "typing_extensions", "importlib_resources", "threadpoolctl"]
+        "typing_extensions", "importlib_resources", "threadpoolctl", "pylibjpeg", "libjpeg",
+        "openjpeg"]
 out = {m: importlib.import_module(m).__file__ for m in mods}
+import pydicom
+from pydicom.data import get_testdata_file
+# the bundled decoders: JPEG-LS (libjpeg) and JPEG 2000 (openjpeg) twins of MR_small
+out["decoded_equal"] = [bool((pydicom.dcmread(get_testdata_file(name)).pixel_array
+                              == pydicom.dcmread(get_testdata_file("MR_small.dcm")).pixel_array
+                              ).all())
+                        for name in ("MR_small_jpeg_ls_lossless.dcm", "MR_small_jp2klossless.dcm")]
 import numpy as np, skimage.measure
 v, f, _n, _x = skimage.measure.marching_cubes(np.pad(np.ones((4, 4, 4)), 2), 0.5)
 out["numpy"] = np.__file__
@@ -112,8 +120,8 @@ def test_linux_zip_installs_enables_imports_and_uninstalls(monkeypatch):
         assert not [w for w in bundled if w.startswith("numpy-")]
         installed = sorted(p.name for p in site.glob("*.dist-info"))
         names = {n.split("-")[0].lower() for n in installed}
-        assert {"scikit_image", "scipy", "nibabel", "pydicom", "pynrrd", "pillow"} <= names, \
-            installed
+        assert {"scikit_image", "scipy", "nibabel", "pydicom", "pynrrd", "pillow", "pylibjpeg",
+                "pylibjpeg_libjpeg", "pylibjpeg_openjpeg"} <= names, installed
         assert "numpy" not in names
         so_files = [p.name for p in site.rglob("*.so")]
         tag = "-{}{}-".format(*sys.version_info[:2])
@@ -122,6 +130,7 @@ def test_linux_zip_installs_enables_imports_and_uninstalls(monkeypatch):
                                capture_output=True, text=True, timeout=300)
         assert check.returncode == 0, check.stderr[-3000:]
         files = json.loads(check.stdout.strip().splitlines()[-1])
+        assert files.pop("decoded_equal") == [True, True]
         for mod, path in files.items():
             if mod in ("numpy", "marching_cubes"):
                 continue

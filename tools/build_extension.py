@@ -68,7 +68,8 @@ STAGING_ROOT = ROOT / "build" / "extension"
 
 # What the extension imports at run time beyond Blender's bundled modules. Their dependencies
 # are found from the wheels' metadata.
-RUNTIME_ROOTS = ["scikit-image", "nibabel", "pydicom", "pynrrd", "threadpoolctl"]
+RUNTIME_ROOTS = ["scikit-image", "nibabel", "pydicom", "pylibjpeg", "pylibjpeg-libjpeg",
+                 "pylibjpeg-openjpeg", "pynrrd", "threadpoolctl"]
 # Blender bundles these; bundling another copy would shadow Blender's own (and bpy pins numpy).
 BUNDLED_BY_BLENDER = {"numpy"}
 
@@ -149,13 +150,18 @@ def log(*args):
     print("[build_extension]", *args, flush=True)
 
 
-def read_pins(path=REQUIREMENTS):
+def read_pins(path=REQUIREMENTS, env=None):
+    """``{name: version}`` of the ``==`` pins in ``path``; a pin with a marker (one version
+    per Python, e.g. ``; python_version < "3.13"``) counts where ``env`` (a target's
+    ``marker_env()``) satisfies it, and never without ``env``."""
     pins = {}
     for line in path.read_text().splitlines():
         line = line.split("#", 1)[0].strip()
         if not line or line.startswith("-"):
             continue
         req = Requirement(line)
+        if req.marker is not None and (env is None or not req.marker.evaluate(env)):
+            continue
         specs = list(req.specifier)
         if len(specs) == 1 and specs[0].operator == "==":
             pins[canonicalize_name(req.name)] = specs[0].version
@@ -443,11 +449,11 @@ def _main(argv=None):
     ext_id, ext_version = manifest_data["id"], manifest_data["version"]
 
     # 1-2. Wheels.
-    pins = read_pins()
     cache = WheelCache(args.wheels_dir)
     required = {}
     wheel_paths = set()
     for target in targets:
+        pins = read_pins(env=target.marker_env())
         resolved = resolve_target(target, pins, cache)
         required[target.name] = sorted(resolved)
         wheel_paths.update(resolved.values())
