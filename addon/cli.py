@@ -31,6 +31,8 @@ def _raw_options(args) -> dict:
         opts["spacing"] = tuple(float(s) for s in args.spacing.split(","))
     if getattr(args, "endian", None):
         opts["endian"] = args.endian
+    if getattr(args, "series", None):
+        opts["series"] = args.series
     return opts
 
 
@@ -50,6 +52,9 @@ def _add_raw_options(p):
     p.add_argument("--dtype", help="raw files: uint8, int16, float32, ...")
     p.add_argument("--spacing", help="voxel size in mm: SX,SY,SZ")
     p.add_argument("--endian", choices=["little", "big"], help="raw files: byte order")
+    p.add_argument("--series", metavar="UID",
+                   help="DICOM folders holding several series: the SeriesInstanceUID to read "
+                        "(default: the one with the most files)")
 
 
 def cmd_info(args) -> dict:

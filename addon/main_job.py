@@ -27,10 +27,15 @@ def _log(message: str):
     print(f"pvrt run: {message}", file=sys.stderr, flush=True)
 
 
-def import_key(source, preset, iso, max_vertices, min_component_voxels, refine=1.0) -> str:
-    """What the import depends on; a file made by an older extraction rule never matches."""
-    return json.dumps([str(source), preset, iso, max_vertices, min_component_voxels,
-                       float(refine), f"extraction {isosurface.EXTRACTION}"])
+def import_key(source, preset, iso, max_vertices, min_component_voxels, refine=1.0,
+               raw_options=None) -> str:
+    """What the import depends on; a file made by an older extraction rule never matches.
+    ``raw_options`` (raw shape and dtype, a DICOM folder's series ...) count when given."""
+    key = [str(source), preset, iso, max_vertices, min_component_voxels, float(refine),
+           f"extraction {isosurface.EXTRACTION}"]
+    if raw_options:
+        key.append(sorted((k, str(v)) for k, v in raw_options.items()))
+    return json.dumps(key)
 
 
 def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
@@ -40,7 +45,7 @@ def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertice
     import afresh and save it there. Returns True when the existing file was reused."""
     out = Path(out).resolve()
     key = import_key(Path(source).resolve() if Path(source).exists() else source, preset,
-                     iso, max_vertices, min_component_voxels, refine)
+                     iso, max_vertices, min_component_voxels, refine, raw_options)
     if out.exists():
         bpy.ops.wm.open_mainfile(filepath=str(out))
         surf = scene.find_object("surface")

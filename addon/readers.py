@@ -70,7 +70,8 @@ def _dims(shape) -> str:
     return "x".join(str(int(s)) for s in shape)
 
 
-def read_volume(path, *, shape=None, dtype=None, spacing=None, endian=None) -> Volume:
+def read_volume(path, *, shape=None, dtype=None, spacing=None, endian=None,
+                series=None) -> Volume:
     """Read a scalar volume from a file or a DICOM series folder.
 
     Parameters
@@ -84,6 +85,9 @@ def read_volume(path, *, shape=None, dtype=None, spacing=None, endian=None) -> V
         or ``'big'``. They override what a ``name_XxYxZ_dtype.raw`` file name says.
     spacing : 3 floats, optional, raw, .npy and TIFF only
         Voxel size in mm along x, y, z (default 1). Other formats carry their own.
+    series : str, optional, DICOM folders only
+        The SeriesInstanceUID to read from a folder holding several series (default: the one
+        with the most files; a warning lists the others).
 
     Returns
     -------
@@ -107,7 +111,11 @@ def read_volume(path, *, shape=None, dtype=None, spacing=None, endian=None) -> V
     if spacing is not None and kind not in ("raw", "npy", "tiff"):
         raise _error(path, f"spacing= only applies to raw, .npy and TIFF files; {kind} files "
                            "carry their own geometry")
-    if kind == "raw":
+    if series is not None and not path.is_dir():
+        raise _error(path, "series= (--series) picks a series from a DICOM folder")
+    if kind == "dicom":
+        decoded = _read_dicom(path, series)
+    elif kind == "raw":
         decoded = _read_raw(path, shape, dtype, _spacing(path, spacing), endian)
     elif kind in ("npy", "tiff"):
         decoded = _READERS[kind](path, _spacing(path, spacing))
@@ -438,41 +446,150 @@ def _read_tiff(path, spacing) -> _Decoded:
 
 # --- DICOM -------------------------------------------------------------------------------------
 
-def _read_dicom(path) -> _Decoded:
-    import pydicom
-
-    headers = _dicom_headers(path) if path.is_dir() else [(path, None)]
-    if len(headers) > 1:
-        return _dicom_series(path, headers)
-    try:
-        ds = pydicom.dcmread(headers[0][0])
-    except (pydicom.errors.InvalidDicomError, OSError, EOFError) as exc:
-        raise _error(path, f"not a readable DICOM file ({exc})") from None
-    if int(ds.get("NumberOfFrames", 1) or 1) < 2:
+def _read_dicom(path, series=None) -> _Decoded:
+    if path.is_dir():
+        headers, warnings = _dicom_headers(path, series)
+        if len(headers) > 1:
+            return _dicom_series(path, headers, warnings)
+        file = headers[0][0]
+    else:
+        file, warnings = path, []
+    ds = _dcmread(path, file)
+    _check_image(path, ds)
+    _check_pixel_length(path, ds)
+    if _frames(path, ds) < 2:
         raise _error(path, "only one 2-D DICOM image in the folder" if path.is_dir() else
                      "holds a single 2-D DICOM image: pass the folder of its series")
-    return _dicom_multiframe(path, ds)
+    decoded = _dicom_multiframe(path, ds)
+    decoded.warnings[:0] = warnings
+    return decoded
 
 
-def _dicom_headers(folder) -> list:
-    """(file, dataset without pixels) of the one image series in ``folder``, in name order."""
+def _dcmread(path, file, stop_before_pixels=False):
+    """pydicom's dataset of ``file`` (files without the DICOM preamble and meta header too);
+    a one-line VolumeError for anything that is not a readable DICOM file."""
     import pydicom
 
-    series = {}
+    try:
+        try:
+            ds = pydicom.dcmread(file, stop_before_pixels=stop_before_pixels)
+        except pydicom.errors.InvalidDicomError:
+            ds = pydicom.dcmread(file, stop_before_pixels=stop_before_pixels, force=True)
+            if not any(k in ds for k in ("SOPClassUID", "Modality", "Rows")):
+                raise _error(path, "not a DICOM file (no DICOM header)") from None
+        ds.get("Rows")                     # parse the elements we need now, not later
+    except VolumeError:
+        raise
+    except (EOFError, OSError, ValueError, TypeError, KeyError, AttributeError,
+            NotImplementedError, pydicom.errors.InvalidDicomError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        what = "truncated" if isinstance(exc, EOFError) or "truncat" in reason.lower() \
+            else "not a readable DICOM file"
+        raise _error(path, f"{what} ({reason})") from None
+    return ds
+
+
+#: What a DICOM object without pixel data is, by SOP class name or modality.
+_NOT_IMAGES = (("RT Plan", "an RT plan"), ("RT Structure Set", "an RT structure set"),
+               ("Structured Report", "a structured report"), ("SR Document", "a structured "
+               "report"), ("Waveform", "a waveform"), ("ECG", "a waveform (ECG)"),
+               ("Presentation State", "a presentation state"), ("Directory", "a DICOMDIR"))
+_NOT_IMAGE_MODALITIES = {"RTPLAN": "an RT plan", "RTSTRUCT": "an RT structure set",
+                         "SR": "a structured report", "ECG": "a waveform (ECG)",
+                         "PR": "a presentation state", "KO": "a key object selection"}
+
+
+def _check_image(path, ds, pixels_read: bool = True) -> None:
+    """Refuse, in one line that says what it is, a DICOM object that is no greyscale image
+    (``pixels_read=False``: ``ds`` was read without its pixel data)."""
+    try:
+        sop = ds.get("SOPClassUID")
+        name = sop.name if sop is not None else ""
+        if pixels_read and not any(k in ds for k in ("PixelData", "FloatPixelData",
+                                                     "DoubleFloatPixelData")):
+            what = next((w for key, w in _NOT_IMAGES if key in name), None) or \
+                _NOT_IMAGE_MODALITIES.get(str(ds.get("Modality", "")))
+            what = what or (f"no image (no pixel data; SOP class {name or 'unknown'})")
+            raise _error(path, f"holds {what}, not an image: PVRT reads CT, MR and other "
+                               "greyscale image series")
+        missing = [k for k in ("Rows", "Columns", "BitsAllocated") if ds.get(k) in (None, "")]
+        if missing:
+            raise _error(path, f"its image header lacks {', '.join(missing)}: the pixel data "
+                               "cannot be laid out")
+        samples = int(ds.get("SamplesPerPixel", 1) or 1)
+        photometric = str(ds.get("PhotometricInterpretation", "MONOCHROME2"))
+        if samples != 1 or not photometric.startswith("MONOCHROME"):
+            raise _error(path, f"is a colour image ({photometric}, {samples} samples per "
+                               "pixel): PVRT reads greyscale scans (CT, MR, ...)")
+        _frames(path, ds)
+    except VolumeError:
+        raise
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
+        raise _error(path, f"a DICOM header value cannot be read ({' '.join(str(exc).split())})"
+                     ) from None
+
+
+def _check_pixel_length(path, ds) -> None:
+    """Refuse uncompressed pixel data shorter than its header declares (a truncated file)."""
+    syntax = getattr(ds.get("file_meta", {}), "TransferSyntaxUID", None)
+    if "PixelData" not in ds or (syntax is not None and syntax.is_compressed):
+        return
+    expected = (int(ds.Rows) * int(ds.Columns) * _frames(path, ds)
+                * int(ds.get("SamplesPerPixel", 1) or 1) * int(ds.BitsAllocated) // 8)
+    have = len(ds.PixelData)
+    if have < expected:
+        raise _error(path, f"truncated: its pixel data holds {have} of the {expected} bytes "
+                           "its header declares")
+
+
+def _frames(path, ds) -> int:
+    try:
+        return int(ds.get("NumberOfFrames", 1) or 1)
+    except (ValueError, TypeError) as exc:
+        raise _error(path, f"NumberOfFrames cannot be read ({exc})") from None
+
+
+def _dicom_headers(folder, series=None) -> tuple[list, list]:
+    """(file, dataset without pixels) of one image series in ``folder``, in name order, and
+    the warnings: several series in the folder read the one ``series`` names, else the one
+    with the most files."""
+    import pydicom
+
+    groups = {}
     for file in sorted(p for p in folder.iterdir() if p.is_file()):
         try:
             ds = pydicom.dcmread(file, stop_before_pixels=True)
-        except (pydicom.errors.InvalidDicomError, OSError, EOFError):
+            if "Rows" not in ds:   # a DICOMDIR, report or plan, not an image
+                continue
+        except (pydicom.errors.InvalidDicomError, OSError, EOFError, ValueError, TypeError):
             continue  # LICENSE.txt, metadata.csv ...
-        if "Rows" in ds:  # an image, not a DICOMDIR or report
-            series.setdefault(str(ds.get("SeriesInstanceUID", "?")), []).append((file, ds))
-    if not series:
+        groups.setdefault(str(ds.get("SeriesInstanceUID", "?")), []).append((file, ds))
+    if not groups:
+        if (folder / "DICOMDIR").is_file():
+            raise _error(folder, "holds a DICOMDIR (an index of the series in its subfolders) "
+                                 "and no images: pass the folder of one series")
         raise _error(folder, "no DICOM image files in the folder")
-    if len(series) > 1:
-        listed = ", ".join(f"{uid} ({len(files)} files)" for uid, files in series.items())
-        raise _error(folder, f"folder mixes {len(series)} DICOM series: {listed}; "
-                             "put each series in its own folder")
-    return next(iter(series.values()))
+    if series is not None and str(series) not in groups:
+        raise _error(folder, f"no series {series} in the folder; it holds "
+                             f"{_series_list(groups)}")
+    chosen = str(series) if series is not None else max(groups, key=lambda u: len(groups[u]))
+    warnings = []
+    if len(groups) > 1 and series is None:
+        others = {u: g for u, g in groups.items() if u != chosen}
+        warnings.append(f"the folder holds {len(groups)} series: read {chosen} "
+                        f"({len(groups[chosen])} files), not {_series_list(others)}; pick one "
+                        "with --series UID")
+    headers = groups[chosen]
+    _check_image(headers[0][0], headers[0][1], pixels_read=False)
+    return headers, warnings
+
+
+def _series_list(groups) -> str:
+    def describe(uid, files):
+        ds = files[0][1]
+        what = " ".join(str(ds.get(k, "")) for k in ("Modality", "SeriesDescription")).strip()
+        return f"{uid} ({len(files)} files{', ' + what if what else ''})"
+    return ", ".join(describe(u, g) for u, g in groups.items())
 
 
 def _required(path, value, what):
@@ -481,56 +598,100 @@ def _required(path, value, what):
     return [float(v) for v in value]
 
 
-def _dicom_series(path, headers) -> _Decoded:
-    import pydicom
+def _in_plane_geometry(ds, get) -> tuple[list, list, list]:
+    """(ImageOrientationPatient, PixelSpacing, warnings) with the assumptions for missing
+    tags: identity orientation; ImagerPixelSpacing, else 1 mm. ``get(keyword)`` reads a tag."""
+    warnings = []
+    iop = get("ImageOrientationPatient")
+    if iop is None:
+        iop = [1, 0, 0, 0, 1, 0]
+        warnings.append("no ImageOrientationPatient: identity orientation assumed (rows along "
+                        "+x, columns along +y)")
+    spacing = get("PixelSpacing")
+    if spacing is None:
+        spacing = ds.get("ImagerPixelSpacing")
+        warnings.append("no PixelSpacing: " + ("ImagerPixelSpacing used" if spacing is not None
+                                               else "1 mm pixels assumed"))
+        spacing = spacing if spacing is not None else [1.0, 1.0]
+    return [float(v) for v in iop], [float(v) for v in spacing], warnings
 
+
+def _slice_step(ds, get) -> tuple[float, str]:
+    """The slice spacing a dataset gives (SpacingBetweenSlices, SliceThickness), else 1 mm."""
+    for keyword in ("SpacingBetweenSlices", "SliceThickness"):
+        value = get(keyword)
+        if value not in (None, "") and float(value) > 0:
+            return float(value), keyword
+    return 1.0, "1 mm assumed"
+
+
+def _dicom_series(path, headers, warnings) -> _Decoded:
     first_file, first = headers[0]
-    iop = _required(path, first.get("ImageOrientationPatient"), "ImageOrientationPatient")
-    spacing = _required(path, first.get("PixelSpacing"), "PixelSpacing")
+    iop, spacing, notes = _in_plane_geometry(first, first.get)
+    warnings = warnings + notes
     for file, ds in headers:
         if not _same_grid(ds, first):
             raise _error(path, f"{file.name} differs from {first_file.name} in size, "
                                "orientation or pixel spacing")
-    positions = [_required(path, ds.get("ImagePositionPatient"),
-                           f"ImagePositionPatient in {f.name}") for f, ds in headers]
-    order, affine = _slice_geometry(path, iop, spacing, positions, [f.name for f, _ in headers])
+    positions = [ds.get("ImagePositionPatient") for _, ds in headers]
+    if any(p is None for p in positions):
+        step, source = _slice_step(first, first.get)
+        order = sorted(range(len(headers)),
+                       key=lambda i: (int(headers[i][1].get("InstanceNumber", 0) or 0), i))
+        normal = np.cross(iop[:3], iop[3:])
+        positions = [None] * len(headers)
+        for k, i in enumerate(order):
+            positions[i] = k * step * normal
+        warnings.append(f"no ImagePositionPatient: slices stacked by InstanceNumber, {step:g} mm "
+                        f"apart ({source})")
+    positions = [[float(v) for v in p] for p in positions]
+    order, affine, resample = _slice_geometry(path, iop, spacing, positions,
+                                              [f.name for f, _ in headers], warnings)
     slices = []
     for index in order:
-        ds = pydicom.dcmread(headers[index][0])
-        pixels = _pixels(path, ds)
+        ds = _dcmread(path, headers[index][0])
+        pixels = _pixels(headers[index][0], ds)
         slope, intercept = float(ds.get("RescaleSlope", 1)), float(ds.get("RescaleIntercept", 0))
         slices.append(pixels.T.astype(np.float32) * slope + intercept)
-    return _dicom_decoded(first, np.stack(slices, axis=2), affine, str(pixels.dtype), [])
+    data = _resampled(np.stack(slices, axis=2), resample)
+    return _dicom_decoded(first, data, affine, str(pixels.dtype), warnings)
 
 
 def _same_grid(ds, first) -> bool:
     """Whether slice ``ds`` has the size, orientation and pixel spacing of slice ``first``."""
+    def same(keyword, **tol):
+        a, b = ds.get(keyword), first.get(keyword)
+        return (a is None and b is None) or (a is not None and b is not None
+                                             and np.allclose(a, b, **tol))
     return ((ds.Rows, ds.Columns) == (first.Rows, first.Columns)
-            and np.allclose(ds.get("ImageOrientationPatient", [np.nan] * 6),
-                            first.ImageOrientationPatient, atol=1e-4)
-            and np.allclose(ds.get("PixelSpacing", [np.nan] * 2), first.PixelSpacing,
-                            rtol=1e-4))
+            and same("ImageOrientationPatient", atol=1e-4) and same("PixelSpacing", rtol=1e-4))
 
 
 def _dicom_multiframe(path, ds) -> _Decoded:
     frames = int(ds.NumberOfFrames)
-    iop = _required(path, _group_value(ds, 0, "PlaneOrientationSequence",
-                                       "ImageOrientationPatient"), "ImageOrientationPatient")
-    spacing = _required(path, _group_value(ds, 0, "PixelMeasuresSequence", "PixelSpacing"),
-                        "PixelSpacing")
+
+    def shared(keyword, sequence):
+        return _group_value(ds, 0, sequence, keyword)
+
+    iop, spacing, warnings = _in_plane_geometry(ds, lambda k: shared(k, {
+        "ImageOrientationPatient": "PlaneOrientationSequence"}.get(k, "PixelMeasuresSequence")))
     positions = [_group_value(ds, f, "PlanePositionSequence", "ImagePositionPatient",
                               per_frame_only=True) for f in range(frames)]
-    warnings = []
-    if any(p is None for p in positions):
-        step = float(_group_value(ds, 0, "PixelMeasuresSequence", "SpacingBetweenSlices")
-                     or _group_value(ds, 0, "PixelMeasuresSequence", "SliceThickness") or 1.0)
+    offsets = ds.get("GridFrameOffsetVector")           # RT Dose: frame offsets along z
+    if any(p is None for p in positions) and offsets is not None and len(offsets) == frames:
+        origin = np.asarray(ds.get("ImagePositionPatient", [0.0, 0.0, 0.0]), np.float64)
+        normal = np.cross(iop[:3], iop[3:])
+        positions = [origin + float(o) * normal for o in offsets]
+    elif any(p is None for p in positions):
+        step, source = _slice_step(ds, lambda k: shared(k, "PixelMeasuresSequence"))
         origin = np.asarray(ds.get("ImagePositionPatient", [0.0, 0.0, 0.0]), dtype=np.float64)
         normal = np.cross(iop[:3], iop[3:])
         positions = [origin + f * step * normal for f in range(frames)]
         warnings.append(f"no per-frame positions: frames stacked in file order, {step:g} mm "
-                        "apart")
-    order, affine = _slice_geometry(path, iop, spacing, positions,
-                                    [f"frame {f + 1}" for f in range(frames)])
+                        f"apart ({source})")
+    order, affine, resample = _slice_geometry(path, iop, spacing, positions,
+                                              [f"frame {f + 1}" for f in range(frames)],
+                                              warnings)
     pixels = _pixels(path, ds)
     slices = []
     for f in order:
@@ -539,7 +700,8 @@ def _dicom_multiframe(path, ds) -> _Decoded:
         intercept = float(_group_value(ds, f, "PixelValueTransformationSequence",
                                        "RescaleIntercept") or 0.0)
         slices.append(pixels[f].T.astype(np.float32) * slope + intercept)
-    return _dicom_decoded(ds, np.stack(slices, axis=2), affine, str(pixels.dtype), warnings)
+    data = _resampled(np.stack(slices, axis=2), resample)
+    return _dicom_decoded(ds, data, affine, str(pixels.dtype), warnings)
 
 
 def _group_value(ds, frame, sequence, keyword, per_frame_only=False):
@@ -557,8 +719,14 @@ def _group_value(ds, frame, sequence, keyword, per_frame_only=False):
     return None if per_frame_only else ds.get(keyword)
 
 
-def _slice_geometry(path, iop, pixel_spacing, positions, names) -> tuple[np.ndarray, np.ndarray]:
-    """Slice order along the normal and the LPS affine; refuse irregular slice spacing.
+#: Slice spacing deviating more than this fraction from the median is resampled; slice
+#: offsets leaving the normal by more than this angle (degrees) are a gantry tilt.
+SPACING_TOLERANCE = 0.05
+TILT_DEGREES = 0.5
+
+
+def _slice_geometry(path, iop, pixel_spacing, positions, names, warnings):
+    """Slice order along the normal, the LPS affine, and the resampling irregular spacing needs.
 
     Parameters
     ----------
@@ -571,29 +739,61 @@ def _slice_geometry(path, iop, pixel_spacing, positions, names) -> tuple[np.ndar
         ImagePositionPatient of each slice (centre of its first pixel).
     names : list of str
         How to name each slice in an error message.
+    warnings : list, appended to (irregular spacing resampled, gantry tilt)
+
+    Returns
+    -------
+    order : slice indices along the normal
+    affine : (4, 4) voxel index -> LPS mm (a gantry tilt is kept as a sheared third column)
+    resample : None, or (along (N,) slice offsets in order, uniform (M,) offsets) to
+        interpolate the stacked slices onto
     """
     row, col = np.asarray(iop[:3]), np.asarray(iop[3:])
     points = np.asarray(positions, dtype=np.float64)
-    along = points @ np.cross(row, col)
+    normal = np.cross(row, col)
+    along = points @ normal
     order = np.argsort(along, kind="stable")
     steps = np.diff(along[order])
     step = float(np.median(steps))
     if step < 1e-3:
         raise _error(path, f"slices share positions along the slice normal (median spacing "
                            f"{step:g} mm): duplicate slices or several stacks?")
-    off = np.flatnonzero(np.abs(steps - step) > 0.05 * step)
+    resample = None
+    off = np.flatnonzero(np.abs(steps - step) > SPACING_TOLERANCE * step)
     if off.size:
         i = int(off[0])
-        raise _error(path, f"irregular slice spacing: {names[order[i]]} at {along[order[i]]:g} "
-                           f"mm and {names[order[i + 1]]} at {along[order[i + 1]]:g} mm along "
-                           f"the slice normal are {steps[i]:g} mm apart, expected {step:g} mm "
-                           "(missing or duplicate slices?)")
+        span = float(along[order[-1]] - along[order[0]])
+        count = int(round(span / step)) + 1
+        uniform = along[order[0]] + np.arange(count) * (span / (count - 1))
+        resample = (along[order], uniform)
+        warnings.append(
+            f"irregular slice spacing ({steps.min():g} to {steps.max():g} mm; first at "
+            f"{names[order[i]]} and {names[order[i + 1]]}, {steps[i]:g} mm apart): resampled "
+            f"to {count} slices {span / (count - 1):g} mm apart by linear interpolation "
+            "(missing or duplicate slices?)")
+        step = span / (count - 1)
     affine = np.eye(4)
     affine[:3, 0] = row * pixel_spacing[1]
     affine[:3, 1] = col * pixel_spacing[0]
-    affine[:3, 2] = (points[order[-1]] - points[order[0]]) / (len(order) - 1)
     affine[:3, 3] = points[order[0]]
-    return order, affine
+    drift = (points[order[-1]] - points[order[0]]) / float(along[order[-1]] - along[order[0]])
+    affine[:3, 2] = drift * step
+    tilt = float(np.degrees(np.arccos(np.clip(drift @ normal / np.linalg.norm(drift), -1, 1))))
+    if tilt > TILT_DEGREES:
+        warnings.append(f"gantry tilt of {tilt:.1f} degrees: the slices stay where they are, "
+                        "sheared along the slice offsets (no resampling)")
+    return order, affine, resample
+
+
+def _resampled(data: np.ndarray, resample) -> np.ndarray:
+    """``data`` (X, Y, N) interpolated along z from offsets ``resample[0]`` to
+    ``resample[1]`` (linear), or ``data`` itself."""
+    if resample is None:
+        return data
+    along, uniform = resample
+    k = np.clip(np.searchsorted(along, uniform, side="right") - 1, 0, len(along) - 2)
+    w = ((uniform - along[k]) / (along[k + 1] - along[k])).astype(np.float32)
+    return data[:, :, k] * (1 - w) + data[:, :, k + 1] * w
 
 
 def _pixels(path, ds) -> np.ndarray:
@@ -602,11 +802,14 @@ def _pixels(path, ds) -> np.ndarray:
     decoders' reasons when it cannot be."""
     try:
         return ds.pixel_array
-    except (NotImplementedError, RuntimeError, ValueError, AttributeError) as exc:
+    except (NotImplementedError, RuntimeError, ValueError, AttributeError, TypeError,
+            KeyError) as exc:
         uid = getattr(ds.get("file_meta", {}), "TransferSyntaxUID", None)
         syntax = f"{uid.name}, {uid}" if uid else "no transfer syntax"
-        raise _error(path, f"cannot decode the DICOM pixel data ({syntax}): "
-                           f"{_decoder_reasons(exc)}") from None
+        reasons = _decoder_reasons(exc)
+        what = "the pixel data is truncated" if "expected" in reasons and "bytes" in reasons \
+            else "cannot decode the DICOM pixel data"
+        raise _error(path, f"{what} ({syntax}): {reasons}") from None
 
 
 def _decoder_reasons(exc) -> str:
@@ -672,4 +875,4 @@ def _finish(path, kind, decoded: _Decoded) -> Volume:
 
 
 _READERS = {"npy": _read_npy, "nifti": _read_nifti, "nrrd": _read_nrrd,
-            "metaimage": _read_metaimage, "tiff": _read_tiff, "dicom": _read_dicom}
+            "metaimage": _read_metaimage, "tiff": _read_tiff}

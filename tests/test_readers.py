@@ -377,18 +377,63 @@ def test_refuses_two_dimensional_image(tmp_path, rng):
     _refuses(tmp_path / "v.npy", "shape 8x8 is not a 3-D volume")
 
 
-def test_refuses_dicom_folder_mixing_two_series(tmp_path, rng):
-    _ct_series(rng, tmp_path / "ct", [0.0, 2.5], series="1.2.3.4")
+def test_dicom_folder_with_two_series_reads_the_larger_and_names_the_other(tmp_path, rng):
+    slices = _ct_series(rng, tmp_path / "ct", [0.0, 2.5], series="1.2.3.4")
     _dicom(tmp_path / "ct" / "other.dcm", _random(rng, (5, 4)), "1.2.3.99",
            ImagePositionPatient=[0, 0, 5.0], ImageOrientationPatient=[1, 0, 0, 0, 1, 0],
-           PixelSpacing=[0.5, 0.7])
-    _refuses(tmp_path / "ct", "mixes 2 DICOM series", "1.2.3.4 (2 files)", "1.2.3.99 (1 files)")
+           PixelSpacing=[0.5, 0.7], SeriesDescription="scout")
+    vol = read_volume(tmp_path / "ct")
+    assert np.array_equal(vol.data[:, :, 1], slices[2.5].T * 2.0 - 1024.0)
+    (warning,) = vol.metadata["warnings"]
+    assert "holds 2 series: read 1.2.3.4 (2 files)" in warning
+    assert "1.2.3.99 (1 files, CT scout)" in warning and "--series UID" in warning
+    _refuses(tmp_path / "ct", "only one 2-D DICOM image", series="1.2.3.99")
+    _refuses(tmp_path / "ct", "no series 9.9", "1.2.3.4 (2 files", series="9.9")
 
 
-def test_refuses_dicom_series_with_a_missing_slice(tmp_path, rng):
-    _ct_series(rng, tmp_path / "ct", [0.0, 2.5, 7.5, 10.0])
-    _refuses(tmp_path / "ct", "irregular slice spacing", "at 2.5 mm", "at 7.5 mm",
-             "5 mm apart, expected 2.5 mm")
+def test_dicom_series_with_a_missing_slice_is_resampled_with_a_warning(tmp_path, rng):
+    slices = _ct_series(rng, tmp_path / "ct", [0.0, 2.5, 7.5, 10.0])
+    vol = read_volume(tmp_path / "ct")
+    assert vol.shape == (4, 5, 5) and np.allclose(vol.spacing, (0.7, 0.5, 2.5))
+    hu = {z: a.T * 2.0 - 1024.0 for z, a in slices.items()}
+    np.testing.assert_allclose(vol.data[:, :, 1], hu[2.5])
+    np.testing.assert_allclose(vol.data[:, :, 2], 0.5 * (hu[2.5] + hu[7.5]), rtol=1e-6)
+    np.testing.assert_allclose(vol.data[:, :, 4], hu[10.0])
+    (warning,) = vol.metadata["warnings"]
+    assert "irregular slice spacing (2.5 to 5 mm" in warning and "resampled to 5 slices" in warning
+
+
+def test_dicom_without_geometry_loads_with_each_assumption_named(tmp_path, rng):
+    frames = _random(rng, (3, 5, 4), np.uint16)
+    _dicom(tmp_path / "mf.dcm", frames, "1.2.3.6", modality="MR", SliceThickness=2.0)
+    vol = read_volume(tmp_path / "mf.dcm")
+    assert np.allclose(vol.affine, np.diag([1.0, 1.0, 2.0, 1.0]))
+    assert np.array_equal(vol.data[:, :, 2], frames[2].T)
+    text = " | ".join(vol.metadata["warnings"])
+    assert "identity orientation assumed" in text and "1 mm pixels assumed" in text
+    assert "2 mm apart (SliceThickness)" in text
+    folder = tmp_path / "series"
+    folder.mkdir()
+    for n in (2, 0, 1):       # no positions: InstanceNumber orders the slices
+        _dicom(folder / f"s{n}.dcm", frames[n], "1.2.3.7", InstanceNumber=n + 1,
+               PixelSpacing=[0.5, 0.5])
+    vol = read_volume(folder)
+    assert [np.array_equal(vol.data[:, :, k], frames[k].T) for k in range(3)] == [True] * 3
+    assert any("stacked by InstanceNumber, 1 mm apart (1 mm assumed)" in w
+               for w in vol.metadata["warnings"])
+
+
+def test_gantry_tilt_keeps_the_slices_where_they_are_with_a_warning(tmp_path, rng):
+    folder = tmp_path / "tilt"
+    folder.mkdir()
+    shift = np.tan(np.radians(12.0)) * 2.0
+    for k in range(4):
+        _dicom(folder / f"s{k}.dcm", _random(rng, (5, 4)), "1.2.3.8",
+               ImagePositionPatient=[0.0, k * shift, 2.0 * k],
+               ImageOrientationPatient=[1, 0, 0, 0, 1, 0], PixelSpacing=[1.0, 1.0])
+    vol = read_volume(folder)
+    np.testing.assert_allclose(vol.affine[:3, 2], [0.0, shift, 2.0])
+    assert any("gantry tilt of 12.0 degrees" in w for w in vol.metadata["warnings"])
 
 
 def test_refuses_corrupt_gzip(tmp_path, rng):
