@@ -19,7 +19,7 @@ OUT ?= out
 export BENCH_OUT ?= bench-out
 
 .PHONY: demo test test-fast test-all extension bench bench-bake bench-fit bench-live bench-sizes \
-	bench-scale bench-colour-edit venv clean
+	bench-scale bench-colour-edit bench-estimate venv clean
 
 venv: $(STAMP)
 
@@ -64,6 +64,9 @@ bench-scale: $(STAMP)
 
 bench-colour-edit: $(STAMP)
 	$(PY) benchmarks/bench_colour_edit.py
+
+bench-estimate: $(STAMP)
+	$(PY) benchmarks/bench_estimate.py
 
 # Every benchmark, each writing its JSON into bench-out/.
 bench: bench-bake bench-fit bench-live bench-sizes

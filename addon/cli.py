@@ -209,10 +209,23 @@ def cmd_run(args) -> dict:
     out = Path(args.output)
     if out.suffix != ".blend":
         raise CliError(f"{out}: the output must be a .blend file")
+    explicit = args.directions is not None or args.max_vertices is not None
+    try:
+        return _run(args, out, explicit)
+    except main_job.OverBudget as exc:
+        print(json.dumps({"estimate": exc.plan}))
+        raise CliError(str(exc)) from None
+
+
+def _run(args, out, explicit):
+    from . import main_job
+
     return main_job.run_job(
         args.file, out, preset=args.preset, iso=args.iso, max_vertices=args.max_vertices,
         min_component_voxels=args.min_component_voxels, refine=args.refine,
-        n_directions=args.directions,
+        estimate_only=args.estimate, explicit=explicit,
+        budget_minutes=None if args.no_budget else args.budget_minutes,
+        n_directions=args.directions or 1000,
         samples=args.samples, n_heldout=args.heldout, heldout_samples=args.heldout_samples,
         modes=args.modes or main_job.DEFAULT_MODES, report_dir=args.report,
         resolution=args.resolution, n_views=args.views, raw_options=_raw_options(args),
@@ -348,11 +361,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset")
     p.add_argument("--iso", type=float)
     _add_extraction_options(p)
-    p.add_argument("--directions", type=int, default=1000)
+    p.add_argument("--directions", type=int, default=None, help="default 1000")
     p.add_argument("--samples", type=int, default=1)
     p.add_argument("--heldout", type=int, default=64)
     p.add_argument("--heldout-samples", type=int, help="default: 4 x samples, at least 16")
     p.add_argument("--modes", default=None, help="e.g. sh49,sh400,pca49x32,interp")
+    p.add_argument("--estimate", action="store_true",
+                   help="import, then print what the run would cost (vertices, rays, bake, "
+                        "fit and report time from a short measured probe, peak memory, disk, "
+                        "bytes per mode) and stop")
+    p.add_argument("--budget-minutes", type=float, default=15.0,
+                   help="time budget of the run (default 15): a larger run is cut to fit "
+                        "(fewer directions, then vertices), or, when --directions or "
+                        "--max-vertices ask for it, stops with the estimate")
+    p.add_argument("--no-budget", action="store_true", help="run whatever it costs")
     p.add_argument("--report", help="report folder (default OUT_report next to OUT)")
     p.add_argument("--resolution", type=int, default=512, help="comparison image size")
     p.add_argument("--views", type=int, default=8,

@@ -147,6 +147,60 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
     return table, images
 
 
+#: ``./pvrt run``'s default time budget (minutes) on the machine it runs on.
+DEFAULT_BUDGET_MINUTES = 15.0
+#: Ray-samples per second below which no machine here bakes (a deliberately low rate: under
+#: a tenth of the budget at it, a run needs no probe to know it fits).
+SLOW_RATE = 100_000
+
+
+class OverBudget(ValueError):
+    """The run asked for is estimated above the budget; ``plan`` is the estimate."""
+
+    def __init__(self, message, plan):
+        super().__init__(message)
+        self.plan = plan
+
+
+def _may_exceed(surface, n_directions, samples, budget_minutes) -> bool:
+    """Whether the run could exceed the budget (else no probe is needed): faced rays at
+    ``SLOW_RATE`` above a tenth of it."""
+    from .scene import surface_arrays
+
+    _, nrm = surface_arrays(surface)
+    rays = int(np.count_nonzero(dirs_mod.faced_mask(nrm, dirs_mod.fibonacci_sphere(
+        n_directions))))
+    return rays * samples / SLOW_RATE > 0.1 * 60.0 * budget_minutes
+
+
+def _apply_budget(plan: dict, budget_minutes: float, explicit: bool) -> dict:
+    """The directions and vertices to run with under the budget, logged; OverBudget when the
+    caller asked for more than it explicitly."""
+    from . import estimate
+
+    total = plan["seconds"]["total"]
+    budget_s = 60.0 * budget_minutes
+    full = (f"{plan['vertices']:,} vertices x {plan['directions']} directions: estimated "
+            f"{total / 60:.1f} min ({plan['rays']['total']:,} rays, peak "
+            f"{plan['peak_rss_gb']:.1f} GB)")
+    if total <= budget_s:
+        _log(f"budget {budget_minutes:g} min: {full}")
+        return {"minutes": budget_minutes, "directions": plan["directions"],
+                "vertices": plan["vertices"], "estimate_s": total, "full": plan,
+                "cut": False}
+    if explicit:
+        raise OverBudget(f"{full}, over the {budget_minutes:g} min budget; run with "
+                         "--no-budget to run it anyway, or --budget-minutes N", plan)
+    chosen = estimate.plan_budget(plan, budget_s)
+    _log(f"budget {budget_minutes:g} min: the full run would be {full}; running "
+         f"{chosen['vertices']:,} vertices x {chosen['directions']} directions instead "
+         f"(estimated {chosen['seconds'] / 60:.1f} min)"
+         + ("" if chosen["fits"] else "; still over the budget at the smallest size allowed"))
+    return {"minutes": budget_minutes, "directions": chosen["directions"],
+            "vertices": chosen["vertices"], "estimate_s": chosen["seconds"], "full": plan,
+            "cut": True}
+
+
 def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
             min_component_voxels: int = 27, refine: float = 1.0,
             n_directions: int = 1000, samples: int = 1,
@@ -154,19 +208,49 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
             modes: str = DEFAULT_MODES, report_dir: Path | None = None,
             resolution: int = 512, n_views: int = IMAGE_VIEWS, render_samples: int = 32,
             raw_options=None, bake_progress=None, fit_progress=None,
-            editable_colours: bool = False) -> dict:
-    """The whole pipeline; returns the figures that the CLI prints. ``editable_colours``:
-    bake per ramp element (``bake.bake``), so the preview's colours stay editable."""
+            editable_colours: bool = False, estimate_only: bool = False,
+            budget_minutes: float | None = DEFAULT_BUDGET_MINUTES,
+            explicit: bool = False) -> dict:
+    """The whole pipeline; returns the figures that the CLI prints.
+
+    ``editable_colours``: bake per ramp element (``bake.bake``), so the preview's colours stay
+    editable. ``estimate_only``: import, then return :func:`estimate.estimate_run`'s plan
+    without baking. ``budget_minutes`` (None: no budget): a run estimated above it is cut to
+    fit (fewer directions, then vertices: :func:`estimate.plan_budget`) and says so, unless
+    ``explicit`` (the caller asked for these directions or vertices): then it stops with the
+    estimate (:class:`OverBudget`).
+    """
     from . import report
 
     started = time.perf_counter()
     out = Path(out).resolve()
     _log(f"import {source}")
-    reused = open_or_import(source, out, preset=preset, iso=iso, max_vertices=max_vertices,
-                            min_component_voxels=min_component_voxels, refine=refine,
-                            raw_options=raw_options)
+    import_kw = dict(preset=preset, iso=iso, min_component_voxels=min_component_voxels,
+                     refine=refine, raw_options=raw_options)
+    reused = open_or_import(source, out, max_vertices=max_vertices, **import_kw)
     surface = scene.find_object("surface")
     volume = scene.find_object("volume")
+    estimate_kw = dict(n_directions=n_directions, samples=samples, n_heldout=n_heldout,
+                       heldout_samples=heldout_samples, specs=modes, resolution=resolution,
+                       n_views=n_views, render_samples=render_samples,
+                       editable_colours=editable_colours)
+    budget = None
+    if estimate_only or (budget_minutes is not None and _may_exceed(
+            surface, n_directions, samples, budget_minutes)):
+        from . import estimate
+
+        _log("estimate: probing the bake, the fit and the report")
+        plan = estimate.estimate_run(surface, volume, **estimate_kw)
+        if estimate_only:
+            return {"output": str(out), "estimate": plan,
+                    "seconds": round(time.perf_counter() - started, 2)}
+        budget = _apply_budget(plan, budget_minutes, explicit)
+        if budget["vertices"] < plan["vertices"]:
+            _log(f"budget: re-importing with at most {budget['vertices']} vertices")
+            reused = open_or_import(source, out, max_vertices=budget["vertices"], **import_kw)
+            surface = scene.find_object("surface")
+            volume = scene.find_object("volume")
+        n_directions = budget["directions"]
     _log(f"bake {len(surface.data.vertices)} vertices x {n_directions} directions, "
          f"{samples} spp" + (" (resuming)" if reused else ""))
     baked = pipeline.bake_blend(out, directions=n_directions, samples=samples,
@@ -177,16 +261,21 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
         earlier = surface.get("pvrt_bake_seconds", 0.0) if baked["status"] == "resumed" else 0.0
         surface["pvrt_bake_seconds"] = earlier + baked["seconds"]
     bake_seconds = surface.get("pvrt_bake_seconds", baked["seconds"])
+    phases = {"bake": baked["seconds"]}
     _log(f"fit {modes}")
+    fit_started = time.perf_counter()
     rows = pipeline.fit_surface(surface, out, modes, progress=fit_progress)
+    phases["fit"] = time.perf_counter() - fit_started
     pipeline.save_blend(out)
     report_dir = Path(report_dir) if report_dir else out.with_name(out.stem + "_report")
     report_dir.mkdir(parents=True, exist_ok=True)
     _log(f"measure and report into {report_dir}")
     views = image_views(n_views)
+    report_started = time.perf_counter()
     table, images = measure_table(surface, volume, rows, bake_seconds, views=views,
                                   resolution=resolution, samples=render_samples,
                                   out_dir=report_dir)
+    phases["report"] = time.perf_counter() - report_started
     live.set_model(surface, rows[0]["spec"])
     live.set_live(surface, True)
     pipeline.save_blend(out)
@@ -197,7 +286,8 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
         "command": f"pvrt run {source} -o {out}", "vertices": len(surface.data.vertices),
         "rows": table, "images": images, "bake": baked, "fit": rows})
     return {"output": str(out), "report": str(html), "vertices": len(surface.data.vertices),
-            "reused_import": reused, "bake": baked,
+            "reused_import": reused, "bake": baked, "budget": budget,
+            "phase_seconds": {k: round(v, 2) for k, v in phases.items()},
             "modes": [{k: r.get(k) for k in ("mode", "bytes_per_vertex", "recolours_per_s",
                                              "psnr_vertex", "psnr_image", "psnr_image_min",
                                              "psnr_image_max")} for r in table],

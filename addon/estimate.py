@@ -1,0 +1,235 @@
+"""A plan before the work: what a run will cost, from a short measured probe (bpy).
+
+``estimate_run`` bakes and fits a random subset of the surface's vertices (``PROBE_VERTICES``,
+every faced direction each, in a private cache) and renders the report's two images at two
+small sizes, then scales what it measured to the whole run:
+
+- bake: the probe's render set-up once plus the rays times the samples at the probe's rate
+  (chunks after the first, whose time holds the set-up);
+- fit: the fit of every mode (measured as the run measures them) of a third of the probe's
+  vertices and of all of them, ``a + b * vertices`` through the two; peak memory scaled by
+  vertices / probe vertices from the probe fit's numpy peak (``tracemalloc``, the dense
+  bake values included) above the process's memory now;
+- report: per view one Cycles volume render and one mesh render per mode, each linear in
+  pixels (``a + b * pixels`` through the two sizes);
+- disk: the bake cache (16 bytes a ray, the masks) and each mode's stored bytes.
+
+:func:`plan_budget` turns an estimate and a time budget into the directions and vertices to
+run with: directions first (not below ``MIN_DIRECTIONS``), then vertices.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+from . import bake, bake_cache, directions as dirs_mod, modes, render_compare
+from .scene import surface_arrays
+
+PROBE_VERTICES = 1500
+#: The fewest directions a budget cuts to before it cuts vertices (the fit's higher SH
+#: orders need them: order 19 has 400 coefficients per vertex over its ~half-sphere).
+MIN_DIRECTIONS = 500
+#: Never fewer vertices than this from a budget.
+MIN_VERTICES = 2000
+PROBE_RESOLUTIONS = (96, 192)
+
+
+def mode_bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
+                          channels: int = 4) -> float:
+    """Stored (16-bit) bytes per vertex of a mode spec, shared tables amortised."""
+    m = modes._SPEC.match(spec)
+    scale_offset = 2 * 4 / max(n_vertices, 1)           # float32 scale and offset per column
+    if m.group(2):
+        cols = channels * int(m.group(2))
+        return cols * (2 + scale_offset)
+    if spec == "sh:auto":
+        return mode_bytes_per_vertex(f"sh{max(fit_orders())}", n_directions, n_vertices,
+                                     channels)
+    if m.group(3):
+        weights, clusters = int(m.group(3)), int(m.group(4) or modes.DEFAULT_CLUSTERS)
+        k = (modes._pca_order(m) + 1) ** 2
+        shared = clusters * (weights + 1) * channels * k * 2 + clusters * (weights + 1) * 8
+        return weights * (2 + scale_offset) + 2 + shared / max(n_vertices, 1)
+    cols = n_directions * channels
+    return cols * (2 + scale_offset) + n_directions * 3 * 8 / max(n_vertices, 1)
+
+
+def fit_orders():
+    from .fit import DEFAULT_ORDERS
+
+    return DEFAULT_ORDERS
+
+
+def _rss_bytes() -> int:
+    """This process's resident memory now (Linux /proc; 0 where unknown)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * 4096
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _probe_bake(surface, volume, dirs, samples, heldout, heldout_samples, idx, work):
+    """Bake the probe vertices; (result, figures, seconds per ray-sample, set-up seconds).
+
+    The rate comes from the main part's chunks after the first (equal sizes, in render
+    order before the held-out part's); everything else the wall time holds is set-up.
+    """
+    chunk_rays = max(16384, bake.default_chunk_rays(samples) // 8)
+    t0 = time.perf_counter()
+    result = bake.bake(surface, volume, dirs, samples, vertices=idx, heldout=heldout,
+                       heldout_samples=heldout_samples, cache_dir=work / "bake",
+                       chunk_rays=chunk_rays, log=lambda _m: None)
+    wall = time.perf_counter() - t0
+    chunk_s = np.asarray(result.stats["chunk_seconds"], np.float64)
+    main_rays = int(np.count_nonzero(result.mask))
+    n_main = len(bake_cache.ray_bounds(main_rays, chunk_rays)) - 1
+    per_chunk = main_rays / n_main * samples
+    timed = chunk_s[1:n_main] if n_main > 1 else chunk_s[:1]
+    seconds_per_work = float(timed.sum()) / (per_chunk * len(timed))
+    held_work = (int(np.count_nonzero(result.heldout.mask)) * heldout_samples
+                 if result.heldout is not None else 0)
+    setup = max(0.0, wall - seconds_per_work * (main_rays * samples + held_work))
+    return result, {"probe_rays": int(result.stats["rays"]), "probe_seconds": round(wall, 2),
+                    "ray_samples_per_s": round(1.0 / seconds_per_work),
+                    "setup_s": round(setup, 2)}, seconds_per_work, setup
+
+
+def _probe_fit(result, idx, specs):
+    """Seconds and numpy peak bytes of fitting ``specs`` to the probe vertices ``idx`` (a
+    sorted subset of the baked ones)."""
+    keep = np.zeros(result.mask.shape[0], bool)
+    keep[idx] = True
+    rows = np.repeat(keep, np.count_nonzero(result.mask, axis=1))
+    held_rows = np.repeat(keep, np.count_nonzero(result.heldout.mask, axis=1))
+    sub = bake_cache.BakeResult(result.directions, result.mask[idx], result.packed[rows],
+                                result.samples, result.seed, result.method,
+                                bake_cache.HeldOut(result.heldout.directions,
+                                                   result.heldout.mask[idx],
+                                                   result.heldout.packed[held_rows],
+                                                   result.heldout.samples),
+                                ramp=result.ramp)
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    fitted = modes.fit_all(specs, sub)
+    seconds = time.perf_counter() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    del fitted
+    return seconds, peak
+
+
+def _linear_in_pixels(times: dict) -> tuple[float, float]:
+    (r0, t0), (r1, t1) = sorted(times.items())
+    b = max((t1 - t0) / (r1 * r1 - r0 * r0), 0.0)
+    return max(t0 - b * r0 * r0, 0.0), b
+
+
+def _probe_report(surface, volume, render_samples):
+    """(volume render, mesh render) seconds as ``a + b * pixels`` each."""
+    d = np.array([0.3, -0.9, 0.3]) / np.linalg.norm([0.3, -0.9, 0.3])
+    vol_t, mesh_t = {}, {}
+    for res in PROBE_RESOLUTIONS:
+        _, vol_t[res] = render_compare.render_volume(volume, d, samples=render_samples,
+                                                     resolution=res)
+        _, mesh_t[res] = render_compare.render_mesh(surface, volume, d, samples=16,
+                                                    resolution=res)
+    return _linear_in_pixels(vol_t), _linear_in_pixels(mesh_t)
+
+
+def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout: int,
+                 heldout_samples: int | None, specs, resolution: int, n_views: int,
+                 render_samples: int = 32, editable_colours: bool = False,
+                 probe_vertices: int = PROBE_VERTICES, seed: int = 0) -> dict:
+    """What ``run_job`` will cost on this machine for the surface and volume in the scene.
+
+    Returns a dict: vertices, directions, rays (main, held-out), seconds (bake, fit, report,
+    total, each an estimate), peak_rss_gb, disk_gb (bake cache, fit), modes (spec and bytes
+    per vertex) and the probe's own figures.
+    """
+    specs = modes.parse_modes(specs)
+    pos, nrm = surface_arrays(surface)
+    n_vertices = len(pos)
+    dirs = dirs_mod.fibonacci_sphere(n_directions)
+    held = dirs_mod.heldout_directions(n_heldout) if n_heldout else None
+    hs = int(heldout_samples or max(16, 4 * int(samples)))
+    passes, channels = 1, 4
+    if editable_colours:     # each pass renders every ray again; E + 1 channels are stored
+        from . import element_colours
+
+        n_elements = bake._editable_ramp(volume).n_elements
+        passes, channels = element_colours.n_passes(n_elements), n_elements + 1
+    rays = int(np.count_nonzero(dirs_mod.faced_mask(nrm, dirs))) * passes
+    held_rays = int(np.count_nonzero(dirs_mod.faced_mask(nrm, held))) * passes if n_heldout else 0
+
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(n_vertices, min(probe_vertices, n_vertices), replace=False))
+    work = Path(tempfile.mkdtemp(prefix="pvrt-estimate-"))
+    rss_now = _rss_bytes()
+    try:
+        result, probe, seconds_per_work, setup = _probe_bake(
+            surface, volume, dirs, samples, held, hs, idx, work)
+        small = idx[::3]
+        fit_small, _ = _probe_fit(result, small, specs)
+        fit_s, fit_peak = _probe_fit(result, idx, specs)
+        (va, vb), (ma, mb) = _probe_report(surface, volume, render_samples)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    scale = n_vertices / len(idx)
+    bake_s = setup + seconds_per_work * (rays * samples + held_rays * hs)
+    per_vertex = max((fit_s - fit_small) / (len(idx) - len(small)), fit_s / len(idx) / 4)
+    fit_total = max(fit_s - per_vertex * len(idx), 0.0) + per_vertex * n_vertices
+    pixels = resolution * resolution
+    report_s = n_views * ((va + vb * pixels) + len(specs) * (ma + mb * pixels))
+    mode_rows = [{"mode": s, "bytes_per_vertex": round(mode_bytes_per_vertex(
+        s, n_directions, n_vertices, channels), 1)} for s in specs]
+    peak = rss_now + fit_peak * scale     # the fit's numpy peak holds the dense bake values
+    return {
+        "vertices": n_vertices, "directions": n_directions, "samples": samples,
+        "rays": {"main": rays, "heldout": held_rays, "total": rays + held_rays},
+        "seconds": {"bake": round(bake_s, 1), "fit": round(fit_total, 1),
+                    "report": round(report_s, 1),
+                    "total": round(bake_s + fit_total + report_s, 1)},
+        "peak_rss_gb": round(peak / 2 ** 30, 2),
+        "disk_gb": {"bake_cache": round((rays + held_rays) * 16 / 2 ** 30
+                                        + n_vertices * (n_directions + (n_heldout or 0))
+                                        / 2 ** 30, 3),
+                    "fit": round(sum(r["bytes_per_vertex"] for r in mode_rows)
+                                 * n_vertices / 2 ** 30, 3)},
+        "modes": mode_rows,
+        "probe": {**probe, "vertices": int(len(idx)), "fit_s": round(fit_s, 2),
+                  "fit_s_third": round(fit_small, 2),
+                  "fit_peak_mb": round(fit_peak / 2 ** 20, 1)},
+    }
+
+
+def plan_budget(estimate: dict, budget_s: float) -> dict:
+    """Directions and vertices that bring ``estimate`` within ``budget_s`` seconds.
+
+    Bake and fit scale with vertices x directions, the report with neither. Directions are cut
+    first, down to ``MIN_DIRECTIONS``, then vertices (not below ``MIN_VERTICES``). Returns
+    ``{"directions", "vertices", "seconds", "fits"}``, ``fits`` False when even that does not
+    fit the budget.
+    """
+    sec = estimate["seconds"]
+    scalable = sec["bake"] + sec["fit"]
+    fixed = sec["report"]
+    d, v = estimate["directions"], estimate["vertices"]
+    if sec["total"] <= budget_s or scalable <= 0:
+        return {"directions": d, "vertices": v, "seconds": sec["total"],
+                "fits": sec["total"] <= budget_s}
+    share = max(budget_s - fixed, 0.0) / scalable        # of vertices x directions
+    new_d = max(min(d, MIN_DIRECTIONS), int(math.floor(d * share)))
+    new_v = v
+    if new_d * v > share * d * v:
+        new_v = max(min(v, MIN_VERTICES), int(math.floor(share * d * v / new_d)))
+    seconds = fixed + scalable * (new_d * new_v) / (d * v)
+    return {"directions": int(new_d), "vertices": int(new_v), "seconds": round(seconds, 1),
+            "fits": seconds <= budget_s}
