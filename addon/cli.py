@@ -179,6 +179,19 @@ def cmd_colours(args) -> dict:
     return {"blend": str(path), **out}
 
 
+def cmd_estimate(args) -> dict:
+    from . import estimate, scene
+
+    path = _open(args.blend)
+    surface = _surface(path)
+    plan = estimate.estimate_run(
+        surface, scene.find_object("volume"), n_directions=args.directions,
+        samples=args.samples, n_heldout=args.heldout, heldout_samples=args.heldout_samples,
+        specs=args.modes, resolution=args.resolution, n_views=args.views,
+        editable_colours=args.editable_colours)
+    return {"blend": str(path), "estimate": plan}
+
+
 def _vector(text: str, what: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",")]
@@ -319,6 +332,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "'pvrt colours' (or the sidebar) recolours without a new bake; "
                         "ceil((colours - 1) / 3) renders per ray")
     p.set_defaults(func=cmd_bake)
+
+    p = sub.add_parser("estimate", help="what baking and fitting this .blend would cost "
+                                        "(a short measured probe), without doing it")
+    p.add_argument("blend")
+    p.add_argument("--directions", type=int, default=1000)
+    p.add_argument("--samples", type=int, default=1)
+    p.add_argument("--heldout", type=int, default=64)
+    p.add_argument("--heldout-samples", type=int)
+    p.add_argument("--modes", default="sh49,sh100,sh196,sh400,pca16x32,pca49x32,interp")
+    p.add_argument("--views", type=int, default=0,
+                   help="report views to count (./pvrt run renders 8; the sidebar none)")
+    p.add_argument("--resolution", type=int, default=512)
+    p.add_argument("--editable-colours", action="store_true")
+    p.set_defaults(func=cmd_estimate)
 
     p = sub.add_parser("colours", help="set Transfer Function colours and recolour the "
                                        "preview (editable-colours bakes), no new bake")

@@ -7,9 +7,9 @@ small sizes, then scales what it measured to the whole run:
 - bake: the probe's render set-up once plus the rays times the samples at the probe's rate
   (chunks after the first, whose time holds the set-up);
 - fit: the fit of every mode (measured as the run measures them) of a third of the probe's
-  vertices and of all of them, ``a + b * vertices`` through the two; peak memory scaled by
-  vertices / probe vertices from the probe fit's numpy peak (``tracemalloc``, the dense
-  bake values included) above the process's memory now;
+  vertices and of all of them, ``a + b * vertices`` through the two; peak memory the same
+  way from the two fits' numpy peaks (``tracemalloc``, the dense bake values included),
+  above the process's memory now;
 - report: per view one Cycles volume render and one mesh render per mode, each linear in
   pixels (``a + b * pixels`` through the two sizes);
 - disk: the bake cache (16 bytes a ray, the masks) and each mode's stored bytes.
@@ -177,9 +177,10 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
         result, probe, seconds_per_work, setup = _probe_bake(
             surface, volume, dirs, samples, held, hs, idx, work)
         small = idx[::3]
-        fit_small, _ = _probe_fit(result, small, specs)
+        fit_small, peak_small = _probe_fit(result, small, specs)
         fit_s, fit_peak = _probe_fit(result, idx, specs)
-        (va, vb), (ma, mb) = _probe_report(surface, volume, render_samples)
+        (va, vb), (ma, mb) = _probe_report(surface, volume, render_samples) if n_views \
+            else ((0.0, 0.0), (0.0, 0.0))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     scale = n_vertices / len(idx)
@@ -190,7 +191,10 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     report_s = n_views * ((va + vb * pixels) + len(specs) * (ma + mb * pixels))
     mode_rows = [{"mode": s, "bytes_per_vertex": round(mode_bytes_per_vertex(
         s, n_directions, n_vertices, channels), 1)} for s in specs]
-    peak = rss_now + fit_peak * scale     # the fit's numpy peak holds the dense bake values
+    # the fit's numpy peak (the dense bake values included), a + b * vertices like its time
+    mem_per_vertex = min(max((fit_peak - peak_small) / (len(idx) - len(small)), 0.0),
+                         fit_peak / len(idx))
+    peak = rss_now + fit_peak + mem_per_vertex * (n_vertices - len(idx))
     return {
         "vertices": n_vertices, "directions": n_directions, "samples": samples,
         "rays": {"main": rays, "heldout": held_rays, "total": rays + held_rays},
@@ -206,7 +210,8 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
         "modes": mode_rows,
         "probe": {**probe, "vertices": int(len(idx)), "fit_s": round(fit_s, 2),
                   "fit_s_third": round(fit_small, 2),
-                  "fit_peak_mb": round(fit_peak / 2 ** 20, 1)},
+                  "fit_peak_mb": round(fit_peak / 2 ** 20, 1),
+                  "fit_peak_mb_third": round(peak_small / 2 ** 20, 1)},
     }
 
 

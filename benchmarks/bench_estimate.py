@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -43,6 +44,7 @@ def main(argv=None):
     rows = []
     for n in (int(s) for s in args.sizes.split(",")):
         blend = work / f"phantom{n}" / "p.blend"
+        shutil.rmtree(blend.parent, ignore_errors=True)      # a fresh run: nothing cached
         common = ["run", f"phantom:{n}", "-o", str(blend)]
         plan, est_wall, _ = run(common + ["--estimate"])
         plan = plan["estimate"]

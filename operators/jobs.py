@@ -18,6 +18,22 @@ def _fit_args(props, path):
     return ["fit", path, "--no-save", "--modes", props.modes]
 
 
+def _estimate_args(props, path):
+    return ["estimate", path, "--directions", str(props.directions), "--samples",
+            str(props.samples), "--heldout", str(props.heldout), "--modes", props.modes] + \
+        (["--editable-colours"] if props.editable_colours else [])
+
+
+def estimate_status(plan: dict) -> str:
+    """One line for the panel from ``./pvrt estimate``'s plan."""
+    if not plan:
+        return "Estimate: the worker gave no plan"
+    sec = plan["seconds"]
+    return (f"Estimate: {plan['rays']['total']:,} rays, bake {sec['bake'] / 60:.1f} min, fit "
+            f"{sec['fit'] / 60:.1f} min, peak {plan['peak_rss_gb']:.1f} GB, "
+            f"{(plan['disk_gb']['bake_cache'] + plan['disk_gb']['fit']):.2f} GB on disk")
+
+
 def running() -> bool:
     return _job["job"] is not None
 
@@ -37,7 +53,8 @@ class PVRT_OT_background_job(bpy.types.Operator):
     bl_options = {"REGISTER"}
 
     what: bpy.props.EnumProperty(items=[("BAKE_FIT", "Bake and Fit", ""),
-                                        ("BAKE", "Bake", ""), ("FIT", "Fit", "")],
+                                        ("BAKE", "Bake", ""), ("FIT", "Fit", ""),
+                                        ("ESTIMATE", "Estimate", "")],
                                  default="BAKE_FIT")
     editable_colours: bpy.props.BoolProperty(
         name="Editable Colours", default=False,
@@ -57,6 +74,8 @@ class PVRT_OT_background_job(bpy.types.Operator):
         props = context.scene.pvrt
         path = bpy.data.filepath
         steps = []
+        if self.what == "ESTIMATE":
+            steps.append(("estimate", _estimate_args(props, path)))
         if "BAKE" in self.what:
             steps.append(("bake", _bake_args(props, path, self.editable_colours)))
         if "FIT" in self.what:
@@ -99,6 +118,8 @@ class PVRT_OT_background_job(bpy.types.Operator):
             surface = pvrt_scene.find_object("surface", context.scene)
             rows = pipeline.attach_fitted(surface, bpy.data.filepath)
             props.status = ", ".join(f"{r['spec']} {r['psnr']:.1f} dB" for r in rows)
+        elif _job["label"] == "estimate":
+            props.status = estimate_status((job.result or {}).get("estimate") or {})
         elif _job["label"] == "bake":
             r = job.result or {}
             props.status = (f"baked {r.get('rays', 0):,} rays in {r.get('seconds', 0):.0f} s "
@@ -158,6 +179,8 @@ def draw_jobs(layout, context):
         row.operator("pvrt.background_job", text="Bake in Background",
                      icon="PLAY").what = "BAKE_FIT"
         row.operator("pvrt.background_job", text="Fit Only", icon="FILE_REFRESH").what = "FIT"
+        box.operator("pvrt.background_job", text="Estimate the Cost",
+                     icon="TIME").what = "ESTIMATE"
         if props.status:
             box.label(text=props.status)
 

@@ -66,6 +66,14 @@ def test_estimate_prints_the_plan_and_bakes_nothing(tmp_path, capsys):
     assert plan["peak_rss_gb"] > 0 and plan["disk_gb"]["bake_cache"] > 0
     assert plan["probe"]["ray_samples_per_s"] > 1000
     assert not (tmp_path / "p_pvrt" / "bake").exists()
+    # the same for the saved .blend, as the sidebar's Estimate runs it (no report views)
+    assert cli.main(["estimate", str(out), "--directions", "200", "--modes", "sh9"]) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["estimate"]
+    assert again["seconds"]["report"] == 0 and again["rays"] == plan["rays"]
+    from pvrt.operators.jobs import estimate_status
+
+    line = estimate_status(again)
+    assert line.startswith("Estimate: ") and f"{again['rays']['total']:,} rays" in line
 
 
 def test_over_budget_stops_with_the_estimate_when_asked_for(tmp_path, capsys):
