@@ -19,7 +19,7 @@ OUT ?= out
 export BENCH_OUT ?= bench-out
 
 .PHONY: demo test test-fast test-all extension bench bench-bake bench-fit bench-live bench-sizes \
-	bench-scale bench-colour-edit bench-estimate venv clean
+	bench-scale bench-colour-edit bench-estimate bench-clinical venv clean
 
 venv: $(STAMP)
 
@@ -67,6 +67,9 @@ bench-colour-edit: $(STAMP)
 
 bench-estimate: $(STAMP)
 	$(PY) benchmarks/bench_estimate.py
+
+bench-clinical: $(STAMP)
+	$(PY) benchmarks/bench_clinical.py
 
 # Every benchmark, each writing its JSON into bench-out/.
 bench: bench-bake bench-fit bench-live bench-sizes
