@@ -675,7 +675,7 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
     eps = EPS_VOXELS * voxel
     ortho = _OrthoSetup(surface_obj, pos, voxel, ortho_pixel_voxels) if method == "ortho" else None
 
-    ramp = _editable_ramp(volume_obj) if editable_colours else None
+    ramp = editable_ramp(volume_obj) if editable_colours else None
     passes = [None] if ramp is None else [
         element_colours.pass_colours(ramp.n_elements, p)
         for p in range(element_colours.n_passes(ramp.n_elements))]
@@ -794,7 +794,7 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
     return result
 
 
-def _editable_ramp(volume_obj) -> element_colours.Ramp:
+def editable_ramp(volume_obj) -> element_colours.Ramp:
     """The volume material's ramp, checked for an editable-colours bake (else BakeError)."""
     node = volume_material.volume_ramp_node(volume_obj)
     if node is None:

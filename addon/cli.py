@@ -47,6 +47,18 @@ def _add_extraction_options(p):
                         "REFINE^2 as many vertices, for colours with sub-voxel detail)")
 
 
+def _add_sampling_options(p, directions_default=1000):
+    """Directions, samples and the held-out set: what ``bake``, ``run`` and ``estimate``
+    share (``run`` takes None, meaning 1,000 but not asked for explicitly: its budget)."""
+    p.add_argument("--directions", type=int, default=directions_default,
+                   help="baked view directions (default 1000)")
+    p.add_argument("--samples", type=int, default=1,
+                   help="Cycles samples per ray (ray-marched volumes: 1 spp has a noise floor "
+                        "of about 50 dB, far above the fit's error)")
+    p.add_argument("--heldout", type=int, default=64, help="held-out directions (0: none)")
+    p.add_argument("--heldout-samples", type=int, help="default: 4 x samples, at least 16")
+
+
 def _add_raw_options(p):
     p.add_argument("--shape", help="raw files: X,Y,Z")
     p.add_argument("--dtype", help="raw files: uint8, int16, float32, ...")
@@ -308,12 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bake", help="bake exit radiance with Cycles into the bake cache")
     p.add_argument("blend")
-    p.add_argument("--directions", type=int, default=1000)
-    p.add_argument("--samples", type=int, default=1,
-                   help="Cycles samples per ray (ray-marched volumes: 1 spp has a noise floor "
-                        "of about 50 dB, far above the fit's error)")
-    p.add_argument("--heldout", type=int, default=64, help="held-out directions (0: none)")
-    p.add_argument("--heldout-samples", type=int, help="default: 4 x samples, at least 16")
+    _add_sampling_options(p)
     p.add_argument("--method", choices=["ray", "ortho"], default="ray")
     p.add_argument("--resume", action="store_true", help="reuse finished chunks")
     p.add_argument("--seed", type=int, default=0)
@@ -336,10 +343,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("estimate", help="what baking and fitting this .blend would cost "
                                         "(a short measured probe), without doing it")
     p.add_argument("blend")
-    p.add_argument("--directions", type=int, default=1000)
-    p.add_argument("--samples", type=int, default=1)
-    p.add_argument("--heldout", type=int, default=64)
-    p.add_argument("--heldout-samples", type=int)
+    _add_sampling_options(p)
     p.add_argument("--modes", default="sh49,sh100,sh196,sh400,pca16x32,pca49x32,interp")
     p.add_argument("--views", type=int, default=0,
                    help="report views to count (./pvrt run renders 8; the sidebar none)")
@@ -388,10 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset")
     p.add_argument("--iso", type=float)
     _add_extraction_options(p)
-    p.add_argument("--directions", type=int, default=None, help="default 1000")
-    p.add_argument("--samples", type=int, default=1)
-    p.add_argument("--heldout", type=int, default=64)
-    p.add_argument("--heldout-samples", type=int, help="default: 4 x samples, at least 16")
+    _add_sampling_options(p, directions_default=None)
     p.add_argument("--modes", default=None, help="e.g. sh49,sh400,pca49x32,interp")
     p.add_argument("--estimate", action="store_true",
                    help="import, then print what the run would cost (vertices, rays, bake, "

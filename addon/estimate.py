@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bake, bake_cache, directions as dirs_mod, modes, render_compare
+from . import bake, bake_cache, directions as dirs_mod, fit, modes, render_compare
 from .scene import surface_arrays
 
 PROBE_VERTICES = 1500
@@ -49,9 +49,9 @@ def mode_bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
     if m.group(2):
         cols = channels * int(m.group(2))
         return cols * (2 + scale_offset)
-    if spec == "sh:auto":
-        return mode_bytes_per_vertex(f"sh{max(fit_orders())}", n_directions, n_vertices,
-                                     channels)
+    if spec == "sh:auto":     # at most the largest order it tries
+        return mode_bytes_per_vertex(f"sh{max(fit.DEFAULT_ORDERS)}", n_directions,
+                                     n_vertices, channels)
     if m.group(3):
         weights, clusters = int(m.group(3)), int(m.group(4) or modes.DEFAULT_CLUSTERS)
         k = (modes._pca_order(m) + 1) ** 2
@@ -59,12 +59,6 @@ def mode_bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
         return weights * (2 + scale_offset) + 2 + shared / max(n_vertices, 1)
     cols = n_directions * channels
     return cols * (2 + scale_offset) + n_directions * 3 * 8 / max(n_vertices, 1)
-
-
-def fit_orders():
-    from .fit import DEFAULT_ORDERS
-
-    return DEFAULT_ORDERS
 
 
 def _rss_bytes() -> int:
@@ -164,7 +158,7 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     if editable_colours:     # each pass renders every ray again; E + 1 channels are stored
         from . import element_colours
 
-        n_elements = bake._editable_ramp(volume).n_elements
+        n_elements = bake.editable_ramp(volume).n_elements
         passes, channels = element_colours.n_passes(n_elements), n_elements + 1
     rays = int(np.count_nonzero(dirs_mod.faced_mask(nrm, dirs))) * passes
     held_rays = int(np.count_nonzero(dirs_mod.faced_mask(nrm, held))) * passes if n_heldout else 0

@@ -102,7 +102,7 @@ def get_model(obj, name: str):
     An editable-colours model comes mixed into RGBA with the current ramp colours
     (:func:`display_colours`), mixed again when they changed since.
     """
-    _load(obj, name)
+    load(obj, name)
     editable = editable_model(obj, name)
     if editable is None:
         return models_of(obj)[name]
@@ -114,7 +114,7 @@ def get_model(obj, name: str):
     return loaded[name]
 
 
-def _load(obj, name: str) -> None:
+def load(obj, name: str) -> None:
     """Bring model ``name`` into memory (an editable-colours one unmixed); KeyError if none."""
     if name in models_of(obj) or editable_model(obj, name) is not None:
         return
@@ -135,6 +135,11 @@ def _load(obj, name: str) -> None:
         return
     where = f"file {full} not found" if path else "not attached in this session"
     raise KeyError(f"model {name!r} of {obj.name!r}: {where} (known: {model_names(obj)})")
+
+
+def last_directions(obj) -> np.ndarray | None:
+    """The directions ``obj`` was last recoloured for in this session (None before)."""
+    return _last_dirs.get(_uid(obj))
 
 
 def editable_model(obj, name: str) -> element_colours.EditableModel | None:
@@ -167,7 +172,7 @@ def display_colours(obj, editable: element_colours.EditableModel) -> tuple:
 
 def has_model(obj, name: str) -> bool:
     try:
-        _load(obj, name)
+        load(obj, name)
     except KeyError:
         return False
     return True
@@ -276,7 +281,7 @@ def recolourer(obj, name: str | None = None):
         name = "sh" + name[3:]
     key = (_uid(obj), name)
     if key not in _recolourers:
-        _load(obj, name)
+        load(obj, name)
         editable = editable_model(obj, name)
         _recolourers[key] = recolour.Recolourer(get_model(obj, name)) if editable is None \
             else recolour.MixingRecolourer(editable.model, display_colours(obj, editable))

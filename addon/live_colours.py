@@ -43,7 +43,7 @@ def shown_editable(obj):
     if not name:
         return name, None
     try:
-        live._load(obj, name)
+        live.load(obj, name)
     except KeyError:
         return name, None
     return name, live.editable_model(obj, name)
@@ -66,7 +66,7 @@ def apply_colours(obj, force: bool = False) -> float | None:
     live.recolourer(obj, name).set_colours(colours)
     if obj.modifiers.get(live.MODIFIER) is not None or live.model_name(obj).startswith("gpu"):
         live.write_packed_coefficients(obj, live.get_model(obj, name).coeffs)
-    dirs = live._last_dirs.get(uid)
+    dirs = live.last_directions(obj)
     if dirs is None:
         live.recolour_for_scene_or_last(obj)
     else:

@@ -677,18 +677,16 @@ def _dicom_multiframe(path, ds) -> _Decoded:
         "ImageOrientationPatient": "PlaneOrientationSequence"}.get(k, "PixelMeasuresSequence")))
     positions = [_group_value(ds, f, "PlanePositionSequence", "ImagePositionPatient",
                               per_frame_only=True) for f in range(frames)]
-    offsets = ds.get("GridFrameOffsetVector")           # RT Dose: frame offsets along z
-    if any(p is None for p in positions) and offsets is not None and len(offsets) == frames:
+    if any(p is None for p in positions):
+        offsets = ds.get("GridFrameOffsetVector")       # RT Dose: frame offsets along z
+        if offsets is None or len(offsets) != frames:
+            step, source = _slice_step(ds, lambda k: shared(k, "PixelMeasuresSequence"))
+            offsets = [f * step for f in range(frames)]
+            warnings.append(f"no per-frame positions: frames stacked in file order, {step:g} "
+                            f"mm apart ({source})")
         origin = np.asarray(ds.get("ImagePositionPatient", [0.0, 0.0, 0.0]), np.float64)
         normal = np.cross(iop[:3], iop[3:])
         positions = [origin + float(o) * normal for o in offsets]
-    elif any(p is None for p in positions):
-        step, source = _slice_step(ds, lambda k: shared(k, "PixelMeasuresSequence"))
-        origin = np.asarray(ds.get("ImagePositionPatient", [0.0, 0.0, 0.0]), dtype=np.float64)
-        normal = np.cross(iop[:3], iop[3:])
-        positions = [origin + f * step * normal for f in range(frames)]
-        warnings.append(f"no per-frame positions: frames stacked in file order, {step:g} mm "
-                        f"apart ({source})")
     order, affine, resample = _slice_geometry(path, iop, spacing, positions,
                                               [f"frame {f + 1}" for f in range(frames)],
                                               warnings)
