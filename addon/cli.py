@@ -250,7 +250,7 @@ def _run(args, out, explicit):
         min_component_voxels=args.min_component_voxels, refine=args.refine,
         estimate_only=args.estimate, explicit=explicit,
         budget_minutes=None if args.no_budget else args.budget_minutes,
-        n_directions=args.directions or 1000,
+        memory_gb=args.memory_gb, n_directions=args.directions or 1000,
         samples=args.samples, n_heldout=args.heldout, heldout_samples=args.heldout_samples,
         modes=args.modes or main_job.DEFAULT_MODES, report_dir=args.report,
         resolution=args.resolution, n_views=args.views, raw_options=_raw_options(args),
@@ -400,8 +400,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "bytes per mode) and stop")
     p.add_argument("--budget-minutes", type=float, default=15.0,
                    help="time budget of the run (default 15): a larger run is cut to fit "
-                        "(fewer directions, then vertices), or, when --directions or "
-                        "--max-vertices ask for it, stops with the estimate")
+                        "(a smaller report, fewer directions, then vertices), or, when "
+                        "--directions or --max-vertices ask for it, stops with the estimate")
+    p.add_argument("--memory-gb", type=float, default=8.0,
+                   help="peak-memory budget (default 8): the vertices are cut to what it "
+                        "allows, from the estimate's measured probe")
     p.add_argument("--no-budget", action="store_true", help="run whatever it costs")
     p.add_argument("--report", help="report folder (default OUT_report next to OUT)")
     p.add_argument("--resolution", type=int, default=512, help="comparison image size")

@@ -14,8 +14,9 @@ small sizes, then scales what it measured to the whole run:
   pixels (``a + b * pixels`` through the two sizes);
 - disk: the bake cache (16 bytes a ray, the masks) and each mode's stored bytes.
 
-:func:`plan_budget` turns an estimate and a time budget into the directions and vertices to
-run with: directions first (not below ``MIN_DIRECTIONS``), then vertices.
+:func:`plan_budget` turns an estimate, a time budget and a memory budget into what to run:
+the report's resolution and views first, then directions (not below ``MIN_DIRECTIONS``),
+then vertices, which the memory budget may cut further.
 """
 
 from __future__ import annotations
@@ -39,6 +40,13 @@ MIN_DIRECTIONS = 500
 #: Never fewer vertices than this from a budget.
 MIN_VERTICES = 2000
 PROBE_RESOLUTIONS = (96, 192)
+#: The share of the budget a report may take when the run is over it: the rest goes to the
+#: bake and the fit, whose vertices make the images (a clinical scan's 8 Cycles renders at
+#: 512^2 alone were over a 15-minute budget).
+REPORT_SHARE = 1 / 3
+#: The smallest report a budget cuts to: resolution first, then views.
+MIN_RESOLUTION = 192
+MIN_VIEWS = 4
 
 
 def mode_bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
@@ -196,6 +204,10 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
                     "report": round(report_s, 1),
                     "total": round(bake_s + fit_total + report_s, 1)},
         "peak_rss_gb": round(peak / 2 ** 30, 2),
+        "memory": {"fixed_bytes": float(peak - mem_per_vertex * n_vertices),
+                   "per_vertex_bytes": float(mem_per_vertex)},
+        "report_cost": {"views": n_views, "resolution": resolution, "modes": len(specs),
+                        "volume_s": [va, vb], "mesh_s": [ma, mb]},
         "disk_gb": {"bake_cache": round((rays + held_rays) * 16 / 2 ** 30
                                         + n_vertices * (n_directions + (n_heldout or 0))
                                         / 2 ** 30, 3),
@@ -209,26 +221,78 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     }
 
 
-def plan_budget(estimate: dict, budget_s: float) -> dict:
-    """Directions and vertices that bring ``estimate`` within ``budget_s`` seconds.
+def report_seconds(estimate: dict, resolution: int, views: int) -> float:
+    """The report's estimated seconds at ``resolution`` and ``views`` (the estimate's own
+    report time when it carries no per-pixel costs)."""
+    cost = estimate.get("report_cost")
+    if cost is None:
+        return estimate["seconds"]["report"]
+    (va, vb), (ma, mb) = cost["volume_s"], cost["mesh_s"]
+    n = cost["modes"]
+    return views * ((va + n * ma) + (vb + n * mb) * resolution * resolution)
 
-    Bake and fit scale with vertices x directions, the report with neither. Directions are cut
-    first, down to ``MIN_DIRECTIONS``, then vertices (not below ``MIN_VERTICES``). Returns
-    ``{"directions", "vertices", "seconds", "fits"}``, ``fits`` False when even that does not
-    fit the budget.
+
+def _cut_report(estimate: dict, allowed_s: float) -> tuple[int, int]:
+    """Resolution (down to ``MIN_RESOLUTION``, in steps of 16), then views (down to
+    ``MIN_VIEWS``) that bring the report within ``allowed_s``."""
+    cost = estimate.get("report_cost")
+    if cost is None:
+        return None, None
+    res, views = cost["resolution"], cost["views"]
+    if report_seconds(estimate, res, views) <= allowed_s or views == 0:
+        return res, views
+    (va, vb), (ma, mb) = cost["volume_s"], cost["mesh_s"]
+    fixed, per_pixel = va + cost["modes"] * ma, vb + cost["modes"] * mb
+    pixels = (allowed_s / views - fixed) / per_pixel if per_pixel > 0 else float("inf")
+    side = int(math.sqrt(max(pixels, 0.0)) // 16 * 16)
+    res = min(res, max(min(res, MIN_RESOLUTION), side))
+    if report_seconds(estimate, res, views) > allowed_s:
+        per_view = report_seconds(estimate, res, 1)
+        views = max(min(views, MIN_VIEWS), int(allowed_s // per_view) if per_view > 0 else views)
+    return res, views
+
+
+def memory_vertices(estimate: dict, memory_gb: float | None) -> int:
+    """The most vertices whose estimated peak memory stays within ``memory_gb`` (all of them
+    when None or when the estimate carries no memory model)."""
+    mem = estimate.get("memory")
+    if memory_gb is None or mem is None or mem["per_vertex_bytes"] <= 0:
+        return estimate["vertices"]
+    room = memory_gb * 2 ** 30 - mem["fixed_bytes"]
+    return int(min(estimate["vertices"], max(room, 0.0) // mem["per_vertex_bytes"]))
+
+
+def plan_budget(estimate: dict, budget_s: float, memory_gb: float | None = None) -> dict:
+    """Report size, directions and vertices that bring ``estimate`` within ``budget_s``
+    seconds and ``memory_gb`` of peak memory.
+
+    Bake and fit scale with vertices x directions, the report with views x pixels. A run over
+    the budget first gets its report cut to ``REPORT_SHARE`` of the budget (resolution down
+    to ``MIN_RESOLUTION``, then views down to ``MIN_VIEWS``); the rest of the budget goes to
+    the bake and the fit: directions are cut first, down to ``MIN_DIRECTIONS``, then vertices
+    (not below ``MIN_VERTICES``). Vertices are also cut to what ``memory_gb`` allows
+    (:func:`memory_vertices`). Returns ``{"directions", "vertices", "resolution", "views",
+    "seconds", "peak_rss_gb", "fits"}`` (``peak_rss_gb`` None without a memory model), ``fits`` False when even the smallest run is over the budget.
     """
     sec = estimate["seconds"]
     scalable = sec["bake"] + sec["fit"]
-    fixed = sec["report"]
     d, v = estimate["directions"], estimate["vertices"]
-    if sec["total"] <= budget_s or scalable <= 0:
-        return {"directions": d, "vertices": v, "seconds": sec["total"],
-                "fits": sec["total"] <= budget_s}
-    share = max(budget_s - fixed, 0.0) / scalable        # of vertices x directions
-    new_d = max(min(d, MIN_DIRECTIONS), int(math.floor(d * share)))
-    new_v = v
-    if new_d * v > share * d * v:
-        new_v = max(min(v, MIN_VERTICES), int(math.floor(share * d * v / new_d)))
-    seconds = fixed + scalable * (new_d * new_v) / (d * v)
-    return {"directions": int(new_d), "vertices": int(new_v), "seconds": round(seconds, 1),
+    cost = estimate.get("report_cost") or {}
+    res, views = cost.get("resolution"), cost.get("views")
+    v_memory = max(min(v, MIN_VERTICES), memory_vertices(estimate, memory_gb))
+    new_d, new_v = d, min(v, v_memory)
+    if sec["total"] > budget_s and scalable > 0:
+        res, views = _cut_report(estimate, REPORT_SHARE * budget_s)
+        fixed = report_seconds(estimate, res, views)
+        share = min(max(budget_s - fixed, 0.0) / scalable, 1.0)  # of vertices x directions
+        new_d = max(min(d, MIN_DIRECTIONS), int(math.floor(d * share)))
+        if new_d * new_v > share * d * v:
+            new_v = max(min(v, MIN_VERTICES), int(math.floor(share * d * v / new_d)))
+        new_v = min(new_v, v_memory)
+    seconds = report_seconds(estimate, res, views) + scalable * (new_d * new_v) / (d * v)
+    mem = estimate.get("memory")
+    peak = None if mem is None else round(
+        (mem["fixed_bytes"] + mem["per_vertex_bytes"] * new_v) / 2 ** 30, 2)
+    return {"directions": int(new_d), "vertices": int(new_v), "resolution": res,
+            "views": views, "seconds": round(seconds, 1), "peak_rss_gb": peak,
             "fits": seconds <= budget_s}

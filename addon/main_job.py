@@ -149,6 +149,8 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
 
 #: ``./pvrt run``'s default time budget (minutes) on the machine it runs on.
 DEFAULT_BUDGET_MINUTES = 15.0
+#: ``./pvrt run``'s default peak-memory budget (GB): the vertices are cut to what it allows.
+DEFAULT_MEMORY_GB = 8.0
 #: Ray-samples per second below which no machine here bakes (a deliberately low rate: under
 #: a tenth of the budget at it, a run needs no probe to know it fits).
 SLOW_RATE = 100_000
@@ -173,31 +175,38 @@ def _may_exceed(surface, n_directions, samples, budget_minutes) -> bool:
     return rays * samples / SLOW_RATE > 0.1 * 60.0 * budget_minutes
 
 
-def _apply_budget(plan: dict, budget_minutes: float, explicit: bool) -> dict:
-    """The directions and vertices to run with under the budget, logged; OverBudget when the
-    caller asked for more than it explicitly."""
+def _apply_budget(plan: dict, budget_minutes: float, explicit: bool,
+                  memory_gb: float | None = DEFAULT_MEMORY_GB) -> dict:
+    """What to run with under the time and memory budgets (report size, directions,
+    vertices), logged; OverBudget when the caller asked for more than it explicitly."""
     from . import estimate
 
     total = plan["seconds"]["total"]
     budget_s = 60.0 * budget_minutes
+    cost = plan.get("report_cost") or {}
     full = (f"{plan['vertices']:,} vertices x {plan['directions']} directions: estimated "
             f"{total / 60:.1f} min ({plan['rays']['total']:,} rays, peak "
             f"{plan['peak_rss_gb']:.1f} GB)")
-    if total <= budget_s:
-        _log(f"budget {budget_minutes:g} min: {full}")
-        return {"minutes": budget_minutes, "directions": plan["directions"],
-                "vertices": plan["vertices"], "estimate_s": total, "full": plan,
-                "cut": False}
+    limits = f"{budget_minutes:g} min" + (f", {memory_gb:g} GB" if memory_gb else "") + " budget"
+    chosen = estimate.plan_budget(plan, budget_s, memory_gb)
+    kept = {"minutes": budget_minutes, "memory_gb": memory_gb, "full": plan}
+    if chosen["vertices"] == plan["vertices"] and total <= budget_s:
+        _log(f"{limits}: {full}")
+        return {**kept, "directions": plan["directions"], "vertices": plan["vertices"],
+                "resolution": cost.get("resolution"), "views": cost.get("views"),
+                "estimate_s": total, "cut": False}
     if explicit:
-        raise OverBudget(f"{full}, over the {budget_minutes:g} min budget; run with "
-                         "--no-budget to run it anyway, or --budget-minutes N", plan)
-    chosen = estimate.plan_budget(plan, budget_s)
-    _log(f"budget {budget_minutes:g} min: the full run would be {full}; running "
-         f"{chosen['vertices']:,} vertices x {chosen['directions']} directions instead "
-         f"(estimated {chosen['seconds'] / 60:.1f} min)"
+        raise OverBudget(f"{full}, over the {limits}; run with --no-budget to run it anyway, "
+                         "or --budget-minutes N / --memory-gb N", plan)
+    report = ("" if chosen["resolution"] is None else
+              f", report {chosen['views']} views at {chosen['resolution']}^2")
+    _log(f"{limits}: the full run would be {full}; running "
+         f"{chosen['vertices']:,} vertices x {chosen['directions']} directions{report} "
+         f"instead (estimated {chosen['seconds'] / 60:.1f} min)"
          + ("" if chosen["fits"] else "; still over the budget at the smallest size allowed"))
-    return {"minutes": budget_minutes, "directions": chosen["directions"],
-            "vertices": chosen["vertices"], "estimate_s": chosen["seconds"], "full": plan,
+    return {**kept, "directions": chosen["directions"], "vertices": chosen["vertices"],
+            "resolution": chosen["resolution"], "views": chosen["views"],
+            "estimate_s": chosen["seconds"], "estimate_peak_rss_gb": chosen["peak_rss_gb"],
             "cut": True}
 
 
@@ -210,15 +219,15 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
             raw_options=None, bake_progress=None, fit_progress=None,
             editable_colours: bool = False, estimate_only: bool = False,
             budget_minutes: float | None = DEFAULT_BUDGET_MINUTES,
-            explicit: bool = False) -> dict:
+            memory_gb: float | None = DEFAULT_MEMORY_GB, explicit: bool = False) -> dict:
     """The whole pipeline; returns the figures that the CLI prints.
 
     ``editable_colours``: bake per ramp element (``bake.bake``), so the preview's colours stay
     editable. ``estimate_only``: import, then return :func:`estimate.estimate_run`'s plan
-    without baking. ``budget_minutes`` (None: no budget): a run estimated above it is cut to
-    fit (fewer directions, then vertices: :func:`estimate.plan_budget`) and says so, unless
-    ``explicit`` (the caller asked for these directions or vertices): then it stops with the
-    estimate (:class:`OverBudget`).
+    without baking. ``budget_minutes`` (None: no budget): a run estimated above it, or above
+    ``memory_gb`` of peak memory, is cut to fit (a smaller report, fewer directions, then
+    vertices: :func:`estimate.plan_budget`) and says so, unless ``explicit`` (the caller asked
+    for these directions or vertices): then it stops with the estimate (:class:`OverBudget`).
     """
     from . import report
 
@@ -244,13 +253,15 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
         if estimate_only:
             return {"output": str(out), "estimate": plan,
                     "seconds": round(time.perf_counter() - started, 2)}
-        budget = _apply_budget(plan, budget_minutes, explicit)
+        budget = _apply_budget(plan, budget_minutes, explicit, memory_gb)
         if budget["vertices"] < plan["vertices"]:
             _log(f"budget: re-importing with at most {budget['vertices']} vertices")
             reused = open_or_import(source, out, max_vertices=budget["vertices"], **import_kw)
             surface = scene.find_object("surface")
             volume = scene.find_object("volume")
         n_directions = budget["directions"]
+        if budget["resolution"] is not None:
+            resolution, n_views = budget["resolution"], budget["views"]
     _log(f"bake {len(surface.data.vertices)} vertices x {n_directions} directions, "
          f"{samples} spp" + (" (resuming)" if reused else ""))
     baked = pipeline.bake_blend(out, directions=n_directions, samples=samples,

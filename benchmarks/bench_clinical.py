@@ -4,7 +4,7 @@ The volume is generated (cached in ``$BENCH_OUT/clinical/ct``): 512 x 512 x 400 
 0.7 x 1.0 mm, a DICOM series in Hounsfield units: air, an elliptic body of soft tissue under a
 layer of fat, two lungs, a spine of vertebrae and a ring of ribs (bone 700-1,400 HU), Gaussian
 noise (sigma 20 HU). Then ``./pvrt run`` on it with the default preset (ct_bone) and budget, in
-its own process: wall time, peak RSS (``wait4``), the vertices and directions the budget chose,
+its own process: wall time, peak RSS (``wait4``), the vertices, directions and report size the budget chose,
 the full run's estimate, the phases and every mode's per-vertex and image PSNR. One JSON line
 last on stdout, also in ``$BENCH_OUT/bench_clinical.json``.
 
@@ -83,6 +83,7 @@ def write_series(folder: Path, hu: np.ndarray) -> None:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--budget-minutes", type=float, default=None, help="default: pvrt's")
+    ap.add_argument("--memory-gb", type=float, default=None, help="default: pvrt's")
     args = ap.parse_args(argv)
     work = Path(os.environ.get("BENCH_OUT", ROOT / "bench-out")) / "clinical"
     series = work / "ct"
@@ -95,6 +96,8 @@ def main(argv=None):
            str(blend)]
     if args.budget_minutes:
         cmd += ["--budget-minutes", str(args.budget_minutes)]
+    if args.memory_gb:
+        cmd += ["--memory-gb", str(args.memory_gb)]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     out = proc.stdout.read()
@@ -110,6 +113,9 @@ def main(argv=None):
               "vertices_chosen": result.get("vertices"),
               "directions_chosen": budget.get("directions"),
               "estimate_chosen_s": budget.get("estimate_s"),
+              "estimate_chosen_peak_rss_gb": budget.get("estimate_peak_rss_gb"),
+              "report_views": budget.get("views"), "report_resolution": budget.get("resolution"),
+              "memory_budget_gb": budget.get("memory_gb"),
               "full_run": {k: full.get(k) for k in ("vertices", "directions", "rays",
                                                       "seconds", "peak_rss_gb")},
               "phase_seconds": result.get("phase_seconds"),

@@ -16,7 +16,8 @@ def _plan(bake_s, fit_s, report_s, d=4000, v=100_000):
 
 def test_budget_keeps_a_run_that_fits():
     got = estimate.plan_budget(_plan(100, 50, 30), 600)
-    assert got == {"directions": 4000, "vertices": 100_000, "seconds": 180, "fits": True}
+    assert got == {"directions": 4000, "vertices": 100_000, "resolution": None, "views": None,
+                   "seconds": 180, "peak_rss_gb": None, "fits": True}
 
 
 def test_budget_cuts_directions_first_then_vertices():
@@ -33,6 +34,50 @@ def test_budget_cuts_directions_first_then_vertices():
     got = estimate.plan_budget(_plan(1500, 300, 2000), 900)
     assert got["directions"] == estimate.MIN_DIRECTIONS
     assert got["vertices"] == estimate.MIN_VERTICES and not got["fits"]
+
+
+def _costed(bake_s, fit_s, *, views=8, resolution=512, modes=7, memory=None):
+    """A plan whose report is 8 views of one 60 s volume render and 7 mesh renders of 5 s at
+    512^2 (all linear in pixels, no fixed part)."""
+    plan = _plan(bake_s, fit_s, 0.0)
+    plan["report_cost"] = {"views": views, "resolution": resolution, "modes": modes,
+                           "volume_s": [0.0, 60.0 / 512 ** 2], "mesh_s": [0.0, 5.0 / 512 ** 2]}
+    plan["seconds"]["report"] = estimate.report_seconds(plan, resolution, views)
+    plan["seconds"]["total"] += plan["seconds"]["report"]
+    if memory:
+        plan["memory"] = memory
+    return plan
+
+
+def test_budget_cuts_the_report_before_the_surface():
+    plan = _costed(300, 60)          # report 8 x 95 s = 760 s, most of the 1,120 s
+    assert plan["seconds"]["report"] == pytest.approx(760)
+    got = estimate.plan_budget(plan, 900)
+    # a third of the budget (300 s) for the report: 8 views at the largest multiple of 16
+    side = int(np.sqrt(300 / 8 / 95 * 512 ** 2) // 16 * 16)
+    assert got["views"] == 8 and got["resolution"] == side
+    report = estimate.report_seconds(plan, side, 8)
+    assert report <= 300
+    # the rest is enough for the whole surface at every direction
+    assert got["vertices"] == 100_000 and got["directions"] == 4000
+    assert got["seconds"] == pytest.approx(report + 360, abs=0.1) and got["fits"]
+    # a budget too small for 8 views at the smallest resolution: fewer views
+    got = estimate.plan_budget(plan, 180)
+    assert got["resolution"] == estimate.MIN_RESOLUTION
+    per_view = estimate.report_seconds(plan, estimate.MIN_RESOLUTION, 1)
+    assert got["views"] == max(estimate.MIN_VIEWS, int(60 // per_view)) < 8
+
+
+def test_memory_budget_cuts_vertices_even_within_the_time():
+    # 1 GB fixed, 100 kB a vertex: 8 GB holds 73,400 of the 100,000 vertices
+    memory = {"fixed_bytes": 2 ** 30, "per_vertex_bytes": 1e5}
+    plan = _costed(30, 10, memory=memory)
+    got = estimate.plan_budget(plan, 3600, memory_gb=8)
+    assert got["vertices"] == int(7 * 2 ** 30 // 1e5) < 100_000
+    assert got["directions"] == 4000 and got["resolution"] == 512 and got["fits"]
+    assert 7.99 < got["peak_rss_gb"] <= 8
+    assert estimate.plan_budget(plan, 3600)["vertices"] == 100_000    # no memory budget
+    assert estimate.memory_vertices(plan, 0.5) == 0       # not even the fixed part fits
 
 
 def test_mode_bytes_match_the_fitted_models():
@@ -83,7 +128,7 @@ def test_over_budget_stops_with_the_estimate_when_asked_for(tmp_path, capsys):
                      "--views", "1", "--budget-minutes", "0.001"])
     captured = capsys.readouterr()
     assert code == 2
-    assert "over the 0.001 min budget" in captured.err and "--no-budget" in captured.err
+    assert "over the 0.001 min, 8 GB budget" in captured.err and "--no-budget" in captured.err
     assert "estimate" in json.loads(captured.out.strip().splitlines()[-1])
     assert not (tmp_path / "p_pvrt" / "bake").exists()
 
@@ -100,3 +145,6 @@ def test_default_run_is_cut_to_the_budget_and_says_so(tmp_path, capsys):
     assert result["bake"]["directions"] == estimate.MIN_DIRECTIONS
     assert budget["full"]["directions"] == 1000
     assert "the full run would be" in captured.err and "instead" in captured.err
+    # the report asked for is already below the smallest a budget cuts to: kept
+    assert (budget["resolution"], budget["views"]) == (64, 1)
+    assert "report 1 views at 64^2" in captured.err
