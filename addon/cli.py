@@ -162,14 +162,34 @@ def cmd_fit(args) -> dict:
     path = _open(args.blend)
     surface = _surface(path)
     specs = args.modes or mode_specs(args.sh, args.pca, args.interpolated)
+    budgets = _byte_budgets(args.bytes) if args.bytes else None
     started = time.perf_counter()
     rows = pipeline.fit_surface(
-        surface, path, specs, tolerance_db=args.tolerance,
+        surface, path, specs, tolerance_db=args.tolerance, bytes_budgets=budgets,
         progress=lambda i, n, row: progress_line("fit", i, n, {"mode": row["spec"],
                                                                  "psnr": row["psnr"]}))
     if not args.no_save:
         pipeline.save_blend(path)
-    return {"blend": str(path), "modes": rows, "seconds": round(time.perf_counter() - started, 3)}
+    out = {"blend": str(path), "modes": rows, "seconds": round(time.perf_counter() - started, 3)}
+    if budgets:
+        out["budgets"] = [{"budget": b["budget"], "mode": row["spec"],
+                           "bytes_per_vertex": row["bytes_per_vertex_16bit"],
+                           "psnr_vertex": row["psnr_16bit"],
+                           "candidates": b["candidates"]}
+                          for row in rows for b in row.get("budgets", [])]
+        out["budgets"].sort(key=lambda b: b["budget"])
+    return out
+
+
+def _byte_budgets(text: str) -> list[float]:
+    try:
+        budgets = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise CliError(f"--bytes must be numbers of bytes per vertex, e.g. 300,1200: "
+                       f"{text!r}") from None
+    if not budgets or min(budgets) <= 0:
+        raise CliError(f"--bytes must be positive: {text!r}")
+    return budgets
 
 
 def cmd_colours(args) -> dict:
@@ -370,6 +390,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pca", action="append", default=[],
                    help="clustered PCA budget M[,CLUSTERS]; may repeat")
     p.add_argument("--interpolated", action="store_true", help="also the interpolated mode")
+    p.add_argument("--bytes", help="per-vertex byte budgets, e.g. 300,1200: for each, the most "
+                                   "accurate mode of any family within it (held-out PSNR at "
+                                   "16 bits, shared tables amortised)")
     p.add_argument("--modes", help="mode specs instead of the three options above, e.g. "
                                    "sh49,pca48x16,interp")
     p.add_argument("--no-save", action="store_true",

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bake, bake_cache, directions as dirs_mod, fit, modes, render_compare
+from . import bake, bake_cache, directions as dirs_mod, modes, render_compare
 from .scene import surface_arrays
 
 PROBE_VERTICES = 1500
@@ -47,26 +47,6 @@ REPORT_SHARE = 1 / 3
 #: The smallest report a budget cuts to: resolution first, then views.
 MIN_RESOLUTION = 192
 MIN_VIEWS = 4
-
-
-def mode_bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
-                          channels: int = 4) -> float:
-    """Stored (16-bit) bytes per vertex of a mode spec, shared tables amortised."""
-    m = modes._SPEC.match(spec)
-    scale_offset = 2 * 4 / max(n_vertices, 1)           # float32 scale and offset per column
-    if m.group(2):
-        cols = channels * int(m.group(2))
-        return cols * (2 + scale_offset)
-    if spec == "sh:auto":     # at most the largest order it tries
-        return mode_bytes_per_vertex(f"sh{max(fit.DEFAULT_ORDERS)}", n_directions,
-                                     n_vertices, channels)
-    if m.group(3):
-        weights, clusters = int(m.group(3)), int(m.group(4) or modes.DEFAULT_CLUSTERS)
-        k = (modes._pca_order(m) + 1) ** 2
-        shared = clusters * (weights + 1) * channels * k * 2 + clusters * (weights + 1) * 8
-        return weights * (2 + scale_offset) + 2 + shared / max(n_vertices, 1)
-    cols = n_directions * channels
-    return cols * (2 + scale_offset) + n_directions * 3 * 8 / max(n_vertices, 1)
 
 
 def _rss_bytes() -> int:
@@ -191,7 +171,7 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     fit_total = max(fit_s - per_vertex * len(idx), 0.0) + per_vertex * n_vertices
     pixels = resolution * resolution
     report_s = n_views * ((va + vb * pixels) + len(specs) * (ma + mb * pixels))
-    mode_rows = [{"mode": s, "bytes_per_vertex": round(mode_bytes_per_vertex(
+    mode_rows = [{"mode": s, "bytes_per_vertex": round(modes.bytes_per_vertex(
         s, n_directions, n_vertices, channels), 1)} for s in specs]
     # the fit's numpy peak (the dense bake values included), a + b * vertices like its time
     mem_per_vertex = min(max((fit_peak - peak_small) / (len(idx) - len(small)), 0.0),

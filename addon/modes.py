@@ -84,6 +84,26 @@ def _pca_order(match) -> int:
     return sh.sh_order(int(match.group(5))) if match.group(5) else pca.DEFAULT_SH_ORDER
 
 
+def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
+                     channels: int = 4) -> float:
+    """Stored (16-bit) bytes per vertex of mode ``spec`` before fitting it, shared tables
+    amortised over ``n_vertices`` (what ``measure`` reports as ``bytes_per_vertex_16bit``)."""
+    m = _SPEC.match(parse_modes([spec])[0])
+    scale_offset = 2 * 4 / max(n_vertices, 1)           # float32 scale and offset per column
+    if m.group(2):
+        return channels * int(m.group(2)) * (2 + scale_offset)
+    if spec == "sh:auto":     # at most the largest order it tries
+        return bytes_per_vertex(f"sh{max(fit.DEFAULT_ORDERS)}", n_directions,
+                                n_vertices, channels)
+    if m.group(3):
+        weights, clusters = int(m.group(3)), int(m.group(4) or DEFAULT_CLUSTERS)
+        k = (_pca_order(m) + 1) ** 2
+        shared = clusters * (weights + 1) * channels * k * 2 + clusters * (weights + 1) * 8
+        return weights * (2 + scale_offset) + 2 + shared / max(n_vertices, 1)
+    cols = n_directions * channels
+    return cols * (2 + scale_offset) + n_directions * 3 * 8 / max(n_vertices, 1)
+
+
 def sh_orders_needed(specs) -> set[int]:
     """SH orders ``L`` that fitting ``specs`` uses (modes, PCA bases, interpolation fill)."""
     out = set()
@@ -171,6 +191,79 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None) -> list[tupl
         if progress:
             progress(i + 1, len(specs), row)
     return out
+
+
+#: What ``fit_within_bytes`` chooses from: every SH order up to 30 (961 coefficients) and
+#: clustered PCA with these weights and clusters over SH 400 and SH 900, of the orders whose
+#: coefficients are at most half the directions (a vertex faces about half of them).
+BUDGET_SH_ORDERS = tuple(range(1, 31))
+BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 96, 128)
+BUDGET_PCA_CLUSTERS = (4, 8, 16, 32, 64, 128, 260)
+BUDGET_PCA_BASES = (400, 900)
+#: Clustered PCA candidates fitted per budget (the largest that fit it, one per cluster
+#: count and base, most bytes first): a larger model of one family is not always better.
+BUDGET_PCA_TRIED = 4
+
+
+def candidates_within(budget: float, n_directions: int, n_vertices: int,
+                      channels: int = 4) -> list[str]:
+    """The specs worth fitting for a budget of ``budget`` stored bytes per vertex: the
+    largest SH order within it, the ``BUDGET_PCA_TRIED`` largest clustered PCAs within it (the
+    most weights for each cluster count and base), and the interpolated mode if within it."""
+    def fits(spec):
+        return bytes_per_vertex(spec, n_directions, n_vertices, channels) <= budget
+
+    supported = n_directions // 2
+    out = [s for s in (f"sh{(L + 1) ** 2}" for L in reversed(BUDGET_SH_ORDERS))
+           if int(s[2:]) <= supported and fits(s)][:1]
+    pcas = []
+    for base in (b for b in BUDGET_PCA_BASES if b <= supported):
+        for q in BUDGET_PCA_CLUSTERS:
+            if q > n_vertices:
+                continue
+            within = [f"pca{m}x{q}sh{base}" for m in BUDGET_PCA_WEIGHTS if m < n_vertices // q
+                      and fits(f"pca{m}x{q}sh{base}")]
+            pcas += within[-1:]
+    pcas.sort(key=lambda s: -bytes_per_vertex(s, n_directions, n_vertices, channels))
+    out += pcas[:BUDGET_PCA_TRIED]
+    if fits("interp"):
+        out.append("interp")
+    return out
+
+
+def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[dict]]:
+    """For each per-vertex byte budget, the most accurate mode within it.
+
+    Every candidate of every budget (:func:`candidates_within`) is fitted once and measured
+    (held-out PSNR over faced directions, at the 16 bits it is stored in); a budget chooses
+    the best whose measured 16-bit bytes, shared tables amortised, are within it.
+
+    Returns
+    -------
+    fitted : ``[(model, row), ...]`` of the chosen modes (each once, in budget order)
+    chosen : one dict per budget: ``budget``, ``spec``, ``bytes_per_vertex``, ``psnr_vertex``
+        (None for both when nothing fits it) and ``candidates`` (spec, bytes, PSNR of each
+        candidate tried)
+    """
+    n_vertices, n_directions = bake.mask.shape
+    channels = bake.values.shape[2]     # RGBA, or an editable bake's element channels
+    budgets = [float(b) for b in budgets]
+    specs = list(dict.fromkeys(s for b in budgets for s in candidates_within(
+        b, n_directions, n_vertices, channels)))
+    fitted = fit_all(specs, bake, progress=progress) if specs else []
+    chosen, keep = [], {}
+    for budget in budgets:
+        within = [(m, r) for m, r in fitted if r["bytes_per_vertex_16bit"] <= budget]
+        best = max(within, key=lambda mr: mr[1]["psnr_16bit"], default=None)
+        chosen.append({
+            "budget": budget, "spec": best and best[1]["spec"],
+            "bytes_per_vertex": best and best[1]["bytes_per_vertex_16bit"],
+            "psnr_vertex": best and best[1]["psnr_16bit"],
+            "candidates": [{"spec": r["spec"], "bytes_per_vertex": r["bytes_per_vertex_16bit"],
+                            "psnr_vertex": r["psnr_16bit"]} for _, r in within]})
+        if best:
+            keep[best[1]["spec"]] = best
+    return list(keep.values()), chosen
 
 
 #: Bits per stored per-vertex number in the fit folder: the bytes per vertex reported as

@@ -83,9 +83,13 @@ def fit_dir(blend_path) -> Path:
 
 
 def fit_surface(surface_obj, blend_path, specs, *, tolerance_db: float = 30.0,
-                progress=None) -> list[dict]:
+                progress=None, bytes_budgets=None) -> list[dict]:
     """Fit ``specs`` from the surface's finished bake, store them and attach them to the
-    live preview (the first spec is shown). Returns the measured rows."""
+    live preview (the first spec is shown). Returns the measured rows.
+
+    ``bytes_budgets`` (per-vertex bytes, instead of ``specs``): the most accurate mode within
+    each (:func:`.modes.fit_within_bytes`); its rows then carry ``budget`` and the
+    ``candidates`` measured for it."""
     from . import bake_cache, live, modes
 
     result = bake_cache.load_result(bake_dir(blend_path))
@@ -93,7 +97,18 @@ def fit_surface(surface_obj, blend_path, specs, *, tolerance_db: float = 30.0,
     if result.mask.shape[0] != n_vertices:
         raise ValueError(f"{bake_dir(blend_path)}: the bake has {result.mask.shape[0]} vertices "
                          f"but the surface has {n_vertices}; bake again")
-    fitted = modes.fit_all(specs, result, tolerance_db, progress=progress)
+    if bytes_budgets:
+        fitted, chosen = modes.fit_within_bytes(bytes_budgets, result, progress=progress)
+        if not fitted:
+            raise ValueError(f"no mode fits within {', '.join(f'{b:g}' for b in bytes_budgets)} "
+                             "bytes per vertex")
+        by_spec = {row["spec"]: row for _, row in fitted}
+        for c in chosen:
+            if c["spec"]:
+                by_spec[c["spec"]].setdefault("budgets", []).append(
+                    {"budget": c["budget"], "candidates": c["candidates"]})
+    else:
+        fitted = modes.fit_all(specs, result, tolerance_db, progress=progress)
     out = fit_dir(blend_path)
     modes.save(out, fitted, inputs_hash=str(result.stats.get("inputs_hash", "")))
     for model, row in fitted:

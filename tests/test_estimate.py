@@ -92,7 +92,7 @@ def test_mode_bytes_match_the_fitted_models():
                            rng.uniform(0, 1, (v * 8, 4)).astype(np.float32), 4))
     for _, row in modes.fit_all(["sh16", "pca8x4sh49", "interp"], result):
         want = row["bytes_per_vertex_16bit"]
-        got = estimate.mode_bytes_per_vertex(row["spec"], d, v)
+        got = modes.bytes_per_vertex(row["spec"], d, v)
         assert got == pytest.approx(want, rel=0.02), (row["spec"], got, want)
 
 

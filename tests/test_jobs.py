@@ -1,8 +1,10 @@
 """The sidebar's background jobs: a real worker process baking and fitting a tiny phantom."""
 
+import json
 import time
 
 import bpy
+import numpy as np
 import pytest
 
 from pvrt.addon import cli, live, pipeline, scene, worker
@@ -67,3 +69,17 @@ def test_sidebar_fit_step_passes_its_modes_to_the_cli():
     args = cli.build_parser().parse_args(jobs._fit_args(props, "x.blend"))
     assert args.func is cli.cmd_fit and args.no_save
     assert modes.parse_modes(args.modes) == ["sh49", "pca16x32", "interp"]
+
+
+def test_fit_within_byte_budgets_from_the_command_line(tiny_blend, capsys):
+    assert cli.main(["bake", str(tiny_blend), "--directions", "64", "--heldout", "16"]) == 0
+    capsys.readouterr()
+    assert cli.main(["fit", str(tiny_blend), "--bytes", "120,900", "--no-save"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [b["budget"] for b in out["budgets"]] == [120, 900]
+    for b in out["budgets"]:
+        assert b["bytes_per_vertex"] <= b["budget"] and np.isfinite(b["psnr_vertex"])
+        assert b["mode"] in [m["spec"] for m in out["modes"]]
+    assert out["budgets"][1]["psnr_vertex"] >= out["budgets"][0]["psnr_vertex"]
+    assert cli.main(["fit", str(tiny_blend), "--bytes", "1", "--no-save"]) == 2
+    assert "no mode fits within 1 bytes" in capsys.readouterr().err

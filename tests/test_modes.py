@@ -80,3 +80,36 @@ def test_pca_base_order_in_the_spec_and_shared_fits():
     assert fitted["pca4x4sh100"].means.shape[2] == 100
     # same base and cluster count: the same k-means clusters
     np.testing.assert_array_equal(fitted["pca4x4sh100"].labels, fitted["pca6x4sh100"].labels)
+
+
+def test_budget_candidates_are_within_it_and_of_every_family():
+    v, d = 20_000, 4000
+    for budget in (150, 300, 1200, 40_000):
+        specs = modes.candidates_within(budget, d, v)
+        assert specs and all(modes.bytes_per_vertex(s, d, v) <= budget for s in specs)
+        sh_specs = [s for s in specs if s.startswith("sh")]
+        assert len(sh_specs) == 1
+        order = modes.sh.sh_order(int(sh_specs[0][2:]))
+        assert order == max(modes.BUDGET_SH_ORDERS) or \
+            modes.bytes_per_vertex(f"sh{(order + 2) ** 2}", d, v) > budget   # the largest
+        assert 1 <= sum(s.startswith("pca") for s in specs) <= modes.BUDGET_PCA_TRIED
+        assert ("interp" in specs) == (modes.bytes_per_vertex("interp", d, v) <= budget)
+    assert modes.candidates_within(10, d, v) == []
+
+
+def test_fit_within_bytes_chooses_the_most_accurate_mode_within_each_budget():
+    bake = _synthetic_bake(n_vertices=200)
+    fitted, chosen = modes.fit_within_bytes([1, 60, 300, 4000], bake)
+    assert chosen[0]["spec"] is None and chosen[0]["candidates"] == []
+    for c in chosen[1:]:
+        assert c["bytes_per_vertex"] <= c["budget"]
+        assert all(t["bytes_per_vertex"] <= c["budget"] for t in c["candidates"])
+        assert c["psnr_vertex"] == max(t["psnr_vertex"] for t in c["candidates"])
+    # a larger budget sees every smaller one's candidates: never worse
+    psnrs = [c["psnr_vertex"] for c in chosen[1:]]
+    assert psnrs == sorted(psnrs)
+    # the signal is order 3: at 300 bytes an SH fit of order 3 or more is within reach and
+    # recovers it to 16-bit storage's floor; at 60 bytes (SH 4) it cannot
+    assert chosen[2]["spec"].startswith("sh") and chosen[2]["psnr_vertex"] > 45
+    assert chosen[1]["psnr_vertex"] < 30
+    assert [r["spec"] for _, r in fitted] == list(dict.fromkeys(c["spec"] for c in chosen[1:]))
