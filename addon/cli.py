@@ -274,7 +274,7 @@ def _run(args, out, explicit):
         samples=args.samples, n_heldout=args.heldout, heldout_samples=args.heldout_samples,
         modes=args.modes or main_job.DEFAULT_MODES, report_dir=args.report,
         resolution=args.resolution, n_views=args.views, raw_options=_raw_options(args),
-        editable_colours=args.editable_colours)
+        editable_colours=args.editable_colours, eevee=args.eevee)
 
 
 def cmd_report(args) -> dict:
@@ -433,6 +433,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, default=512, help="comparison image size")
     p.add_argument("--views", type=int, default=8,
                    help="random views for image PSNR (their squared errors pooled)")
+    p.add_argument("--eevee", action="store_true",
+                   help="the report also measures EEVEE's own render of the volume (default "
+                        "and tuned volume settings) against the same Cycles renders")
     p.add_argument("--editable-colours", action="store_true",
                    help="bake per colour of the Transfer Function ramp (see 'pvrt bake')")
     _add_raw_options(p)

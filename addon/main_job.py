@@ -52,6 +52,7 @@ def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertice
         if surf is not None and surf.get("pvrt_import_key") == key:
             return True
         _log(f"{out} was made from other inputs: importing again")
+    started = time.perf_counter()
     vol = pipeline.load_volume(source, **(raw_options or {}))
     bpy.ops.wm.read_homefile(use_empty=True)
     imported = pipeline.import_volume(vol, preset=preset, iso=iso, max_vertices=max_vertices,
@@ -59,6 +60,8 @@ def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertice
                                       vdb_path=pipeline.cache_dir_for(out) / "volume.vdb",
                                       refine=refine)
     imported.surface_object["pvrt_import_key"] = key
+    # what importing this scan again costs (a budget that cuts the surface re-imports it)
+    imported.surface_object["pvrt_import_seconds"] = time.perf_counter() - started
     pipeline.save_blend(out)
     return False
 
@@ -92,9 +95,38 @@ def image_views(n: int = IMAGE_VIEWS, seed: int = IMAGE_VIEW_SEED) -> np.ndarray
     return dirs_mod.random_directions(n, seed)
 
 
+EEVEE_ROWS = {"eevee": False, "eevee tuned": True}
+
+
+def _eevee_rows(volume, views, volume_renders, resolution: int) -> list[dict]:
+    """Table rows of EEVEE's own render of the Volume object (default and tuned volume
+    settings) against the same Cycles renders, at the same views, pooled like the modes."""
+    out = []
+    for name, tuned in EEVEE_ROWS.items():
+        pairs, psnrs, seconds = [], [], []
+        for d, (reference, _) in zip(views, volume_renders):
+            img, s = render_compare.render_volume_eevee(volume, d, resolution=resolution,
+                                                        tuned=tuned)
+            covered = render_compare.image_mask(reference, img)
+            pairs.append((img[covered], reference[covered]))
+            psnrs.append(metrics.psnr(img, reference, covered))
+            seconds.append(s)
+        render_s = float(np.median(seconds))
+        out.append({"mode": name, "bytes_per_vertex": None, "recolours_per_s": 1.0 / render_s,
+                    "render_s": render_s, "bake_s": None, "fit_s": None, "psnr_vertex": None,
+                    "psnr_image": metrics.psnr_pooled([p for p, _ in pairs],
+                                                      [t for _, t in pairs]),
+                    "psnr_image_min": min(psnrs), "psnr_image_max": max(psnrs),
+                    "image_views": len(psnrs),
+                    "note": "EEVEE on this machine's software rasteriser"})
+    return out
+
+
 def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
-                  views, resolution: int, samples: int, out_dir: Path) -> tuple[list, list]:
-    """Table 1 rows (one per mode plus Cycles) and the comparison images written.
+                  views, resolution: int, samples: int, out_dir: Path,
+                  eevee: bool = False) -> tuple[list, list]:
+    """Table 1 rows (one per mode plus Cycles, and EEVEE's own volume render at its default
+    and tuned settings when ``eevee``) and the comparison images written.
 
     A mode's ``psnr_image`` pools the squared errors of the covered pixels of every view
     (:func:`metrics.psnr_pooled`); ``psnr_image_min`` / ``_max`` are the spread of the views'
@@ -102,11 +134,14 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
     """
     table, images = [], []
     volume_seconds = []
+    volume_renders = []
     pixels: dict[str, list] = {}
     for i, d in enumerate(views):
         volume_render = render_compare.render_volume(volume, d, samples=samples,
                                                      resolution=resolution, seed=i)
         volume_seconds.append(volume_render[1])
+        if eevee:
+            volume_renders.append(volume_render)
         for row in rows:
             try:
                 result = render_compare.compare_view(surface, volume, d, mode=row["spec"],
@@ -128,6 +163,8 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
                   "recolours_per_s": 1.0 / cycles_s if cycles_s else None,
                   "render_s": cycles_s, "bake_s": None, "fit_s": None,
                   "psnr_vertex": None, "psnr_image": None})
+    if eevee and volume_renders:
+        table += _eevee_rows(volume, views, volume_renders, resolution)
     for row in rows:
         live.set_model(surface, row["spec"])
         views_psnr = row.get("image_psnrs") or []
@@ -176,20 +213,28 @@ def _may_exceed(surface, n_directions, samples, budget_minutes) -> bool:
 
 
 def _apply_budget(plan: dict, budget_minutes: float, explicit: bool,
-                  memory_gb: float | None = DEFAULT_MEMORY_GB) -> dict:
+                  memory_gb: float | None = DEFAULT_MEMORY_GB, spent_s: float = 0.0,
+                  reimport_s: float = 0.0) -> dict:
     """What to run with under the time and memory budgets (report size, directions,
-    vertices), logged; OverBudget when the caller asked for more than it explicitly."""
+    vertices), logged; OverBudget when the caller asked for more than it explicitly.
+
+    ``spent_s``: seconds the run has taken already (the import and the probe), out of the
+    budget; ``reimport_s``: what importing again with fewer vertices will take, out of it
+    too when the run is cut."""
     from . import estimate
 
     total = plan["seconds"]["total"]
-    budget_s = 60.0 * budget_minutes
+    budget_s = max(60.0 * budget_minutes - spent_s, 0.0)
     cost = plan.get("report_cost") or {}
     full = (f"{plan['vertices']:,} vertices x {plan['directions']} directions: estimated "
             f"{total / 60:.1f} min ({plan['rays']['total']:,} rays, peak "
             f"{plan['peak_rss_gb']:.1f} GB)")
     limits = f"{budget_minutes:g} min" + (f", {memory_gb:g} GB" if memory_gb else "") + " budget"
     chosen = estimate.plan_budget(plan, budget_s, memory_gb)
-    kept = {"minutes": budget_minutes, "memory_gb": memory_gb, "full": plan}
+    if chosen["vertices"] < plan["vertices"] and reimport_s:
+        chosen = estimate.plan_budget(plan, max(budget_s - reimport_s, 0.0), memory_gb)
+    kept = {"minutes": budget_minutes, "memory_gb": memory_gb, "full": plan,
+            "spent_s": round(spent_s, 1), "reimport_s": round(reimport_s, 1)}
     if chosen["vertices"] == plan["vertices"] and total <= budget_s:
         _log(f"{limits}: {full}")
         return {**kept, "directions": plan["directions"], "vertices": plan["vertices"],
@@ -217,13 +262,14 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
             modes: str = DEFAULT_MODES, report_dir: Path | None = None,
             resolution: int = 512, n_views: int = IMAGE_VIEWS, render_samples: int = 32,
             raw_options=None, bake_progress=None, fit_progress=None,
-            editable_colours: bool = False, estimate_only: bool = False,
+            editable_colours: bool = False, estimate_only: bool = False, eevee: bool = False,
             budget_minutes: float | None = DEFAULT_BUDGET_MINUTES,
             memory_gb: float | None = DEFAULT_MEMORY_GB, explicit: bool = False) -> dict:
     """The whole pipeline; returns the figures that the CLI prints.
 
     ``editable_colours``: bake per ramp element (``bake.bake``), so the preview's colours stay
-    editable. ``estimate_only``: import, then return :func:`estimate.estimate_run`'s plan
+    editable. ``eevee``: the report also measures EEVEE's own render of the Volume object
+    (default and tuned settings) at the same views. ``estimate_only``: import, then return :func:`estimate.estimate_run`'s plan
     without baking. ``budget_minutes`` (None: no budget): a run estimated above it, or above
     ``memory_gb`` of peak memory, is cut to fit (a smaller report, fewer directions, then
     vertices: :func:`estimate.plan_budget`) and says so, unless ``explicit`` (the caller asked
@@ -253,7 +299,10 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
         if estimate_only:
             return {"output": str(out), "estimate": plan,
                     "seconds": round(time.perf_counter() - started, 2)}
-        budget = _apply_budget(plan, budget_minutes, explicit, memory_gb)
+        # the import (again, if the surface is cut) and the probe count against the budget
+        budget = _apply_budget(plan, budget_minutes, explicit, memory_gb,
+                               spent_s=time.perf_counter() - started,
+                               reimport_s=surface.get("pvrt_import_seconds", 0.0))
         if budget["vertices"] < plan["vertices"]:
             _log(f"budget: re-importing with at most {budget['vertices']} vertices")
             reused = open_or_import(source, out, max_vertices=budget["vertices"], **import_kw)
@@ -285,7 +334,7 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
     report_started = time.perf_counter()
     table, images = measure_table(surface, volume, rows, bake_seconds, views=views,
                                   resolution=resolution, samples=render_samples,
-                                  out_dir=report_dir)
+                                  out_dir=report_dir, eevee=eevee)
     phases["report"] = time.perf_counter() - report_started
     live.set_model(surface, rows[0]["spec"])
     live.set_live(surface, True)

@@ -11,12 +11,13 @@ from __future__ import annotations
 import shutil
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import bpy
 import numpy as np
 
-from . import bake, live, metrics
+from . import bake, compat, live, metrics
 from .scene import world_matrix
 
 COMPARE_SCENE = "PVRT Compare"
@@ -49,14 +50,11 @@ def render_volume(volume_obj, d, *, samples: int, resolution: int, seed: int = 0
         renderer.close()
 
 
-def render_mesh(surface_obj, volume_obj, d, *, samples: int, resolution: int):
-    """Cycles render of the recoloured surface alone, same camera: (R, R, 4), seconds."""
+@contextmanager
+def _compare_scene(obj, volume_obj, d, resolution: int, engine: str = "CYCLES"):
+    """A private scene holding only ``obj``, the same orthographic camera as
+    :func:`render_volume`, a black world, linear RGBA EXR output; removed on exit."""
     centre, scale = _view(volume_obj)
-    # The colours written for ``d`` are the model's; the native modifier would recompute them
-    # from its own camera logic, so it stays out of this render.
-    shown = {m.name: m.show_render for m in surface_obj.modifiers}
-    for m in surface_obj.modifiers:
-        m.show_render = False
     sc = bpy.data.scenes.new(COMPARE_SCENE)
     cam_data = bpy.data.cameras.new(COMPARE_SCENE)
     cam = bpy.data.objects.new(COMPARE_SCENE, cam_data)
@@ -64,21 +62,14 @@ def render_mesh(surface_obj, volume_obj, d, *, samples: int, resolution: int):
     try:
         world.color = (0.0, 0.0, 0.0)
         sc.world = world
-        sc.collection.objects.link(surface_obj)
+        sc.collection.objects.link(obj)
         sc.collection.objects.link(cam)
         sc.camera = cam
         cam_data.type = "ORTHO"
         cam_data.ortho_scale = scale
         cam_data.clip_start, cam_data.clip_end = 1e-4, 1e4
         cam.matrix_world = bake._matrix(_camera_matrix(centre, d, 2.0 * scale))
-        sc.render.engine = "CYCLES"
-        cy = sc.cycles
-        cy.device = "CPU"
-        cy.samples = samples
-        cy.use_adaptive_sampling = False
-        cy.use_denoising = False
-        cy.pixel_filter_type = "BOX"
-        cy.filter_width = 1.0
+        sc.render.engine = engine
         sc.render.film_transparent = True
         sc.render.resolution_x = sc.render.resolution_y = resolution
         sc.render.resolution_percentage = 100
@@ -86,19 +77,62 @@ def render_mesh(surface_obj, volume_obj, d, *, samples: int, resolution: int):
         sc.render.use_compositing = False
         fmt = sc.render.image_settings
         fmt.file_format, fmt.color_depth, fmt.color_mode = "OPEN_EXR", "32", "RGBA"
-        path = Path(tempfile.mkdtemp(prefix="pvrt-compare-")) / "mesh.exr"
-        sc.render.filepath = str(path)
-        started = time.perf_counter()
-        bpy.ops.render.render(write_still=True, scene=sc.name)
-        seconds = time.perf_counter() - started
-        return _read_exr(path, resolution), seconds
+        yield sc
     finally:
-        for m in surface_obj.modifiers:
-            m.show_render = shown.get(m.name, m.show_render)
         bpy.data.scenes.remove(sc)
         bpy.data.objects.remove(cam)
         bpy.data.cameras.remove(cam_data)
         bpy.data.worlds.remove(world)
+
+
+def _render(sc, resolution: int) -> tuple[np.ndarray, float]:
+    path = Path(tempfile.mkdtemp(prefix="pvrt-compare-")) / "render.exr"
+    sc.render.filepath = str(path)
+    started = time.perf_counter()
+    bpy.ops.render.render(write_still=True, scene=sc.name)
+    seconds = time.perf_counter() - started
+    return _read_exr(path, resolution), seconds
+
+
+def render_mesh(surface_obj, volume_obj, d, *, samples: int, resolution: int):
+    """Cycles render of the recoloured surface alone, same camera: (R, R, 4), seconds."""
+    # The colours written for ``d`` are the model's; the native modifier would recompute them
+    # from its own camera logic, so it stays out of this render.
+    shown = {m.name: m.show_render for m in surface_obj.modifiers}
+    for m in surface_obj.modifiers:
+        m.show_render = False
+    try:
+        with _compare_scene(surface_obj, volume_obj, d, resolution) as sc:
+            cy = sc.cycles
+            cy.device = "CPU"
+            cy.samples = samples
+            cy.use_adaptive_sampling = False
+            cy.use_denoising = False
+            cy.pixel_filter_type = "BOX"
+            cy.filter_width = 1.0
+            return _render(sc, resolution)
+    finally:
+        for m in surface_obj.modifiers:
+            m.show_render = shown.get(m.name, m.show_render)
+
+
+#: EEVEE volume settings tuned for a close match (the issue-15 measurement): the finest
+#: froxel tiles, 128 volume slices, the clip range tight around the volume's box.
+EEVEE_TUNED = {"volumetric_tile_size": "2", "volumetric_samples": 128}
+
+
+def render_volume_eevee(volume_obj, d, *, resolution: int, tuned: bool = False):
+    """EEVEE render of the volume alone, same camera as :func:`render_volume`: what a user
+    sees of the Volume object without baking. ``tuned``: :data:`EEVEE_TUNED` and a volume
+    clip range of the box's extent; else the scene's defaults. Returns (R, R, 4), seconds."""
+    _, scale = _view(volume_obj)
+    with _compare_scene(volume_obj, volume_obj, d, resolution, compat.EEVEE_ENGINE) as sc:
+        if tuned:
+            for key, value in EEVEE_TUNED.items():
+                setattr(sc.eevee, key, value)
+            # the camera is 2 x scale from the centre, the box within scale / 2 of it
+            sc.eevee.volumetric_start, sc.eevee.volumetric_end = 1.5 * scale, 2.5 * scale
+        return _render(sc, resolution)
 
 
 def _read_exr(path: Path, resolution: int) -> np.ndarray:

@@ -148,3 +148,22 @@ def test_default_run_is_cut_to_the_budget_and_says_so(tmp_path, capsys):
     # the report asked for is already below the smallest a budget cuts to: kept
     assert (budget["resolution"], budget["views"]) == (64, 1)
     assert "report 1 views at 64^2" in captured.err
+
+
+def test_time_already_spent_counts_against_the_budget():
+    from pvrt.addon import main_job
+
+    plan = _costed(300, 60)                   # 1,120 s in all
+    plan.update(rays={"total": 1}, peak_rss_gb=1.0)
+    assert not main_job._apply_budget(plan, 20, False, None)["cut"]
+    late = main_job._apply_budget(plan, 20, False, None, spent_s=300)
+    assert late["cut"] and late["estimate_s"] <= 900
+    # a cut surface is imported again: that time is taken out of the bake's share too
+    big = _costed(6000, 1200)
+    big.update(rays={"total": 1}, peak_rss_gb=1.0)
+    cut = main_job._apply_budget(big, 20, False, None, spent_s=300)
+    again = main_job._apply_budget(big, 20, False, None, spent_s=300, reimport_s=100)
+    assert cut["directions"] == again["directions"] == estimate.MIN_DIRECTIONS
+    assert again["vertices"] < cut["vertices"]
+    planned = estimate.plan_budget(big, 1200 - 300 - 100)
+    assert (again["vertices"], again["resolution"]) == (planned["vertices"], planned["resolution"])

@@ -30,11 +30,20 @@ def test_run_end_to_end_then_resume(tmp_path, capsys):
     assert report.exists() and "Table 1" in report.read_text()
     assert (tmp_path / "job_report" / "view0_sh9.png").exists()
 
-    assert cli.main(args) == 0  # run again: nothing is baked twice
+    # run again: nothing is baked twice; this time the report measures EEVEE beside the modes
+    assert cli.main(args + ["--eevee"]) == 0
     second = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert second["reused_import"] is True
     assert second["bake"]["rays_rendered"] == 0
     assert second["bake"]["chunks_reused"] == second["bake"]["chunks"]
+    rows = {m["mode"]: m for m in second["modes"]}
+    for name in ("eevee", "eevee tuned"):
+        # EEVEE's own render of the volume against the same Cycles renders: it shows the
+        # volume (an empty image would score a few dB over the Cycles volume's pixels)
+        assert rows[name]["bytes_per_vertex"] is None and rows[name]["psnr_vertex"] is None
+        assert rows[name]["psnr_image"] > 12 and rows[name]["recolours_per_s"] > 0
+        assert rows[name]["psnr_image_min"] <= rows[name]["psnr_image_max"]
+    assert modes["sh9"]["psnr_image"] == pytest.approx(rows["sh9"]["psnr_image"], abs=1e-6)
 
     bpy.ops.wm.open_mainfile(filepath=str(out))
     surface = scene.find_object("surface")
