@@ -1,7 +1,8 @@
 """Fit every requested mode from a bake, measure it, store it (numpy only).
 
 A mode spec is ``sh<K>`` (K a square: 9, 16, 49, 100, 196, 400, ...), ``sh:auto`` (the fewest
-coefficients meeting a held-out tolerance), ``pca<M>``, ``pca<M>x<Q>`` or ``pca<M>x<Q>sh<K>``
+coefficients meeting a held-out tolerance), ``shc<K>`` (SH per decorrelated colour channel,
+the first at K coefficients and the others at the orders their energy earns: :mod:`.shc`), ``pca<M>``, ``pca<M>x<Q>`` or ``pca<M>x<Q>sh<K>``
 (clustered PCA with M weights per vertex and Q clusters, over an SH fit with K coefficients,
 by default ``(pca.DEFAULT_SH_ORDER + 1)**2``), or ``interp`` (the baked samples,
 interpolated).
@@ -23,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import element_colours, fit, interp, metrics, models, pca, sh
+from . import element_colours, fit, interp, metrics, models, pca, sh, shc
 
 DEFAULT_CLUSTERS = 16
 #: Rounds of fitting the PCA to the baked directions only (``pca.fit_pca``'s ``em_rounds``):
 #: on the Neghip bake one round gained 1.1 dB at pca260x16sh900, three 1.7 dB.
 PCA_EM_ROUNDS = 1
-_SPEC = re.compile(r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp)$")
+_SPEC = re.compile(r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp|shc(\d+))$")
 
 
 def parse_modes(text) -> list[str]:
@@ -39,9 +40,9 @@ def parse_modes(text) -> list[str]:
     for spec in (s.strip().lower() for s in specs):
         m = _SPEC.match(spec)
         if not m:
-            raise ValueError(f"unknown mode {spec!r}: use sh<K>, sh:auto, pca<M>[x<Q>][sh<K>] "
-                             "or interp")
-        for k in (m.group(2), m.group(5)):
+            raise ValueError(f"unknown mode {spec!r}: use sh<K>, sh:auto, shc<K>, "
+                             "pca<M>[x<Q>][sh<K>] or interp")
+        for k in (m.group(2), m.group(5), m.group(6)):
             if k and (int(k) < 1 or round(np.sqrt(int(k))) ** 2 != int(k)):
                 raise ValueError(f"mode {spec}: the number of SH coefficients must be a square")
         out.append(spec)
@@ -59,6 +60,12 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
     sh_cache = {} if sh_cache is None else sh_cache
     if m.group(2):
         return _sh(bake, sh.sh_order(int(m.group(2))), sh_cache)
+    if m.group(6):
+        energies, rotation = _principal_channels(bake, sh_cache)
+        orders = shc.channel_orders(sh.sh_order(int(m.group(6))), energies)
+        sh_cache.setdefault("wanted", set()).update(orders)
+        return shc.from_sh_fits({L: _sh(bake, L, sh_cache) for L in set(orders)}, rotation,
+                                orders)
     if spec == "sh:auto":
         held = _held(bake)
         mix = None if bake.ramp is None else element_colours.mix_matrix(bake.ramp.colours)
@@ -80,18 +87,34 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
 
 
+def _principal_channels(bake, cache: dict):
+    """(energies, rotation) of the bake's principal colour channels, computed once."""
+    if "channels" not in cache:
+        cache["channels"] = shc.principal_channels(shc.channel_moments(bake.values, bake.mask))
+    return cache["channels"]
+
+
 def _pca_order(match) -> int:
     return sh.sh_order(int(match.group(5))) if match.group(5) else pca.DEFAULT_SH_ORDER
 
 
 def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
-                     channels: int = 4) -> float:
+                     channels: int = 4, energies=None) -> float:
     """Stored (16-bit) bytes per vertex of mode ``spec`` before fitting it, shared tables
-    amortised over ``n_vertices`` (what ``measure`` reports as ``bytes_per_vertex_16bit``)."""
+    amortised over ``n_vertices`` (what ``measure`` reports as ``bytes_per_vertex_16bit``).
+
+    ``energies``: the bake's principal channel energies (:func:`.shc.principal_channels`),
+    which set an ``shc`` mode's orders; without them its bytes are an upper bound (every
+    channel at the first one's order)."""
     m = _SPEC.match(parse_modes([spec])[0])
     scale_offset = 2 * 4 / max(n_vertices, 1)           # float32 scale and offset per column
     if m.group(2):
         return channels * int(m.group(2)) * (2 + scale_offset)
+    if m.group(6):
+        L = sh.sh_order(int(m.group(6)))
+        orders = [L] * channels if energies is None else shc.channel_orders(L, energies)
+        return (sum((o + 1) ** 2 for o in orders) * (2 + scale_offset)
+                + (channels * channels + channels) * 4 / max(n_vertices, 1))
     if spec == "sh:auto":     # at most the largest order it tries
         return bytes_per_vertex(f"sh{max(fit.DEFAULT_ORDERS)}", n_directions,
                                 n_vertices, channels)
@@ -109,8 +132,8 @@ def sh_orders_needed(specs) -> set[int]:
     out = set()
     for spec in parse_modes(specs):
         m = _SPEC.match(spec)
-        if m.group(2):
-            out.add(sh.sh_order(int(m.group(2))))
+        if m.group(2) or m.group(6):      # (shc: its first channel's; the data set the others)
+            out.add(sh.sh_order(int(m.group(2) or m.group(6))))
         elif m.group(3):
             out.add(_pca_order(m))
         elif spec == "interp":
@@ -170,14 +193,17 @@ def _coefficients(model) -> int:
     return int(getattr(model, model.per_vertex[0])[0].size)
 
 
-def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None) -> list[tuple]:
+def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
+            cache: dict | None = None) -> list[tuple]:
     """Fit and measure every spec; returns ``[(model, row), ...]`` in spec order.
 
     The shared SH fit of every order the specs need is done by (and counted in the
-    ``fit_seconds`` of) the first mode that needs one.
+    ``fit_seconds`` of) the first mode that needs one. ``cache``: what :func:`fit_mode` keeps
+    across modes, when the caller has begun it.
     """
     specs = parse_modes(specs)
-    cache: dict = {"wanted": sh_orders_needed(specs)}
+    cache = {} if cache is None else cache
+    cache["wanted"] = sh_orders_needed(specs)
     out = []
     for i, spec in enumerate(specs):
         started = time.perf_counter()
@@ -206,16 +232,20 @@ BUDGET_PCA_TRIED = 4
 
 
 def candidates_within(budget: float, n_directions: int, n_vertices: int,
-                      channels: int = 4) -> list[str]:
+                      channels: int = 4, energies=None) -> list[str]:
     """The specs worth fitting for a budget of ``budget`` stored bytes per vertex: the
-    largest SH order within it, the ``BUDGET_PCA_TRIED`` largest clustered PCAs within it (the
-    most weights for each cluster count and base), and the interpolated mode if within it."""
+    largest SH order within it, the largest SH per decorrelated channel (its orders set by
+    ``energies``, the bake's principal channel energies; not tried without them), the
+    ``BUDGET_PCA_TRIED`` largest clustered PCAs within it (the most weights for each cluster
+    count and base), and the interpolated mode if within it."""
     def fits(spec):
-        return bytes_per_vertex(spec, n_directions, n_vertices, channels) <= budget
+        return bytes_per_vertex(spec, n_directions, n_vertices, channels, energies) <= budget
 
     supported = n_directions // 2
-    out = [s for s in (f"sh{(L + 1) ** 2}" for L in reversed(BUDGET_SH_ORDERS))
-           if int(s[2:]) <= supported and fits(s)][:1]
+    out = []
+    for family in ("sh", "shc") if energies is not None else ("sh",):
+        out += [s for s in (f"{family}{(L + 1) ** 2}" for L in reversed(BUDGET_SH_ORDERS))
+                if int(s[len(family):]) <= supported and fits(s)][:1]
     pcas = []
     for base in (b for b in BUDGET_PCA_BASES if b <= supported):
         for q in BUDGET_PCA_CLUSTERS:
@@ -248,9 +278,11 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     n_vertices, n_directions = bake.mask.shape
     channels = bake.values.shape[2]     # RGBA, or an editable bake's element channels
     budgets = [float(b) for b in budgets]
+    cache: dict = {}
+    energies, _ = _principal_channels(bake, cache)
     specs = list(dict.fromkeys(s for b in budgets for s in candidates_within(
-        b, n_directions, n_vertices, channels)))
-    fitted = fit_all(specs, bake, progress=progress) if specs else []
+        b, n_directions, n_vertices, channels, energies)))
+    fitted = fit_all(specs, bake, progress=progress, cache=cache) if specs else []
     chosen, keep = [], {}
     for budget in budgets:
         within = [(m, r) for m, r in fitted if r["bytes_per_vertex_16bit"] <= budget]

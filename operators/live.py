@@ -13,6 +13,8 @@ MODES = (
     ("SH", "Spherical Harmonics", "Per-vertex SH at a fitted order, recoloured by numpy; "
                                   "native Geometry Nodes path for renders up to "
                                   f"{live.NATIVE_MAX_K} coefficients"),
+    ("SHC", "SH per Colour Channel", "SH of the decorrelated colour channels, each at the "
+                                     "order its energy earns (recoloured by numpy)"),
     ("PCA", "Clustered PCA", "Clustered PCA weights over SH (recoloured by numpy)"),
     ("INTERP", "Interpolated", "Every baked sample, interpolated between the nearest three"),
     ("GPU", "GPU Per-Pixel SH", "SH basis evaluated per pixel in the material (9 or 16 "
@@ -37,6 +39,10 @@ def _names_for(obj, mode: str) -> list[tuple[str, str]]:
                     key=lambda n: int(n[2:]))
         prefix = "gpu" if mode == "GPU" else "sh"
         return [(prefix + n[2:], f"{n[2:]} coefficients") for n in sh]
+    if mode == "SHC":
+        shc = sorted((n for n in names if n.startswith("shc") and n[3:].isdigit()),
+                     key=lambda n: int(n[3:]))
+        return [(n, f"{n[3:]} coefficients, first channel") for n in shc]
     if mode == "PCA":
         return [(n, n) for n in names if n.startswith("pca")]
     return [(n, n) for n in names if n == "interp"]
