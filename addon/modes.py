@@ -1,7 +1,8 @@
 """Fit every requested mode from a bake, measure it, store it (numpy only).
 
 A mode spec is ``sh<K>`` (K a square: 9, 16, 49, 100, 196, 400, ...), ``sh:auto`` (the fewest
-coefficients meeting a held-out tolerance), ``shc<K>`` (SH per decorrelated colour channel,
+coefficients meeting a held-out tolerance), ``auto`` (the fewest stored bytes meeting it, of
+any family: :func:`fit_auto`), ``shc<K>`` (SH per decorrelated colour channel,
 the first at K coefficients and the others at the orders their energy earns: :mod:`.shc`), ``pca<M>``, ``pca<M>x<Q>`` or ``pca<M>x<Q>sh<K>``
 (clustered PCA with M weights per vertex and Q clusters, over an SH fit with K coefficients,
 by default ``(pca.DEFAULT_SH_ORDER + 1)**2``), or ``interp`` (the baked samples,
@@ -30,7 +31,8 @@ DEFAULT_CLUSTERS = 16
 #: Rounds of fitting the PCA to the baked directions only (``pca.fit_pca``'s ``em_rounds``):
 #: on the Neghip bake one round gained 1.1 dB at pca260x16sh900, three 1.7 dB.
 PCA_EM_ROUNDS = 1
-_SPEC = re.compile(r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp|shc(\d+))$")
+_SPEC = re.compile(
+    r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp|shc(\d+)|auto)$")
 
 
 def parse_modes(text) -> list[str]:
@@ -41,7 +43,7 @@ def parse_modes(text) -> list[str]:
         m = _SPEC.match(spec)
         if not m:
             raise ValueError(f"unknown mode {spec!r}: use sh<K>, sh:auto, shc<K>, "
-                             "pca<M>[x<Q>][sh<K>] or interp")
+                             "pca<M>[x<Q>][sh<K>], interp or auto")
         for k in (m.group(2), m.group(5), m.group(6)):
             if k and (int(k) < 1 or round(np.sqrt(int(k))) ** 2 != int(k)):
                 raise ValueError(f"mode {spec}: the number of SH coefficients must be a square")
@@ -66,6 +68,8 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
         sh_cache.setdefault("wanted", set()).update(orders)
         return shc.from_sh_fits({L: _sh(bake, L, sh_cache) for L in set(orders)}, rotation,
                                 orders)
+    if spec == "auto":
+        return fit_auto(bake, tolerance_db, sh_cache)
     if spec == "sh:auto":
         held = _held(bake)
         mix = None if bake.ramp is None else element_colours.mix_matrix(bake.ramp.colours)
@@ -115,6 +119,8 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
         orders = [L] * channels if energies is None else shc.channel_orders(L, energies)
         return (sum((o + 1) ** 2 for o in orders) * (2 + scale_offset)
                 + (channels * channels + channels) * 4 / max(n_vertices, 1))
+    if spec == "auto":        # at most the interpolated mode, the largest it tries
+        return bytes_per_vertex("interp", n_directions, n_vertices, channels)
     if spec == "sh:auto":     # at most the largest order it tries
         return bytes_per_vertex(f"sh{max(fit.DEFAULT_ORDERS)}", n_directions,
                                 n_vertices, channels)
@@ -232,12 +238,13 @@ BUDGET_PCA_TRIED = 4
 
 
 def candidates_within(budget: float, n_directions: int, n_vertices: int,
-                      channels: int = 4, energies=None) -> list[str]:
+                      channels: int = 4, energies=None, every_order: bool = False) -> list[str]:
     """The specs worth fitting for a budget of ``budget`` stored bytes per vertex: the
     largest SH order within it, the largest SH per decorrelated channel (its orders set by
     ``energies``, the bake's principal channel energies; not tried without them), the
     ``BUDGET_PCA_TRIED`` largest clustered PCAs within it (the most weights for each cluster
-    count and base), and the interpolated mode if within it."""
+    count and base), and the interpolated mode if within it. ``every_order``: every SH and
+    SH-per-channel order within it, not only the largest."""
     def fits(spec):
         return bytes_per_vertex(spec, n_directions, n_vertices, channels, energies) <= budget
 
@@ -245,7 +252,7 @@ def candidates_within(budget: float, n_directions: int, n_vertices: int,
     out = []
     for family in ("sh", "shc") if energies is not None else ("sh",):
         out += [s for s in (f"{family}{(L + 1) ** 2}" for L in reversed(BUDGET_SH_ORDERS))
-                if int(s[len(family):]) <= supported and fits(s)][:1]
+                if int(s[len(family):]) <= supported and fits(s)][:None if every_order else 1]
     pcas = []
     for base in (b for b in BUDGET_PCA_BASES if b <= supported):
         for q in BUDGET_PCA_CLUSTERS:
@@ -296,6 +303,52 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
         if best:
             keep[best[1]["spec"]] = best
     return list(keep.values()), chosen
+
+
+#: The first per-vertex byte budget ``auto`` tries; it doubles until a mode meets the
+#: tolerance.
+AUTO_FIRST_BUDGET = 64.0
+
+
+def fit_auto(bake, tolerance_db: float, cache: dict | None = None):
+    """The mode of any family with the fewest stored bytes per vertex whose held-out PSNR
+    (16-bit, :func:`measure`) meets ``tolerance_db``.
+
+    The candidates of a byte budget (:func:`candidates_within`, every SH order within it) are
+    fitted and measured, from ``AUTO_FIRST_BUDGET`` doubling up to the interpolated mode's
+    bytes; the first budget with a mode that meets the tolerance gives the smallest of those. If none does, the most
+    accurate one tried, with a warning. The model's ``warnings`` say what was chosen and how.
+    """
+    cache = {} if cache is None else cache
+    n_vertices, n_directions = bake.mask.shape
+    channels = bake.values.shape[2]
+    energies, _ = _principal_channels(bake, cache)
+    largest = bytes_per_vertex("interp", n_directions, n_vertices, channels)
+    tried: dict[str, tuple] = {}
+    budget = AUTO_FIRST_BUDGET
+    while True:
+        for spec in candidates_within(budget, n_directions, n_vertices, channels, energies,
+                                      every_order=True):
+            if spec not in tried:
+                cache["wanted"] = set(cache.get("wanted", ())) | sh_orders_needed([spec])
+                model = fit_mode(spec, bake, tolerance_db, cache)
+                tried[spec] = (model, measure(model, bake))
+        meeting = [(r["bytes_per_vertex_16bit"], s) for s, (_, r) in tried.items()
+                   if r["psnr_16bit"] >= tolerance_db]
+        if meeting or budget >= largest:
+            break
+        budget *= 2
+    if meeting:
+        spec = min(meeting)[1]
+        how = f"the fewest bytes meeting {tolerance_db:g} dB"
+    else:
+        spec = max(tried, key=lambda s: tried[s][1]["psnr_16bit"])
+        how = f"none met {tolerance_db:g} dB: the most accurate"
+    model, row = tried[spec]
+    model.warnings = list(getattr(model, "warnings", [])) + [
+        f"auto: {spec} ({row['bytes_per_vertex_16bit']:.0f} B/vertex, "
+        f"{row['psnr_16bit']:.1f} dB), {how} of {len(tried)} modes tried"]
+    return model
 
 
 #: Bits per stored per-vertex number in the fit folder: the bytes per vertex reported as

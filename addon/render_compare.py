@@ -131,6 +131,7 @@ def render_volume_eevee(volume_obj, d, *, resolution: int, tuned: bool = False):
             for key, value in EEVEE_TUNED.items():
                 setattr(sc.eevee, key, value)
             # the camera is 2 x scale from the centre, the box within scale / 2 of it
+            sc.eevee.use_volume_custom_range = True
             sc.eevee.volumetric_start, sc.eevee.volumetric_end = 1.5 * scale, 2.5 * scale
         return _render(sc, resolution)
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -35,6 +36,7 @@ from neghip_bake import neghip_bake  # noqa: E402
 from pvrt.addon import directions, interp, main_job, metrics, modes  # noqa: E402
 
 SH_CANDIDATES = ["sh9", "sh16", "sh25", "sh36", "sh49", "sh100", "sh196", "sh289", "sh400"]
+SHC_CANDIDATES = ["shc49", "shc100", "shc196", "shc400", "shc900"]
 PCA_CANDIDATES = ["pca16x16", "pca32x16", "pca48x16", "pca64x16", "pca48x32",
                   "pca260x16sh900"]
 BUDGETS = {"294B": 294, "2.4KB": 2400}
@@ -43,7 +45,7 @@ CLEAN_SAMPLES = 8
 
 
 def best_under(rows, family, budget):
-    fits = [r for r in rows if r["spec"].startswith(family)
+    fits = [r for r in rows if re.match(r"[a-z]+", r["spec"]).group() == family
             and r["bytes_per_vertex_16bit"] <= budget]
     return max(fits, key=lambda r: r["psnr_16bit"]) if fits else None
 
@@ -104,17 +106,17 @@ def main():
     default_seconds = time.perf_counter() - started
     del default
     started = time.perf_counter()
-    fitted = modes.fit_all(SH_CANDIDATES + PCA_CANDIDATES + ["interp"], bake)
+    fitted = modes.fit_all(SH_CANDIDATES + SHC_CANDIDATES + PCA_CANDIDATES + ["interp"], bake)
     total = time.perf_counter() - started
     rows = [row for _, row in fitted]
     budgets = {}
     for label, budget in BUDGETS.items():
-        s, p = best_under(rows, "sh", budget), best_under(rows, "pca", budget)
-        budgets[label] = {"sh": s and {k: s[k] for k in ("spec", "bytes_per_vertex_16bit",
-                                                         "psnr_16bit")},
-                          "pca": p and {k: p[k] for k in ("spec", "bytes_per_vertex_16bit",
-                                                          "psnr_16bit")},
-                          "pca_gain_db": (p["psnr_16bit"] - s["psnr_16bit"]) if s and p else None}
+        best = {f: best_under(rows, f, budget) for f in ("sh", "shc", "pca")}
+        budgets[label] = {f: b and {k: b[k] for k in ("spec", "bytes_per_vertex_16bit",
+                                                      "psnr_16bit")}
+                          for f, b in best.items()}
+        s, p = best["sh"], best["pca"]
+        budgets[label]["pca_gain_db"] = (p["psnr_16bit"] - s["psnr_16bit"]) if s and p else None
     interp_row = next(r for r in rows if r["spec"] == "interp")
     by_spec = {row["spec"]: model for model, row in fitted}
     limit = interp_limit(path, bake, by_spec["interp"])

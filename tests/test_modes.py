@@ -113,3 +113,18 @@ def test_fit_within_bytes_chooses_the_most_accurate_mode_within_each_budget():
     assert chosen[2]["spec"].startswith("sh") and chosen[2]["psnr_vertex"] > 45
     assert chosen[1]["psnr_vertex"] < 30
     assert [r["spec"] for _, r in fitted] == list(dict.fromkeys(c["spec"] for c in chosen[1:]))
+
+
+def test_auto_picks_the_fewest_bytes_of_any_family_meeting_the_tolerance():
+    bake = _synthetic_bake(n_vertices=200)
+    (model, row), = modes.fit_all(["auto"], bake, tolerance_db=40.0)
+    assert row["spec"] == "auto" and row["psnr_16bit"] >= 40.0
+    # the signal is order 3: SH 16 meets 40 dB, so auto stores no more than it does
+    (_, sh16), = modes.fit_all(["sh16"], bake)
+    assert sh16["psnr_16bit"] >= 40.0
+    assert row["bytes_per_vertex_16bit"] <= sh16["bytes_per_vertex_16bit"] + 1e-9
+    assert any(w.startswith(f"auto: {model.name}") and "fewest bytes" in w
+               for w in row["warnings"])
+    # a tolerance nothing meets: the most accurate mode tried, and it says so
+    (_, row), = modes.fit_all(["auto"], bake, tolerance_db=500.0)
+    assert any("none met 500 dB" in w for w in row["warnings"])
