@@ -133,7 +133,8 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     """What ``run_job`` will cost on this machine for the surface and volume in the scene.
 
     Returns a dict: vertices, directions, rays (main, held-out), seconds (bake, fit, report,
-    total, each an estimate), peak_rss_gb, disk_gb (bake cache, fit), modes (spec and bytes
+    total, each an estimate), bake_parts (the bake's seconds: setup, main, heldout),
+    peak_rss_gb, disk_gb (bake cache, fit), modes (spec and bytes
     per vertex) and the probe's own figures.
     """
     specs = modes.parse_modes(specs)
@@ -180,6 +181,9 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     return {
         "vertices": n_vertices, "directions": n_directions, "samples": samples,
         "rays": {"main": rays, "heldout": held_rays, "total": rays + held_rays},
+        "bake_parts": {"setup": round(setup, 1),
+                       "main": round(seconds_per_work * rays * samples, 1),
+                       "heldout": round(seconds_per_work * held_rays * hs, 1)},
         "seconds": {"bake": round(bake_s, 1), "fit": round(fit_total, 1),
                     "report": round(report_s, 1),
                     "total": round(bake_s + fit_total + report_s, 1)},
@@ -242,37 +246,63 @@ def memory_vertices(estimate: dict, memory_gb: float | None) -> int:
     return int(min(estimate["vertices"], max(room, 0.0) // mem["per_vertex_bytes"]))
 
 
+def _bake_and_fit_costs(estimate: dict) -> tuple[float, float, float]:
+    """(seconds whatever the size, seconds that scale with vertices x directions, seconds
+    that scale with vertices only) of the estimate's bake and fit: the bake's set-up is
+    fixed, its held-out part has as many directions whatever the baked ones, the main part
+    and the fit scale with both. An estimate without ``bake_parts`` scales it all."""
+    sec = estimate["seconds"]
+    parts = estimate.get("bake_parts")
+    if parts is None:
+        return 0.0, sec["bake"] + sec["fit"], 0.0
+    return parts["setup"], parts["main"] + sec["fit"], parts["heldout"]
+
+
 def plan_budget(estimate: dict, budget_s: float, memory_gb: float | None = None) -> dict:
     """Report size, directions and vertices that bring ``estimate`` within ``budget_s``
     seconds and ``memory_gb`` of peak memory.
 
-    Bake and fit scale with vertices x directions, the report with views x pixels. A run over
+    The bake's main part and the fit scale with vertices x directions, its held-out part with
+    vertices (:func:`_bake_and_fit_costs`), the report with views x pixels. A run over
     the budget first gets its report cut to ``REPORT_SHARE`` of the budget (resolution down
     to ``MIN_RESOLUTION``, then views down to ``MIN_VIEWS``); the rest of the budget goes to
     the bake and the fit: directions are cut first, down to ``MIN_DIRECTIONS``, then vertices
     (not below ``MIN_VERTICES``). Vertices are also cut to what ``memory_gb`` allows
     (:func:`memory_vertices`). Returns ``{"directions", "vertices", "resolution", "views",
-    "seconds", "peak_rss_gb", "fits"}`` (``peak_rss_gb`` None without a memory model), ``fits`` False when even the smallest run is over the budget.
+    "seconds", "phase_seconds", "peak_rss_gb", "fits"}`` (``peak_rss_gb`` None without a memory model),
+    ``fits`` False when even the smallest run is over the budget.
     """
     sec = estimate["seconds"]
-    scalable = sec["bake"] + sec["fit"]
+    setup, per_vd, per_v = _bake_and_fit_costs(estimate)
     d, v = estimate["directions"], estimate["vertices"]
     cost = estimate.get("report_cost") or {}
     res, views = cost.get("resolution"), cost.get("views")
     v_memory = max(min(v, MIN_VERTICES), memory_vertices(estimate, memory_gb))
     new_d, new_v = d, min(v, v_memory)
-    if sec["total"] > budget_s and scalable > 0:
+
+    def seconds_at(n_d, n_v):
+        return (report_seconds(estimate, res, views) + setup
+                + per_vd * (n_d * n_v) / (d * v) + per_v * n_v / v)
+
+    if sec["total"] > budget_s and per_vd + per_v > 0:
         res, views = _cut_report(estimate, REPORT_SHARE * budget_s)
-        fixed = report_seconds(estimate, res, views)
-        share = min(max(budget_s - fixed, 0.0) / scalable, 1.0)  # of vertices x directions
-        new_d = max(min(d, MIN_DIRECTIONS), int(math.floor(d * share)))
-        if new_d * new_v > share * d * v:
-            new_v = max(min(v, MIN_VERTICES), int(math.floor(share * d * v / new_d)))
+        room = max(budget_s - report_seconds(estimate, res, views) - setup, 0.0)
+        # directions first: at all vertices, the share of them the room leaves
+        share = (room - per_v) / per_vd if per_vd > 0 else 0.0
+        new_d = max(min(d, MIN_DIRECTIONS), int(math.floor(d * min(max(share, 0.0), 1.0))))
+        if seconds_at(new_d, new_v) > budget_s:
+            per_vertex = (per_vd * new_d / d + per_v) / v
+            new_v = max(min(v, MIN_VERTICES), int(math.floor(room / per_vertex)))
         new_v = min(new_v, v_memory)
-    seconds = report_seconds(estimate, res, views) + scalable * (new_d * new_v) / (d * v)
+    seconds = seconds_at(new_d, new_v)
+    fit_s = sec["fit"] * (new_d * new_v) / (d * v)
+    report_s = report_seconds(estimate, res, views)
+    phases = {"bake": round(seconds - fit_s - report_s, 1), "fit": round(fit_s, 1),
+              "report": round(report_s, 1)}
     mem = estimate.get("memory")
     peak = None if mem is None else round(
         (mem["fixed_bytes"] + mem["per_vertex_bytes"] * new_v) / 2 ** 30, 2)
     return {"directions": int(new_d), "vertices": int(new_v), "resolution": res,
-            "views": views, "seconds": round(seconds, 1), "peak_rss_gb": peak,
+            "views": views, "seconds": round(seconds, 1), "phase_seconds": phases,
+            "peak_rss_gb": peak,
             "fits": seconds <= budget_s}

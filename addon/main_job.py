@@ -239,7 +239,8 @@ def _apply_budget(plan: dict, budget_minutes: float, explicit: bool,
         _log(f"{limits}: {full}")
         return {**kept, "directions": plan["directions"], "vertices": plan["vertices"],
                 "resolution": cost.get("resolution"), "views": cost.get("views"),
-                "estimate_s": total, "cut": False}
+                "estimate_s": total, "cut": False, "estimate_phase_seconds": {
+                    k: plan["seconds"][k] for k in ("bake", "fit", "report")}}
     if explicit:
         raise OverBudget(f"{full}, over the {limits}; run with --no-budget to run it anyway, "
                          "or --budget-minutes N / --memory-gb N", plan)
@@ -251,7 +252,8 @@ def _apply_budget(plan: dict, budget_minutes: float, explicit: bool,
          + ("" if chosen["fits"] else "; still over the budget at the smallest size allowed"))
     return {**kept, "directions": chosen["directions"], "vertices": chosen["vertices"],
             "resolution": chosen["resolution"], "views": chosen["views"],
-            "estimate_s": chosen["seconds"], "estimate_peak_rss_gb": chosen["peak_rss_gb"],
+            "estimate_s": chosen["seconds"], "estimate_phase_seconds": chosen["phase_seconds"],
+            "estimate_peak_rss_gb": chosen["peak_rss_gb"],
             "cut": True}
 
 

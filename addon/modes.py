@@ -2,11 +2,11 @@
 
 A mode spec is ``sh<K>`` (K a square: 9, 16, 49, 100, 196, 400, ...), ``sh:auto`` (the fewest
 coefficients meeting a held-out tolerance), ``auto`` (the fewest stored bytes meeting it, of
-any family: :func:`fit_auto`), ``shc<K>`` (SH per decorrelated colour channel,
-the first at K coefficients and the others at the orders their energy earns: :mod:`.shc`), ``pca<M>``, ``pca<M>x<Q>`` or ``pca<M>x<Q>sh<K>``
-(clustered PCA with M weights per vertex and Q clusters, over an SH fit with K coefficients,
-by default ``(pca.DEFAULT_SH_ORDER + 1)**2``), or ``interp`` (the baked samples,
-interpolated).
+any family: :func:`fit_auto`), ``shc<K>`` (SH per decorrelated colour channel, the first
+at K coefficients and the others at the orders their energy earns: :mod:`.shc`), ``pca<M>``,
+``pca<M>x<Q>`` or ``pca<M>x<Q>sh<K>`` (clustered PCA with M weights per vertex and Q
+clusters, over an SH fit with K coefficients, by default ``(pca.DEFAULT_SH_ORDER + 1)**2``),
+or ``interp`` (the baked samples, interpolated).
 
 :func:`fit_all` fits every SH order its specs need (``sh<K>``, the PCA bases, the
 interpolated mode's fill) in one :func:`fit.fit_sh_orders` call, and the PCA modes over the
@@ -316,8 +316,8 @@ def fit_auto(bake, tolerance_db: float, cache: dict | None = None):
 
     The candidates of a byte budget (:func:`candidates_within`, every SH order within it) are
     fitted and measured, from ``AUTO_FIRST_BUDGET`` doubling up to the interpolated mode's
-    bytes; the first budget with a mode that meets the tolerance gives the smallest of those. If none does, the most
-    accurate one tried, with a warning. The model's ``warnings`` say what was chosen and how.
+    bytes; the first budget with a mode that meets the tolerance gives the smallest of those.
+    If none does, the most accurate one tried, with a warning. The model's ``warnings`` say what was chosen and how.
     """
     cache = {} if cache is None else cache
     n_vertices, n_directions = bake.mask.shape

@@ -45,7 +45,8 @@ class PVRT_SceneProperties(bpy.types.PropertyGroup):
                     "positions and alphas stay fixed); costs ceil((colours - 1) / 3) renders "
                     "per ray")
     modes: bpy.props.StringProperty(name="Modes", default="sh49,sh100,pca16x32,interp",
-                                    description="Modes to fit: sh<K>, shc<K>, pca<M>x<Q>, interp")
+                                    description="Modes to fit: sh<K>, shc<K>, pca<M>x<Q>, "
+                                                "interp, auto")
     job_progress: bpy.props.FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
     status: bpy.props.StringProperty(name="Status", default="")
 

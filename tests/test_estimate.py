@@ -17,7 +17,8 @@ def _plan(bake_s, fit_s, report_s, d=4000, v=100_000):
 def test_budget_keeps_a_run_that_fits():
     got = estimate.plan_budget(_plan(100, 50, 30), 600)
     assert got == {"directions": 4000, "vertices": 100_000, "resolution": None, "views": None,
-                   "seconds": 180, "peak_rss_gb": None, "fits": True}
+                   "seconds": 180, "phase_seconds": {"bake": 100, "fit": 50, "report": 30},
+                   "peak_rss_gb": None, "fits": True}
 
 
 def test_budget_cuts_directions_first_then_vertices():
@@ -34,6 +35,25 @@ def test_budget_cuts_directions_first_then_vertices():
     got = estimate.plan_budget(_plan(1500, 300, 2000), 900)
     assert got["directions"] == estimate.MIN_DIRECTIONS
     assert got["vertices"] == estimate.MIN_VERTICES and not got["fits"]
+
+
+def test_budget_counts_the_held_out_bake_as_independent_of_the_directions():
+    # 60 s set-up, main bake 1,000 s, fit 200 s (both scale with vertices x directions) and a
+    # held-out part of 600 s, as many directions however many are baked; report 60 s
+    plan = _plan(1660, 200, 60)
+    plan["bake_parts"] = {"setup": 60, "main": 1000, "heldout": 600}
+    got = estimate.plan_budget(plan, 900)
+    # 780 s of room: the held-out part takes 600 of it, 180 of the 1,200 s are left
+    assert got["directions"] == int(4000 * 180 / 1200) and got["vertices"] == 100_000
+    assert got["seconds"] == pytest.approx(900, abs=1) and got["fits"]
+    # a larger held-out part: directions at their floor, then the vertices, each at what
+    # it costs in all (main and fit at 500 directions, held-out)
+    plan["bake_parts"]["heldout"] = 700
+    got = estimate.plan_budget(plan, 900)
+    assert got["directions"] == estimate.MIN_DIRECTIONS
+    per_vertex = (1200 * estimate.MIN_DIRECTIONS / 4000 + 700) / 100_000
+    assert got["vertices"] == int(780 / per_vertex)
+    assert got["seconds"] <= 900 and got["fits"]
 
 
 def _costed(bake_s, fit_s, *, views=8, resolution=512, modes=7, memory=None):
