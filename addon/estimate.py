@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import sys
 import tempfile
 import time
 import tracemalloc
@@ -47,6 +48,17 @@ REPORT_SHARE = 1 / 3
 #: The smallest report a budget cuts to: resolution first, then views.
 MIN_RESOLUTION = 192
 MIN_VIEWS = 4
+
+
+def _peak_rss_bytes() -> int:
+    """This process's peak resident memory so far (0 where unknown): the import's and the
+    probe's Cycles renders' included, which no vertex count changes."""
+    try:
+        import resource
+    except ImportError:       # Windows
+        return 0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak if sys.platform == "darwin" else peak * 1024)   # bytes there, else kB
 
 
 def _rss_bytes() -> int:
@@ -178,6 +190,7 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     mem_per_vertex = min(max((fit_peak - peak_small) / (len(idx) - len(small)), 0.0),
                          fit_peak / len(idx))
     peak = rss_now + fit_peak + mem_per_vertex * (n_vertices - len(idx))
+    reached = _peak_rss_bytes()
     return {
         "vertices": n_vertices, "directions": n_directions, "samples": samples,
         "rays": {"main": rays, "heldout": held_rays, "total": rays + held_rays},
@@ -187,9 +200,9 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
         "seconds": {"bake": round(bake_s, 1), "fit": round(fit_total, 1),
                     "report": round(report_s, 1),
                     "total": round(bake_s + fit_total + report_s, 1)},
-        "peak_rss_gb": round(peak / 2 ** 30, 2),
+        "peak_rss_gb": round(max(peak, reached) / 2 ** 30, 2),
         "memory": {"fixed_bytes": float(peak - mem_per_vertex * n_vertices),
-                   "per_vertex_bytes": float(mem_per_vertex)},
+                   "per_vertex_bytes": float(mem_per_vertex), "reached_bytes": float(reached)},
         "report_cost": {"views": n_views, "resolution": resolution, "modes": len(specs),
                         "volume_s": [va, vb], "mesh_s": [ma, mb]},
         "disk_gb": {"bake_cache": round((rays + held_rays) * 16 / 2 ** 30
@@ -269,8 +282,8 @@ def plan_budget(estimate: dict, budget_s: float, memory_gb: float | None = None)
     the bake and the fit: directions are cut first, down to ``MIN_DIRECTIONS``, then vertices
     (not below ``MIN_VERTICES``). Vertices are also cut to what ``memory_gb`` allows
     (:func:`memory_vertices`). Returns ``{"directions", "vertices", "resolution", "views",
-    "seconds", "phase_seconds", "peak_rss_gb", "fits"}`` (``peak_rss_gb`` None without a memory model),
-    ``fits`` False when even the smallest run is over the budget.
+    "seconds", "phase_seconds", "peak_rss_gb", "fits"}`` (``peak_rss_gb`` None without a
+    memory model; never below the peak the process reached already), ``fits`` False when even the smallest run is over the budget.
     """
     sec = estimate["seconds"]
     setup, per_vd, per_v = _bake_and_fit_costs(estimate)
@@ -300,8 +313,9 @@ def plan_budget(estimate: dict, budget_s: float, memory_gb: float | None = None)
     phases = {"bake": round(seconds - fit_s - report_s, 1), "fit": round(fit_s, 1),
               "report": round(report_s, 1)}
     mem = estimate.get("memory")
-    peak = None if mem is None else round(
-        (mem["fixed_bytes"] + mem["per_vertex_bytes"] * new_v) / 2 ** 30, 2)
+    peak = None if mem is None else round(max(
+        mem["fixed_bytes"] + mem["per_vertex_bytes"] * new_v, mem.get("reached_bytes", 0.0))
+        / 2 ** 30, 2)
     return {"directions": int(new_d), "vertices": int(new_v), "resolution": res,
             "views": views, "seconds": round(seconds, 1), "phase_seconds": phases,
             "peak_rss_gb": peak,

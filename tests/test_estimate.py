@@ -98,6 +98,9 @@ def test_memory_budget_cuts_vertices_even_within_the_time():
     assert 7.99 < got["peak_rss_gb"] <= 8
     assert estimate.plan_budget(plan, 3600)["vertices"] == 100_000    # no memory budget
     assert estimate.memory_vertices(plan, 0.5) == 0       # not even the fixed part fits
+    # the process has reached 9 GB already (its import, the probe's renders): never below it
+    plan["memory"]["reached_bytes"] = 9 * 2 ** 30
+    assert estimate.plan_budget(plan, 3600, memory_gb=8)["peak_rss_gb"] == 9
 
 
 def test_mode_bytes_match_the_fitted_models():
