@@ -179,7 +179,9 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     scale = n_vertices / len(idx)
-    bake_s = setup + seconds_per_work * (rays * samples + held_rays * hs)
+    bake_parts = {"setup": setup, "main": seconds_per_work * rays * samples,
+                  "heldout": seconds_per_work * held_rays * hs}
+    bake_s = sum(bake_parts.values())
     per_vertex = max((fit_s - fit_small) / (len(idx) - len(small)), fit_s / len(idx) / 4)
     fit_total = max(fit_s - per_vertex * len(idx), 0.0) + per_vertex * n_vertices
     pixels = resolution * resolution
@@ -194,9 +196,7 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     return {
         "vertices": n_vertices, "directions": n_directions, "samples": samples,
         "rays": {"main": rays, "heldout": held_rays, "total": rays + held_rays},
-        "bake_parts": {"setup": round(setup, 1),
-                       "main": round(seconds_per_work * rays * samples, 1),
-                       "heldout": round(seconds_per_work * held_rays * hs, 1)},
+        "bake_parts": {k: round(t, 1) for k, t in bake_parts.items()},
         "seconds": {"bake": round(bake_s, 1), "fit": round(fit_total, 1),
                     "report": round(report_s, 1),
                     "total": round(bake_s + fit_total + report_s, 1)},
@@ -283,7 +283,8 @@ def plan_budget(estimate: dict, budget_s: float, memory_gb: float | None = None)
     (not below ``MIN_VERTICES``). Vertices are also cut to what ``memory_gb`` allows
     (:func:`memory_vertices`). Returns ``{"directions", "vertices", "resolution", "views",
     "seconds", "phase_seconds", "peak_rss_gb", "fits"}`` (``peak_rss_gb`` None without a
-    memory model; never below the peak the process reached already), ``fits`` False when even the smallest run is over the budget.
+    memory model; never below the peak the process reached already), ``fits`` False when
+    even the smallest run is over the budget.
     """
     sec = estimate["seconds"]
     setup, per_vd, per_v = _bake_and_fit_costs(estimate)
@@ -292,31 +293,26 @@ def plan_budget(estimate: dict, budget_s: float, memory_gb: float | None = None)
     res, views = cost.get("resolution"), cost.get("views")
     v_memory = max(min(v, MIN_VERTICES), memory_vertices(estimate, memory_gb))
     new_d, new_v = d, min(v, v_memory)
-
-    def seconds_at(n_d, n_v):
-        return (report_seconds(estimate, res, views) + setup
-                + per_vd * (n_d * n_v) / (d * v) + per_v * n_v / v)
-
     if sec["total"] > budget_s and per_vd + per_v > 0:
         res, views = _cut_report(estimate, REPORT_SHARE * budget_s)
         room = max(budget_s - report_seconds(estimate, res, views) - setup, 0.0)
         # directions first: at all vertices, the share of them the room leaves
         share = (room - per_v) / per_vd if per_vd > 0 else 0.0
         new_d = max(min(d, MIN_DIRECTIONS), int(math.floor(d * min(max(share, 0.0), 1.0))))
-        if seconds_at(new_d, new_v) > budget_s:
-            per_vertex = (per_vd * new_d / d + per_v) / v
+        per_vertex = (per_vd * new_d / d + per_v) / v
+        if per_vertex * new_v > room:
             new_v = max(min(v, MIN_VERTICES), int(math.floor(room / per_vertex)))
         new_v = min(new_v, v_memory)
-    seconds = seconds_at(new_d, new_v)
-    fit_s = sec["fit"] * (new_d * new_v) / (d * v)
-    report_s = report_seconds(estimate, res, views)
-    phases = {"bake": round(seconds - fit_s - report_s, 1), "fit": round(fit_s, 1),
-              "report": round(report_s, 1)}
+    kept = new_d * new_v / (d * v)          # of vertices x directions
+    phases = {"bake": setup + (per_vd - sec["fit"]) * kept + per_v * new_v / v,
+              "fit": sec["fit"] * kept, "report": report_seconds(estimate, res, views)}
+    seconds = sum(phases.values())
     mem = estimate.get("memory")
     peak = None if mem is None else round(max(
         mem["fixed_bytes"] + mem["per_vertex_bytes"] * new_v, mem.get("reached_bytes", 0.0))
         / 2 ** 30, 2)
     return {"directions": int(new_d), "vertices": int(new_v), "resolution": res,
-            "views": views, "seconds": round(seconds, 1), "phase_seconds": phases,
+            "views": views, "seconds": round(seconds, 1),
+            "phase_seconds": {k: round(t, 1) for k, t in phases.items()},
             "peak_rss_gb": peak,
             "fits": seconds <= budget_s}

@@ -317,7 +317,8 @@ def fit_auto(bake, tolerance_db: float, cache: dict | None = None):
     The candidates of a byte budget (:func:`candidates_within`, every SH order within it) are
     fitted and measured, from ``AUTO_FIRST_BUDGET`` doubling up to the interpolated mode's
     bytes; the first budget with a mode that meets the tolerance gives the smallest of those.
-    If none does, the most accurate one tried, with a warning. The model's ``warnings`` say what was chosen and how.
+    If none does, the most accurate one tried, with a warning. The model's ``warnings`` say
+    what was chosen and how.
     """
     cache = {} if cache is None else cache
     n_vertices, n_directions = bake.mask.shape
@@ -327,12 +328,13 @@ def fit_auto(bake, tolerance_db: float, cache: dict | None = None):
     tried: dict[str, tuple] = {}
     budget = AUTO_FIRST_BUDGET
     while True:
-        for spec in candidates_within(budget, n_directions, n_vertices, channels, energies,
-                                      every_order=True):
-            if spec not in tried:
-                cache["wanted"] = set(cache.get("wanted", ())) | sh_orders_needed([spec])
-                model = fit_mode(spec, bake, tolerance_db, cache)
-                tried[spec] = (model, measure(model, bake))
+        new = [s for s in candidates_within(budget, n_directions, n_vertices, channels,
+                                            energies, every_order=True) if s not in tried]
+        # every SH order this round needs in one fit, not one fit per candidate
+        cache.setdefault("wanted", set()).update(sh_orders_needed(new))
+        for spec in new:
+            model = fit_mode(spec, bake, tolerance_db, cache)
+            tried[spec] = (model, measure(model, bake))
         meeting = [(r["bytes_per_vertex_16bit"], s) for s, (_, r) in tried.items()
                    if r["psnr_16bit"] >= tolerance_db]
         if meeting or budget >= largest:
