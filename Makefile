@@ -18,7 +18,7 @@ REQUIREMENTS := requirements/blender-$(BLENDER).txt
 OUT ?= out
 export BENCH_OUT ?= bench-out
 
-.PHONY: demo test test-fast test-all extension bench bench-bake bench-fit bench-live bench-sizes \
+.PHONY: demo test test-fast test-all extension bench bench-bake bench-fit bench-live bench-sparse bench-sizes \
 	bench-scale bench-colour-edit bench-estimate bench-clinical venv clean
 
 venv: $(STAMP)
@@ -55,6 +55,9 @@ bench-fit: $(STAMP)
 
 bench-live: $(STAMP)
 	$(PY) benchmarks/bench_live.py
+
+bench-sparse: $(STAMP)
+	$(PY) benchmarks/bench_sparse.py
 
 bench-sizes: $(STAMP)
 	$(PY) benchmarks/bench_sizes.py

@@ -98,6 +98,10 @@ def image_views(n: int = IMAGE_VIEWS, seed: int = IMAGE_VIEW_SEED) -> np.ndarray
 EEVEE_ROWS = {"eevee": False, "eevee tuned": True}
 
 
+#: What a measured row of a mode whose bytes vary per vertex adds (``modes.bytes_distribution``).
+VARIABLE_BYTES_KEYS = ("bytes_per_vertex_percentiles", "bytes_histogram", "bytes_split")
+
+
 def _eevee_rows(volume, views, volume_renders, resolution: int) -> list[dict]:
     """Table rows of EEVEE's own render of the Volume object (default and tuned volume
     settings) against the same Cycles renders, at the same views, pooled like the modes."""
@@ -180,7 +184,8 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
             if pooled else None,
             "psnr_image_min": min(views_psnr) if views_psnr else None,
             "psnr_image_max": max(views_psnr) if views_psnr else None,
-            "image_views": len(views_psnr), "alpha_rmse": row["alpha_rmse"]})
+            "image_views": len(views_psnr), "alpha_rmse": row["alpha_rmse"],
+            **{k: row[k] for k in VARIABLE_BYTES_KEYS if k in row}})
     return table, images
 
 

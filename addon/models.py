@@ -51,6 +51,9 @@ def quantize(array: np.ndarray, bits: int = 16):
     if bits not in (8, 16):
         raise ValueError(f"bits must be 8 or 16, got {bits}")
     a = np.asarray(array)
+    if not len(a):        # nothing stored (a sparse mode that kept no sample)
+        return (np.zeros(a.shape, np.uint16 if bits == 16 else np.uint8),
+                np.ones(a.shape[1:], np.float32), np.zeros(a.shape[1:], np.float32))
     lo = a.min(axis=0).astype(np.float32)
     span = a.max(axis=0).astype(np.float64) - lo
     scale = np.where(span > 0, span / (2 ** bits - 1), 1.0).astype(np.float32)

@@ -6,7 +6,9 @@ any family: :func:`fit_auto`), ``shc<K>`` (SH per decorrelated colour channel, t
 at K coefficients and the others at the orders their energy earns: :mod:`.shc`), ``pca<M>``,
 ``pca<M>x<Q>`` or ``pca<M>x<Q>sh<K>`` (clustered PCA with M weights per vertex and Q
 clusters, over an SH fit with K coefficients, by default ``(pca.DEFAULT_SH_ORDER + 1)**2``),
-or ``interp`` (the baked samples, interpolated).
+``interp`` (the baked samples, interpolated), or ``<base>+r<N>`` (an SH, SH per channel or
+clustered PCA spec as base, plus the N baked residual samples per vertex, on average, that
+it misses most: :mod:`.sparse`, not band-limited, bytes varying per vertex).
 
 :func:`fit_all` fits every SH order its specs need (``sh<K>``, the PCA bases, the
 interpolated mode's fill) in one :func:`fit.fit_sh_orders` call, and the PCA modes over the
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import element_colours, fit, interp, metrics, models, pca, sh, shc
+from . import element_colours, fit, interp, metrics, models, pca, sh, shc, sparse
 
 DEFAULT_CLUSTERS = 16
 #: Rounds of fitting the PCA to the baked directions only (``pca.fit_pca``'s ``em_rounds``):
@@ -33,6 +35,15 @@ DEFAULT_CLUSTERS = 16
 PCA_EM_ROUNDS = 1
 _SPEC = re.compile(
     r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp|shc(\d+)|auto)$")
+#: ``<base>+r<N>``: the sparse residual samples over a base spec.
+_SPARSE = re.compile(r"^(?P<base>[^+]+)\+r(?P<n>\d+)$")
+SPARSE_BASES = re.compile(r"^(sh\d|shc|pca)")
+
+
+def split_sparse(spec: str) -> tuple[str, int] | None:
+    """``('pca48x16', 100)`` for ``'pca48x16+r100'``; None for a spec of another family."""
+    m = _SPARSE.match(spec)
+    return (m.group("base"), int(m.group("n"))) if m else None
 
 
 def parse_modes(text) -> list[str]:
@@ -40,10 +51,19 @@ def parse_modes(text) -> list[str]:
     specs = text.split(",") if isinstance(text, str) else list(text)
     out = []
     for spec in (s.strip().lower() for s in specs):
+        sparse_of = split_sparse(spec)
+        if sparse_of:
+            base, n = sparse_of
+            if not SPARSE_BASES.match(base) or n < 1:
+                raise ValueError(f"mode {spec}: use <base>+r<N> with N >= 1 and an sh<K>, "
+                                 "shc<K> or pca<M>[x<Q>][sh<K>] base")
+            parse_modes([base])
+            out.append(spec)
+            continue
         m = _SPEC.match(spec)
         if not m:
             raise ValueError(f"unknown mode {spec!r}: use sh<K>, sh:auto, shc<K>, "
-                             "pca<M>[x<Q>][sh<K>], interp or auto")
+                             "pca<M>[x<Q>][sh<K>], interp, auto or <base>+r<N>")
         for k in (m.group(2), m.group(5), m.group(6)):
             if k and (int(k) < 1 or round(np.sqrt(int(k))) ** 2 != int(k)):
                 raise ValueError(f"mode {spec}: the number of SH coefficients must be a square")
@@ -58,8 +78,18 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
     the PCA preparations by base order (``('pca', L)``) and, under ``'wanted'``, every order
     to fit along with the first one missing.
     """
-    m = _SPEC.match(spec)
     sh_cache = {} if sh_cache is None else sh_cache
+    sparse_of = split_sparse(spec)
+    if sparse_of:
+        base = _base_model(sparse_of[0], bake, tolerance_db, sh_cache)
+        residuals = sh_cache.setdefault("residuals", {})
+        if sparse_of[0] not in residuals:
+            residuals.clear()        # one at a time: each is the size of the bake's values
+            residuals[sparse_of[0]] = sparse.residual(bake.values, bake.mask,
+                                                      bake.directions, base)
+        return sparse.fit_sparse(bake.values, bake.mask, bake.directions, base, sparse_of[1],
+                                 spec, residuals[sparse_of[0]])
+    m = _SPEC.match(spec)
     if m.group(2):
         return _sh(bake, sh.sh_order(int(m.group(2))), sh_cache)
     if m.group(6):
@@ -91,6 +121,14 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
 
 
+def _base_model(spec: str, bake, tolerance_db: float, cache: dict):
+    """The model of ``spec``, fitted once per cache (a base several sparse modes share)."""
+    bases = cache.setdefault("bases", {})
+    if spec not in bases:
+        bases[spec] = fit_mode(spec, bake, tolerance_db, cache)
+    return bases[spec]
+
+
 def _principal_channels(bake, cache: dict):
     """(energies, rotation) of the bake's principal colour channels, computed once."""
     if "channels" not in cache:
@@ -110,7 +148,12 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
     ``energies``: the bake's principal channel energies (:func:`.shc.principal_channels`),
     which set an ``shc`` mode's orders; without them its bytes are an upper bound (every
     channel at the first one's order)."""
-    m = _SPEC.match(parse_modes([spec])[0])
+    spec = parse_modes([spec])[0]
+    sparse_of = split_sparse(spec)
+    if sparse_of:
+        base = bytes_per_vertex(sparse_of[0], n_directions, n_vertices, channels, energies)
+        return sparse.bytes_per_vertex(base, sparse_of[1], n_directions, n_vertices, channels)
+    m = _SPEC.match(spec)
     scale_offset = 2 * 4 / max(n_vertices, 1)           # float32 scale and offset per column
     if m.group(2):
         return channels * int(m.group(2)) * (2 + scale_offset)
@@ -137,6 +180,7 @@ def sh_orders_needed(specs) -> set[int]:
     """SH orders ``L`` that fitting ``specs`` uses (modes, PCA bases, interpolation fill)."""
     out = set()
     for spec in parse_modes(specs):
+        spec = (split_sparse(spec) or (spec,))[0]
         m = _SPEC.match(spec)
         if m.group(2) or m.group(6):      # (shc: its first channel's; the data set the others)
             out.add(sh.sh_order(int(m.group(2) or m.group(6))))
@@ -186,6 +230,8 @@ def measure(model, bake) -> dict:
     for bits in (16, 8):
         q = stored.quantized(bits)
         row[f"bytes_per_vertex_{bits}bit"] = q.bytes_per_vertex()
+        if bits == SAVE_BITS and hasattr(q, "bytes_each"):
+            row.update(bytes_distribution(q))
         row[f"psnr_{bits}bit"] = metrics.psnr(rgba(q).evaluate_set(held[2]), truth, held[1])
         del q  # before the next copy: an interpolated model's is gigabytes
     row["coefficients"] = _coefficients(stored)
@@ -195,8 +241,25 @@ def measure(model, bake) -> dict:
     return row
 
 
-def _coefficients(model) -> int:
-    return int(getattr(model, model.per_vertex[0])[0].size)
+#: Bins of the histogram of bytes per vertex in a measured row of a variable-size mode.
+BYTES_HISTOGRAM_BINS = 24
+
+
+def bytes_distribution(model) -> dict:
+    """How the stored bytes of a mode whose size varies per vertex (``model.bytes_each``)
+    are spread, as stored (a quantised model at its bits): percentiles, a histogram and the
+    mean's split into its parts."""
+    each = model.bytes_each()
+    counts, edges = np.histogram(each, bins=BYTES_HISTOGRAM_BINS)
+    return {"bytes_per_vertex_percentiles": {
+                f"p{p}": float(np.percentile(each, p)) for p in (0, 5, 50, 95, 100)},
+            "bytes_histogram": {"edges": edges.tolist(), "counts": counts.tolist()},
+            "bytes_split": {k: float(v) for k, v in model.bytes_split().items()}}
+
+
+def _coefficients(model) -> float:
+    own = getattr(model, "coefficients", None)
+    return own if own is not None else int(getattr(model, model.per_vertex[0])[0].size)
 
 
 def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
@@ -213,7 +276,11 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
     out = []
     for i, spec in enumerate(specs):
         started = time.perf_counter()
-        model = fit_mode(spec, bake, tolerance_db, cache)
+        model = cache.get("bases", {}).get(spec) or fit_mode(spec, bake, tolerance_db, cache)
+        cache.setdefault("bases", {})[spec] = model     # a base of a sparse mode after it
+        later_bases = {(split_sparse(s) or (None,))[0] for s in specs[i + 1:]}
+        for base in set(cache.get("residuals", {})) - later_bases:
+            del cache["residuals"][base]                 # the size of the bake's values
         if bake.ramp is not None:
             model = element_colours.EditableModel(model, bake.ramp)
         seconds = time.perf_counter() - started
@@ -232,9 +299,31 @@ BUDGET_SH_ORDERS = tuple(range(1, 31))
 BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 96, 128)
 BUDGET_PCA_CLUSTERS = (4, 8, 16, 32, 64, 128, 260)
 BUDGET_PCA_BASES = (400, 900)
+#: Budgets from which a sparse mode (:func:`sparse_candidates`) is tried, and the share of
+#: the budget its base may take (set from ``make bench-sparse``, see the README).
+SPARSE_MIN_BUDGET = 2000.0
+SPARSE_BASE_SHARE = 0.5
 #: Clustered PCA candidates fitted per budget (the largest that fit it, one per cluster
 #: count and base, most bytes first): a larger model of one family is not always better.
 BUDGET_PCA_TRIED = 4
+
+
+def sparse_candidates(budget: float, n_directions: int, n_vertices: int,
+                      channels: int = 4) -> list[str]:
+    """The sparse mode of a budget: as base the largest clustered PCA tried at
+    ``SPARSE_BASE_SHARE`` of the budget, and as many samples a vertex as the rest holds."""
+    def size(spec):
+        return bytes_per_vertex(spec, n_directions, n_vertices, channels)
+
+    bases = [s for s in candidates_within(SPARSE_BASE_SHARE * budget, n_directions,
+                                          n_vertices, channels) if s.startswith("pca")]
+    if not bases:
+        return []
+    base = bases[0]                                  # the most bytes: they come sorted
+    sample = 2 * channels + 2                        # 16-bit channels and direction index
+    fixed = size(f"{base}+r1") - sample              # the base, row pointers, directions
+    n = int((budget - fixed) // sample)
+    return [f"{base}+r{n}"] if n >= 1 else []
 
 
 def candidates_within(budget: float, n_directions: int, n_vertices: int,
@@ -263,6 +352,8 @@ def candidates_within(budget: float, n_directions: int, n_vertices: int,
             pcas += within[-1:]
     pcas.sort(key=lambda s: -bytes_per_vertex(s, n_directions, n_vertices, channels))
     out += pcas[:BUDGET_PCA_TRIED]
+    if budget >= SPARSE_MIN_BUDGET:
+        out += sparse_candidates(budget, n_directions, n_vertices, channels)
     if fits("interp"):
         out.append("interp")
     return out

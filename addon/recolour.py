@@ -191,7 +191,8 @@ class Recolourer:
 
     Parameters
     ----------
-    model : a radiance model (``kind`` 'sh', 'pca', 'interp', or any with ``evaluate``)
+    model : a radiance model (``kind`` 'sh', 'pca', 'interp', 'sparse' (its base's path
+        plus its samples), or any with ``evaluate``)
 
     Attributes
     ----------
@@ -228,6 +229,11 @@ class Recolourer:
             self._weights_sorted = np.ascontiguousarray(model.weights[self._order])
         elif self.kind == "interp":
             self.n_vertices, _, self.channels = model.samples.shape
+        elif self.kind == "sparse":
+            # the base by its own fastest path, the samples' correction added
+            self._base = Recolourer(model.base)
+            self.n_vertices, self.channels = self._base.n_vertices, model.values.shape[1]
+            self.stored_values = self._base.stored_values + int(model.values.size)
         else:
             self.n_vertices = int(getattr(model, "n_vertices"))
 
@@ -290,6 +296,11 @@ class Recolourer:
         d = np.asarray(dirs, dtype=np.float64)
         if d.shape != (3,) and d.shape != (self.n_vertices, 3):
             raise ValueError(f"dirs must be (3,) or ({self.n_vertices}, 3), got {d.shape}")
+        if self.kind == "sparse":
+            out = np.array(self._base.colours(d), np.float32)
+            out += (self.model.correction_one(d) if d.ndim == 1
+                    else self.model.correction_per_vertex(d))
+            return out
         if d.ndim == 1:
             if self.kind == "sh":
                 return self._sh_one(d)

@@ -129,6 +129,11 @@ def write_report(out_dir, data: dict) -> Path:
     if rows:
         _plot_speed_error(rows, out / "speed_error.png")
         parts.append('<h2>Speed against error</h2><img src="speed_error.png">')
+    variable = [r for r in rows if r.get("bytes_per_vertex_percentiles")]
+    if variable:
+        _plot_bytes(variable, out / "bytes_per_vertex.png")
+        parts.append("<h2>Bytes per vertex (modes whose size varies per vertex)</h2>"
+                     + _table_bytes(variable) + '<img src="bytes_per_vertex.png">')
     images = data.get("images", [])
     if images:
         parts.append("<h2>Images</h2><div class='grid'>")
@@ -147,6 +152,40 @@ def write_report(out_dir, data: dict) -> Path:
                                     + "\n".join(parts))
     (out / "report.json").write_text(json.dumps(data, indent=1, default=float))
     return out / "index.html"
+
+
+def _table_bytes(rows) -> str:
+    """Spread of each variable mode's stored bytes over the vertices, and where they went."""
+    head = ("<tr><th>mode</th><th>mean</th><th>min</th><th>5%</th><th>median</th><th>95%</th>"
+            "<th>max</th><th>base</th><th>samples</th><th>shared tables</th></tr>")
+    body = []
+    for r in rows:
+        p, split = r["bytes_per_vertex_percentiles"], r.get("bytes_split", {})
+        cells = [r["mode"], r.get("bytes_per_vertex")] + [p.get(k) for k in
+                                                          ("p0", "p5", "p50", "p95", "p100")]
+        cells += [split.get(k) for k in ("base", "samples", "shared")]
+        body.append("<tr>" + "".join(f"<td>{_cell(c)}</td>" for c in cells) + "</tr>")
+    return f"<table>{head}{''.join(body)}</table>"
+
+
+def _plot_bytes(rows, path: Path):
+    """Histogram of the stored bytes per vertex of each variable mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for r in rows:
+        h = r["bytes_histogram"]
+        edges = np.asarray(h["edges"], np.float64)
+        ax.stairs(h["counts"], edges, label=r["mode"])
+    ax.set_xlabel("stored bytes of a vertex (16-bit)")
+    ax.set_ylabel("vertices")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _table_scaling(scaling) -> str:

@@ -17,6 +17,9 @@ MODES = (
                                      "order its energy earns (recoloured by numpy)"),
     ("PCA", "Clustered PCA", "Clustered PCA weights over SH (recoloured by numpy)"),
     ("INTERP", "Interpolated", "Every baked sample, interpolated between the nearest three"),
+    ("SPARSE", "Sparse Samples", "An SH or clustered PCA base plus, per vertex, the baked "
+                                 "samples it misses most, interpolated: sharp detail, bytes "
+                                 "varying per vertex (recoloured by numpy)"),
     ("GPU", "GPU Per-Pixel SH", "SH basis evaluated per pixel in the material (9 or 16 "
                                 "coefficients: 14 GPU attributes at most)"),
 )
@@ -44,7 +47,9 @@ def _names_for(obj, mode: str) -> list[tuple[str, str]]:
                      key=lambda n: int(n[3:]))
         return [(n, f"{n[3:]} coefficients, first channel") for n in shc]
     if mode == "PCA":
-        return [(n, n) for n in names if n.startswith("pca")]
+        return [(n, n) for n in names if n.startswith("pca") and "+r" not in n]
+    if mode == "SPARSE":
+        return [(n, n) for n in names if "+r" in n]
     return [(n, n) for n in names if n == "interp"]
 
 

@@ -468,6 +468,42 @@ def test_sidebar_properties_and_toggle_operator():
     assert not live.is_live(obj) and not live.watcher_running()
 
 
+def _sparse_model(v, seed=12):
+    """sh9 plus a few random residual samples per vertex at 200 baked directions."""
+    from pvrt.addon import directions as pvrt_directions, sparse
+
+    rng = np.random.default_rng(seed)
+    dirs = pvrt_directions.fibonacci_sphere(200)
+    rows = [np.sort(rng.choice(200, size=rng.integers(0, 6), replace=False)) for _ in range(v)]
+    indptr = np.concatenate([[0], np.cumsum([len(r) for r in rows])])
+    values = 0.5 * rng.random((indptr[-1], 4)).astype(np.float32)
+    return sparse.SparseResidualModel(_sh_model(v, 9, seed), indptr, np.concatenate(rows),
+                                      values, dirs, "sh9+r3")
+
+
+def test_sparse_mode_is_shown_from_the_sidebar_and_follows_the_scene_camera():
+    obj = _surface(subdivisions=1)
+    model = _sparse_model(len(obj.data.vertices))
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    live.attach_model(obj, model)
+    bpy.context.view_layer.objects.active = obj
+    props = obj.pvrt_preview
+    props.mode = "SPARSE"
+    assert props.order == "sh9+r3" and obj["pvrt_live_model"] == "sh9+r3"
+    assert live.MODIFIER not in obj.modifiers             # numpy only: no native path
+    live.set_live(obj, True)
+    cam = _keyframed_camera()
+    for frame in (1, 7):
+        bpy.context.scene.frame_set(frame)
+        dirs = recolour.camera_directions(np.array(cam.matrix_world), _world_positions(obj),
+                                          True)
+        np.testing.assert_allclose(live.read_colours(obj), model.evaluate(dirs),
+                                   rtol=1e-5, atol=1e-5)
+    live.set_live(obj, False)
+    props.mode = "PCA"                                    # the sparse mode is not a PCA one
+    assert "no fitted model" in obj["pvrt_live_status"]
+
+
 @pytest.mark.parametrize("L", [0, 1, 2, 3, 6, 12, 19])
 def test_float32_basis_rows_match_sh_basis(L):
     rng = np.random.default_rng(L)

@@ -12,22 +12,29 @@ from pvrt.addon import cli, live, scene
 def test_run_end_to_end_then_resume(tmp_path, capsys):
     out = tmp_path / "job.blend"
     args = ["run", "phantom:16", "-o", str(out), "--max-vertices", "300", "--directions", "64",
-            "--heldout", "16", "--modes", "sh9,sh16,interp", "--resolution", "64",
+            "--heldout", "16", "--modes", "sh9,sh16,sh9+r8,interp", "--resolution", "64",
             "--views", "2"]
     assert cli.main(args) == 0
     first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert first["bake"]["status"] == "new" and first["bake"]["rays"] > 0
     modes = {m["mode"]: m for m in first["modes"]}
-    assert set(modes) == {"cycles", "sh9", "sh16", "interp"}
-    for name in ("sh9", "sh16", "interp"):
+    assert set(modes) == {"cycles", "sh9", "sh16", "sh9+r8", "interp"}
+    for name in ("sh9", "sh16", "sh9+r8", "interp"):
         assert modes[name]["psnr_vertex"] > 10 and modes[name]["psnr_image"] > 10
         # two views, their squared errors pooled; the spread beside it
         assert modes[name]["psnr_image_min"] <= modes[name]["psnr_image_max"]
         assert modes[name]["psnr_image_min"] - 3 < modes[name]["psnr_image"] \
             < modes[name]["psnr_image_max"] + 3
         assert modes[name]["recolours_per_s"] > modes["cycles"]["recolours_per_s"]
+    # the sparse samples over SH 9 hold detail SH 9 misses; their bytes vary per vertex
+    assert modes["sh9+r8"]["psnr_vertex"] > modes["sh9"]["psnr_vertex"]
     report = tmp_path / "job_report" / "index.html"
     assert report.exists() and "Table 1" in report.read_text()
+    assert "Bytes per vertex" in report.read_text()
+    assert (tmp_path / "job_report" / "bytes_per_vertex.png").exists()
+    data = json.loads((tmp_path / "job_report" / "report.json").read_text())
+    spread = next(r for r in data["rows"] if r["mode"] == "sh9+r8")["bytes_per_vertex_percentiles"]
+    assert spread["p0"] <= spread["p50"] <= spread["p100"]
     assert (tmp_path / "job_report" / "view0_sh9.png").exists()
 
     # run again: nothing is baked twice; this time the report measures EEVEE beside the modes
@@ -47,5 +54,5 @@ def test_run_end_to_end_then_resume(tmp_path, capsys):
 
     bpy.ops.wm.open_mainfile(filepath=str(out))
     surface = scene.find_object("surface")
-    assert set(live.model_names(surface)) >= {"sh9", "sh16", "interp"}
+    assert set(live.model_names(surface)) >= {"sh9", "sh16", "sh9+r8", "interp"}
     assert live.is_live(surface)

@@ -92,7 +92,15 @@ def test_budget_candidates_are_within_it_and_of_every_family():
         order = modes.sh.sh_order(int(sh_specs[0][2:]))
         assert order == max(modes.BUDGET_SH_ORDERS) or \
             modes.bytes_per_vertex(f"sh{(order + 2) ** 2}", d, v) > budget   # the largest
-        assert 1 <= sum(s.startswith("pca") for s in specs) <= modes.BUDGET_PCA_TRIED
+        assert 1 <= sum(s.startswith("pca") and "+r" not in s for s in specs) \
+            <= modes.BUDGET_PCA_TRIED
+        # from SPARSE_MIN_BUDGET one sparse mode, its base within half the budget
+        sparse_specs = [s for s in specs if "+r" in s]
+        assert len(sparse_specs) == (budget >= modes.SPARSE_MIN_BUDGET)
+        for s in sparse_specs:
+            base, n = modes.split_sparse(s)
+            assert modes.bytes_per_vertex(base, d, v) <= modes.SPARSE_BASE_SHARE * budget
+            assert modes.bytes_per_vertex(f"{base}+r{n + 1}", d, v) > budget   # the most
         assert ("interp" in specs) == (modes.bytes_per_vertex("interp", d, v) <= budget)
     assert modes.candidates_within(10, d, v) == []
 
