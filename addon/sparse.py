@@ -18,8 +18,9 @@ the base already holds keeps none; one with sharp detail keeps hundreds; ``k`` i
 average. So the bytes per vertex vary (:meth:`SparseResidualModel.bytes_each`).
 
 Storage (compressed sparse rows, one row per vertex, its directions ascending): ``indptr``
-(V + 1) int64 (counted as 32 bits), ``dir_index`` (N,) uint16, ``values`` (N, C), the
-baked directions (D, 3) and the base model's own arrays. On the Neghip bake the residual's
+(V + 1) int64 (counted as 32 bits), ``dir_index`` (N,) uint16, ``values`` (N, C) (in a
+quantised model at ``SAMPLE_BITS``), the baked directions (D, 3) and the base model's own
+arrays. On the Neghip bake the residual's
 energy is spread over the hemisphere (see the README): this mode pays off above a few KB a
 vertex, between clustered PCA and the interpolated mode.
 """
@@ -33,6 +34,10 @@ from .models import Model, _itemsize_and_extra, check_dirs, dequantize, model_cl
 
 #: Baked directions per block when computing the residual (the base evaluated towards them).
 RESIDUAL_BLOCK = 256
+#: Bits of a stored sample's channels whatever the base's: on the Neghip bake 8-bit samples
+#: lost 0.001 dB against float32 (pca48x16+r400, 31.5 dB) and 0.006 dB (pca260x16sh900+r1000,
+#: 40.3 dB), and take 6 bytes a sample (RGBA and the direction index) instead of 10.
+SAMPLE_BITS = 8
 #: Bytes counted for each vertex's row pointer (int32 suffices below 2**31 entries).
 INDPTR_BYTES = 4
 BASE_PREFIX = "base__"
@@ -107,7 +112,11 @@ class SparseResidualModel(Model):
             else dtype
 
     def _sample_bytes(self, dtype) -> float:
-        size, _ = _itemsize_and_extra(dtype, 1, 1)
+        """Bytes of one stored sample: its channels (at ``SAMPLE_BITS`` in integer storage)
+        and its direction index."""
+        size = np.dtype(dtype).itemsize
+        if np.dtype(dtype).kind in "ui":
+            size = min(size, SAMPLE_BITS // 8)
         return self.values.shape[1] * size + self.dir_index.itemsize
 
     def bytes_split(self, dtype=None) -> dict:
@@ -190,7 +199,8 @@ class SparseResidualModel(Model):
         return out
 
     def quantized_arrays(self, bits: int = 16) -> dict[str, np.ndarray]:
-        q, scale, offset = quantize(self.values, bits)
+        """The base at ``bits``, the samples at ``min(bits, SAMPLE_BITS)``."""
+        q, scale, offset = quantize(self.values, min(bits, SAMPLE_BITS))
         out = self._fields(q)
         out.update(values_scale=scale, values_offset=offset)
         out.update({BASE_PREFIX + k: a for k, a in self.base.quantized_arrays(bits).items()})
@@ -211,7 +221,7 @@ class SparseResidualModel(Model):
                     str(np.asarray(arrays["spec"])))
         if packed is not None:
             model._packed = {"values": packed}
-            model.bits = 8 * packed[0].itemsize
+            model.bits = base.bits or 8 * packed[0].itemsize     # the samples: SAMPLE_BITS
         return model
 
     def mix_channels(self, matrix: np.ndarray) -> "SparseResidualModel":
@@ -267,7 +277,7 @@ def fit_sparse(values, mask, dirs, base: Model, samples_per_vertex: float,
 
 def bytes_per_vertex(base_bytes: float, samples_per_vertex: float, n_directions: int,
                      n_vertices: int, channels: int = 4) -> float:
-    """Stored (16-bit) bytes per vertex of a sparse mode before fitting it."""
+    """Stored (16-bit base) bytes per vertex of a sparse mode before fitting it."""
     v = max(n_vertices, 1)
-    return (base_bytes + samples_per_vertex * (2 * channels + 2) + INDPTR_BYTES
+    return (base_bytes + samples_per_vertex * (SAMPLE_BITS // 8 * channels + 2) + INDPTR_BYTES
             + n_directions * 3 * 4 / v + 2 * 4 * channels / v)

@@ -151,16 +151,18 @@ def test_storage_round_trip_quantisation_and_channel_mixing(tmp_path):
     again = type(model).from_arrays(model.to_arrays())
     np.testing.assert_array_equal(again.evaluate(d), model.evaluate(d))
     assert again.name == model.name == "sh9+r15"
-    for bits, tol in ((16, 1e-4), (8, 3e-2)):
+    for bits, tol in ((16, 3e-3), (8, 3e-2)):     # samples at SAMPLE_BITS = 8 in both
         q = model.quantized(bits)
         assert q.bits == bits
         np.testing.assert_allclose(q.evaluate(d), model.evaluate(d), atol=tol)
         reloaded = type(model).from_arrays(q.to_arrays())
         np.testing.assert_array_equal(reloaded.evaluate(d), q.evaluate(d))
         assert reloaded.bytes_per_vertex() == pytest.approx(q.bytes_per_vertex())
-    # 16-bit storage: 2 bytes a channel and 2 for the direction index per sample
+    # a 16-bit model: the base in 16 bits; a sample 1 byte a channel, 2 for its direction
     q = model.quantized(16)
-    assert q.bytes_split()["samples"] == pytest.approx(15 * (4 * 2 + 2) + sparse.INDPTR_BYTES)
+    assert q._packed["values"][0].dtype == np.uint8
+    assert q.bytes_split()["samples"] == pytest.approx(15 * (4 + 2) + sparse.INDPTR_BYTES)
+    assert q.bytes_split()["base"] == pytest.approx(model.base.quantized(16).bytes_per_vertex())
     matrix = np.random.default_rng(6).random((4, 3)).astype(np.float32)
     np.testing.assert_allclose(model.mix_channels(matrix).evaluate(d),
                                model.evaluate(d) @ matrix, atol=1e-5)
