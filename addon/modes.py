@@ -75,13 +75,21 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
     """Fit one mode from a ``bake_cache.BakeResult``.
 
     ``sh_cache`` (kept by :func:`fit_all` across modes) holds the SH fits by order ``L``,
-    the PCA preparations by base order (``('pca', L)``) and, under ``'wanted'``, every order
-    to fit along with the first one missing.
+    the PCA preparations by base order (``('pca', L)``), under ``'wanted'`` every order
+    to fit along with the first one missing, under ``'models'`` every mode fitted (the base
+    of a sparse mode is fitted once) and under ``'residuals'`` a sparse base's residual.
     """
     sh_cache = {} if sh_cache is None else sh_cache
+    fitted = sh_cache.setdefault("models", {})
+    if spec not in fitted:
+        fitted[spec] = _fit_new(spec, bake, tolerance_db, sh_cache)
+    return fitted[spec]
+
+
+def _fit_new(spec: str, bake, tolerance_db: float, sh_cache: dict):
     sparse_of = split_sparse(spec)
     if sparse_of:
-        base = _base_model(sparse_of[0], bake, tolerance_db, sh_cache)
+        base = fit_mode(sparse_of[0], bake, tolerance_db, sh_cache)
         residuals = sh_cache.setdefault("residuals", {})
         if sparse_of[0] not in residuals:
             residuals.clear()        # one at a time: each is the size of the bake's values
@@ -119,14 +127,6 @@ def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None 
                            complete=shared["complete"], em_rounds=PCA_EM_ROUNDS)
     fill = None if bake.mask.all() else _sh(bake, interp.DEFAULT_FILL_ORDER, sh_cache)
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
-
-
-def _base_model(spec: str, bake, tolerance_db: float, cache: dict):
-    """The model of ``spec``, fitted once per cache (a base several sparse modes share)."""
-    bases = cache.setdefault("bases", {})
-    if spec not in bases:
-        bases[spec] = fit_mode(spec, bake, tolerance_db, cache)
-    return bases[spec]
 
 
 def _principal_channels(bake, cache: dict):
@@ -276,8 +276,7 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
     out = []
     for i, spec in enumerate(specs):
         started = time.perf_counter()
-        model = cache.get("bases", {}).get(spec) or fit_mode(spec, bake, tolerance_db, cache)
-        cache.setdefault("bases", {})[spec] = model     # a base of a sparse mode after it
+        model = fit_mode(spec, bake, tolerance_db, cache)
         later_bases = {(split_sparse(s) or (None,))[0] for s in specs[i + 1:]}
         for base in set(cache.get("residuals", {})) - later_bases:
             del cache["residuals"][base]                 # the size of the bake's values

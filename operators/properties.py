@@ -46,7 +46,9 @@ class PVRT_SceneProperties(bpy.types.PropertyGroup):
                     "per ray")
     modes: bpy.props.StringProperty(name="Modes", default="sh49,sh100,pca16x32,interp",
                                     description="Modes to fit: sh<K>, shc<K>, pca<M>x<Q>, "
-                                                "interp, auto")
+                                                "interp, auto, or <base>+r<N> (a base "
+                                                "plus N sparse samples a vertex, e.g. "
+                                                "pca48x16+r100)")
     job_progress: bpy.props.FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
     status: bpy.props.StringProperty(name="Status", default="")
 
