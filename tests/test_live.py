@@ -428,12 +428,8 @@ def test_display_and_gpu_materials_render_the_colour_in_cycles(tmp_path):
     np.testing.assert_allclose(per_pixel[inside], per_vertex[inside], atol=2e-3)
 
 
-def test_frame_change_recolours_non_native_modes_for_the_scene_camera():
-    obj = _surface(subdivisions=1)
-    model = _sh_model(len(obj.data.vertices), 225, seed=9)
-    live.attach_model(obj, model)
-    live.set_model(obj, "sh225")
-    assert live.MODIFIER not in obj.modifiers
+def _assert_follows_the_scene_camera(obj, model):
+    """Live on, a keyframed camera: at each frame the colours are the model's for it."""
     live.set_live(obj, True)
     cam = _keyframed_camera()
     for frame in (1, 7):
@@ -443,6 +439,15 @@ def test_frame_change_recolours_non_native_modes_for_the_scene_camera():
         np.testing.assert_allclose(live.read_colours(obj), model.evaluate(dirs),
                                    rtol=1e-5, atol=1e-5)
     live.set_live(obj, False)
+
+
+def test_frame_change_recolours_non_native_modes_for_the_scene_camera():
+    obj = _surface(subdivisions=1)
+    model = _sh_model(len(obj.data.vertices), 225, seed=9)
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh225")
+    assert live.MODIFIER not in obj.modifiers
+    _assert_follows_the_scene_camera(obj, model)
 
 
 def test_sidebar_properties_and_toggle_operator():
@@ -491,15 +496,7 @@ def test_sparse_mode_is_shown_from_the_sidebar_and_follows_the_scene_camera():
     props.mode = "SPARSE"
     assert props.order == "sh9+r3" and obj["pvrt_live_model"] == "sh9+r3"
     assert live.MODIFIER not in obj.modifiers             # numpy only: no native path
-    live.set_live(obj, True)
-    cam = _keyframed_camera()
-    for frame in (1, 7):
-        bpy.context.scene.frame_set(frame)
-        dirs = recolour.camera_directions(np.array(cam.matrix_world), _world_positions(obj),
-                                          True)
-        np.testing.assert_allclose(live.read_colours(obj), model.evaluate(dirs),
-                                   rtol=1e-5, atol=1e-5)
-    live.set_live(obj, False)
+    _assert_follows_the_scene_camera(obj, model)
     props.mode = "PCA"                                    # the sparse mode is not a PCA one
     assert "no fitted model" in obj["pvrt_live_status"]
 
