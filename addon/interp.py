@@ -17,6 +17,8 @@ the stored table is complete.
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
@@ -129,6 +131,24 @@ class DirectionGrid:
         return cand[np.arange(len(d)), best], w / w.sum(axis=1, keepdims=True)
 
 
+#: Direction grids kept by :func:`grid_of` (a model's quantised and colour-mixed copies share
+#: their directions, and building a grid of 4,000 takes about a second).
+GRID_CACHE_SIZE = 4
+_grids: dict[bytes, DirectionGrid] = {}
+
+
+def grid_of(dirs: np.ndarray) -> DirectionGrid:
+    """The :class:`DirectionGrid` of ``dirs``, built once for the same directions (grids are
+    never modified after they are built, so the models that share directions share one)."""
+    d = np.ascontiguousarray(dirs, dtype=np.float64)
+    key = hashlib.blake2b(d.tobytes(), digest_size=16).digest() + repr(d.shape).encode()
+    if key not in _grids:
+        if len(_grids) >= GRID_CACHE_SIZE:
+            del _grids[next(iter(_grids))]
+        _grids[key] = DirectionGrid(d)
+    return _grids[key]
+
+
 class InterpModel(Model):
     """Every baked sample, interpolated between the corners of the Delaunay triangle of
     baked directions that contains the view direction.
@@ -147,7 +167,7 @@ class InterpModel(Model):
     def __init__(self, samples: np.ndarray, dirs: np.ndarray):
         self.samples = np.ascontiguousarray(samples, dtype=np.float32)
         self.dirs = np.asarray(dirs, dtype=np.float64)
-        self.grid = DirectionGrid(self.dirs)
+        self.grid = grid_of(self.dirs)
 
     @property
     def name(self) -> str:

@@ -319,7 +319,7 @@ def sparse_candidates(budget: float, n_directions: int, n_vertices: int,
     if not bases:
         return []
     base = bases[0]                                  # the most bytes: they come sorted
-    sample = sparse.SAMPLE_BITS // 8 * channels + 2  # its channels and direction index
+    sample = sparse.sample_bytes(channels)
     fixed = size(f"{base}+r1") - sample              # the base, row pointers, directions
     n = int((budget - fixed) // sample)
     return [f"{base}+r{n}"] if n >= 1 else []

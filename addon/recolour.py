@@ -298,8 +298,7 @@ class Recolourer:
             raise ValueError(f"dirs must be (3,) or ({self.n_vertices}, 3), got {d.shape}")
         if self.kind == "sparse":
             out = np.array(self._base.colours(d), np.float32)
-            out += (self.model.correction_one(d) if d.ndim == 1
-                    else self.model.correction_per_vertex(d))
+            out += self.model.correction(d)
             return out
         if d.ndim == 1:
             if self.kind == "sh":

@@ -63,11 +63,23 @@ def _table(rows) -> str:
     return f"<table><tr>{head}</tr>{''.join(body)}</table>"
 
 
-def _plot_speed_error(rows, path: Path):
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend (no display in a background Blender)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(plt, fig, path: Path, dpi: int) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+
+
+def _plot_speed_error(rows, path: Path):
+    plt = _pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for row in rows:
@@ -83,16 +95,11 @@ def _plot_speed_error(rows, path: Path):
         ax.set_xscale("log")
         ax.set_ylabel("held-out PSNR (dB)")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path, dpi=110)
 
 
 def _plot_scaling(scaling: list[dict], path: Path) -> dict:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     v = [s["vertices"] for s in scaling]
     exps = {}
@@ -108,9 +115,7 @@ def _plot_scaling(scaling: list[dict], path: Path) -> dict:
     ax.set_ylabel("seconds")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(plt, fig, path, dpi=110)
     return exps
 
 
@@ -170,10 +175,7 @@ def _table_bytes(rows) -> str:
 
 def _plot_bytes(rows, path: Path):
     """Histogram of the stored bytes per vertex of each variable mode."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for r in rows:
@@ -183,9 +185,7 @@ def _plot_bytes(rows, path: Path):
     ax.set_xlabel("stored bytes of a vertex (16-bit)")
     ax.set_ylabel("vertices")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _save(plt, fig, path, dpi=100)
 
 
 def _table_scaling(scaling) -> str:

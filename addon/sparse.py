@@ -75,7 +75,7 @@ class SparseResidualModel(Model):
             raise ValueError(f"{len(self.dirs)} directions: at most 65,535 fit 16-bit indices")
         if self.indptr[-1] != len(self.dir_index) or len(self.values) != len(self.dir_index):
             raise ValueError("indptr, dir_index and values disagree on the number of samples")
-        self.grid = interp.DirectionGrid(self.dirs)
+        self.grid = interp.grid_of(self.dirs)
         counts = np.diff(self.indptr)
         vertex = np.repeat(np.arange(len(counts)), counts)
         # one sorted key per sample for the per-vertex lookup ...
@@ -111,14 +111,6 @@ class SparseResidualModel(Model):
         return {None: np.float32, 16: np.uint16, 8: np.uint8}[self.bits] if dtype is None \
             else dtype
 
-    def _sample_bytes(self, dtype) -> float:
-        """Bytes of one stored sample: its channels (at ``SAMPLE_BITS`` in integer storage)
-        and its direction index."""
-        size = np.dtype(dtype).itemsize
-        if np.dtype(dtype).kind in "ui":
-            size = min(size, SAMPLE_BITS // 8)
-        return self.values.shape[1] * size + self.dir_index.itemsize
-
     def bytes_split(self, dtype=None) -> dict:
         """Mean bytes per vertex of the base, the samples (with their row pointers) and the
         tables shared by all vertices (directions, quantisation scales)."""
@@ -126,7 +118,7 @@ class SparseResidualModel(Model):
         v = max(self.n_vertices, 1)
         _, extra = _itemsize_and_extra(dtype, self.values.shape[1], v)
         return {"base": self.base.bytes_per_vertex(dtype),
-                "samples": len(self.values) * self._sample_bytes(dtype) / v + INDPTR_BYTES,
+                "samples": len(self.values) * sample_bytes(self.values.shape[1], dtype) / v + INDPTR_BYTES,
                 "shared": self.dirs.size * 4 / v + extra}
 
     def bytes_per_vertex(self, dtype=None) -> float:
@@ -138,7 +130,7 @@ class SparseResidualModel(Model):
         dtype = self._dtype(dtype)
         split = self.bytes_split(dtype)
         return (split["base"] + split["shared"] + INDPTR_BYTES
-                + self.counts * self._sample_bytes(dtype))
+                + self.counts * sample_bytes(self.values.shape[1], dtype))
 
     @property
     def coefficients(self) -> float:
@@ -170,11 +162,15 @@ class SparseResidualModel(Model):
         w = (w * (self._keys[at] == wanted)).astype(np.float32)
         return np.einsum("vjc,vj->vc", self.values[at], w)
 
+    def correction(self, d: np.ndarray) -> np.ndarray:
+        """The samples' part towards ``d`` (3,) or (V, 3): (V, C) float32."""
+        return self.correction_one(d) if d.ndim == 1 else self.correction_per_vertex(d)
+
     def evaluate(self, dirs: np.ndarray) -> np.ndarray:
         """Radiance towards ``dirs`` (3,) or (V, 3); returns (V, C) float32."""
         d = check_dirs(dirs, self.n_vertices)
         out = np.array(self.base.evaluate(d), np.float32)
-        out += self.correction_one(d) if d.ndim == 1 else self.correction_per_vertex(d)
+        out += self.correction(d)
         return out
 
     def evaluate_set(self, dirs: np.ndarray) -> np.ndarray:
@@ -230,6 +226,15 @@ class SparseResidualModel(Model):
                           self.values @ matrix, self.dirs, self.spec)
 
 
+def sample_bytes(channels: int, dtype=np.uint16) -> int:
+    """Bytes of one stored sample: its channels (at ``SAMPLE_BITS`` in integer storage, as
+    ``dtype`` otherwise) and its 16-bit direction index."""
+    size = np.dtype(dtype).itemsize
+    if np.dtype(dtype).kind in "ui":
+        size = min(size, SAMPLE_BITS // 8)
+    return channels * size + np.dtype(np.uint16).itemsize
+
+
 def residual(values, mask, dirs, base: Model) -> np.ndarray:
     """``values - base`` at every baked entry, zero at unbaked ones: (V, D, C) float32."""
     out = np.zeros(values.shape, np.float32)
@@ -279,5 +284,5 @@ def bytes_per_vertex(base_bytes: float, samples_per_vertex: float, n_directions:
                      n_vertices: int, channels: int = 4) -> float:
     """Stored (16-bit base) bytes per vertex of a sparse mode before fitting it."""
     v = max(n_vertices, 1)
-    return (base_bytes + samples_per_vertex * (SAMPLE_BITS // 8 * channels + 2) + INDPTR_BYTES
+    return (base_bytes + samples_per_vertex * sample_bytes(channels) + INDPTR_BYTES
             + n_directions * 3 * 4 / v + 2 * 4 * channels / v)

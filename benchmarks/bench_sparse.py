@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_live import timed  # noqa: E402
 from neghip_bake import neghip_bake  # noqa: E402
 
 from pvrt.addon import directions, modes, recolour  # noqa: E402
@@ -31,14 +32,9 @@ SPARSE = ("pca48x16+r50,pca48x16+r100,pca128x16sh900+r100,pca260x16sh900+r100,"
 SECONDS = 3.0
 
 
-def rate(fn, seconds: float = SECONDS, min_runs: int = 5) -> float:
+def rate(fn, seconds: float = SECONDS) -> float:
     """Calls of ``fn`` per second (median run), over at least ``seconds``."""
-    runs, start = [], time.perf_counter()
-    while len(runs) < min_runs or time.perf_counter() - start < seconds:
-        t = time.perf_counter()
-        fn()
-        runs.append(time.perf_counter() - t)
-    return 1.0 / float(np.median(runs))
+    return 1.0 / timed(fn, seconds)[0]
 
 
 def recolour_rates(model, rng) -> dict:

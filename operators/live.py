@@ -6,7 +6,7 @@ property group ``Object.pvrt_preview`` only picks mode and order and forwards th
 
 import bpy
 
-from ..addon import live, live_colours
+from ..addon import live, live_colours, modes
 from ..addon import scene as pvrt_scene
 
 MODES = (
@@ -47,9 +47,9 @@ def _names_for(obj, mode: str) -> list[tuple[str, str]]:
                      key=lambda n: int(n[3:]))
         return [(n, f"{n[3:]} coefficients, first channel") for n in shc]
     if mode == "PCA":
-        return [(n, n) for n in names if n.startswith("pca") and "+r" not in n]
+        return [(n, n) for n in names if n.startswith("pca") and not modes.split_sparse(n)]
     if mode == "SPARSE":
-        return [(n, n) for n in names if "+r" in n]
+        return [(n, n) for n in names if modes.split_sparse(n)]
     return [(n, n) for n in names if n == "interp"]
 
 
