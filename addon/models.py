@@ -74,25 +74,51 @@ def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarr
 
 
 #: Shared arrays of at least this many dimensions (a CPCA model's per-cluster means and
-#: bases) are stored in 16 bits in a quantised model, one scale and offset per row (a
-#: cluster's mean, or one basis vector); smaller shared arrays (directions) stay float32.
+#: bases, ``(..., C, K)`` with K SH coefficients last) are stored in ``SHARED_BITS`` bits in a
+#: quantised model, whatever the per-vertex bits: one scale and offset per row (one channel
+#: of a cluster's mean or of one basis vector) and SH band group (:func:`shared_groups`).
+#: Smaller shared arrays (directions) stay float32. On the Neghip bake, 8 bits in band
+#: groups cost 0.01 dB at pca260x16sh900 where 8 bits per whole row cost 0.5 dB: a row's
+#: low bands are tens of times its high ones.
 SHARED_QUANTISED_NDIM = 3
-SHARED_BITS = 16
+SHARED_BITS = 8
+
+
+def shared_groups(k: int) -> np.ndarray:
+    """Edges of the coefficient groups of a shared row of ``k`` SH coefficients:
+    0, 4, 16, 64, 256, ... (the bands of order 1, 3, 7, 15, ...), ``k`` last."""
+    edges = [0]
+    while edges[-1] < k:
+        edges.append(min(k, max(4, 4 * edges[-1])))
+    return np.array(edges)
 
 
 def _rows(a: np.ndarray) -> np.ndarray:
-    """(rows, entries) view of a shared array: one row per trailing (C, K) block."""
-    return a.reshape(-1, a.shape[-2] * a.shape[-1])
+    """(rows, K) view of a shared array: one row per trailing K coefficients."""
+    return a.reshape(-1, a.shape[-1])
 
 
 def quantize_shared(a: np.ndarray, bits: int = SHARED_BITS):
-    """:func:`quantize` with one scale and offset per row of :func:`_rows` (shape of ``a``)."""
-    q, scale, offset = quantize(_rows(a).T, bits)
-    return q.T.reshape(a.shape), scale, offset
+    """:func:`quantize` of each band group (:func:`shared_groups`) of each row of
+    :func:`_rows`: ``q`` of the shape of ``a``, ``scale`` and ``offset`` (rows, groups)."""
+    rows = _rows(np.asarray(a))
+    edges = shared_groups(rows.shape[1])
+    q = np.empty(rows.shape, np.uint16 if bits == 16 else np.uint8)
+    scale = np.empty((len(rows), len(edges) - 1), np.float32)
+    offset = np.empty_like(scale)
+    for g, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        part, scale[:, g], offset[:, g] = quantize(rows[:, lo:hi].T, bits)
+        q[:, lo:hi] = part.T
+    return q.reshape(np.shape(a)), scale, offset
 
 
 def dequantize_shared(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    return dequantize(_rows(q).T, scale, offset).T.reshape(q.shape)
+    rows = _rows(q)
+    edges = shared_groups(rows.shape[1])
+    out = np.empty(rows.shape, np.float32)
+    for g, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        out[:, lo:hi] = rows[:, lo:hi] * scale[:, g:g + 1] + offset[:, g:g + 1]
+    return out.reshape(q.shape)
 
 
 def _itemsize_and_extra(dtype, columns: int, n_vertices: int) -> tuple[int, float]:
@@ -207,9 +233,9 @@ class Model:
         """Bytes per vertex if the per-vertex arrays were stored as ``dtype``.
 
         ``dtype`` None means uint16/uint8 for a :meth:`quantized` model, else float32.
-        Index arrays count at their own itemsize; shared arrays as float32 (as 16-bit rows
-        with their scale and offset in a quantised model, see :meth:`quantized`) divided by
-        the number of vertices; integer storage adds its per-column float32 scale and offset,
+        Index arrays count at their own itemsize; shared arrays as float32 (as
+        ``SHARED_BITS``-bit rows with their scales and offsets in a quantised model, see
+        :meth:`quantized`) divided by the number of vertices; integer storage adds its per-column float32 scale and offset,
         amortised the same way.
         """
         if dtype is None:
@@ -225,9 +251,8 @@ class Model:
             total += a[0].size * a.itemsize
         for f in self.shared:
             a = getattr(self, f)
-            if f in self._packed:  # 16-bit rows with a float32 scale and offset each
-                q, scale, _ = self._packed[f]
-                total += (a.size * q.itemsize + 2 * 4 * scale.size) / v
+            if f in self._packed:  # integer rows with float32 scales and offsets
+                total += sum(part.nbytes for part in self._packed[f]) / v
             else:
                 total += a.size * 4 / v
         return total

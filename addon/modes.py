@@ -170,7 +170,9 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
     if m.group(3):
         weights, clusters = int(m.group(3)), int(m.group(4) or DEFAULT_CLUSTERS)
         k = (_pca_order(m) + 1) ** 2
-        shared = clusters * (weights + 1) * channels * k * 2 + clusters * (weights + 1) * 8
+        rows = clusters * (weights + 1) * channels      # models.quantize_shared's rows
+        groups = len(models.shared_groups(k)) - 1
+        shared = rows * (k * models.SHARED_BITS // 8 + groups * 8)
         return weights * (2 + scale_offset) + 2 + shared / max(n_vertices, 1)
     cols = n_directions * channels
     return cols * (2 + scale_offset) + n_directions * 3 * 8 / max(n_vertices, 1)

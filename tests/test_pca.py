@@ -96,15 +96,18 @@ def test_bytes_round_trip_and_quantisation():
     shared = 2 * (1 + 4) * 4 * 49 * 4 / 50
     assert model.bytes_per_vertex() == pytest.approx(4 * 4 + 2 + shared)
     q = model.quantized(16)
-    # means and bases in 16 bits, a float32 scale and offset per row (2 x (1 + 4) rows)
-    shared16 = (2 * (1 + 4) * 4 * 49 * 2 + 2 * (1 + 4) * 2 * 4) / 50
-    assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared16 + 4 * 8 / 50)
+    # means and bases in 8 bits, a float32 scale and offset per row (2 clusters x (1 + 4)
+    # vectors x 4 channels) and band group (coefficients 0-3, 4-15, 16-48)
+    shared8 = 2 * (1 + 4) * 4 * (49 + 3 * 8) / 50
+    assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared8 + 4 * 8 / 50)
+    assert q.bytes_per_vertex() == pytest.approx(modes.bytes_per_vertex("pca4x2sh49", 8, 50),
+                                                 abs=4 * 8 / 50)  # (the estimate: 16-bit scales)
     assert q.bases.dtype == np.float32  # evaluated dequantised
     again = modes.load_model(q.to_arrays())
-    assert again.to_arrays()["bases"].dtype == np.uint16
+    assert again.to_arrays()["bases"].dtype == np.uint8
     np.testing.assert_allclose(again.evaluate_set(HELD), q.evaluate_set(HELD), atol=1e-6)
     ref = model.evaluate_set(HELD)
-    assert metrics.psnr(q.evaluate_set(HELD), ref) > 70
+    assert metrics.psnr(q.evaluate_set(HELD), ref) > 60     # 8-bit tables: about 65 dB
     np.testing.assert_array_equal(q.labels, model.labels)
     with pytest.raises(ValueError, match="clusters"):
         pca.fit_pca(None, None, None, 4, 70000, sh_model=models.SHModel(np.zeros((5, 1, 4))))
@@ -169,3 +172,23 @@ def test_em_rounds_fit_the_baked_directions_better():
     plain = pca.fit_pca(None, None, None, 2, 2, sh_model=high)
     em = pca.fit_pca(None, None, None, 2, 2, sh_model=high, complete=complete, em_rounds=3)
     assert baked_error(em) < 0.9 * baked_error(plain)
+
+
+def test_shared_rows_keep_their_high_bands_within_half_a_step():
+    """A basis row whose first coefficients are 1,000 times its last (the low bands of a
+    radiance basis against its high ones) keeps its high bands to their own step."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(2, 3, 4, 49)) * np.where(np.arange(49) < 4, 1e3, 1.0)
+    a[1, 2, 0] = 7.0                      # a constant group (span 0) comes back exact
+    q, scale, offset = models.quantize_shared(a)
+    assert q.dtype == np.uint8 and scale.shape == (24, 3)
+    back = models.dequantize_shared(q, scale, offset)
+    for lo, hi in zip([0, 4, 16], [4, 16, 49]):
+        group = a[..., lo:hi]
+        step = (group.max(-1) - group.min(-1)) / 255
+        assert np.all(np.abs(back[..., lo:hi] - group).max(-1) <= step / 2 + 1e-4 * np.abs(group).max())
+    assert np.all(np.abs(back[..., 4:] - a[..., 4:]) < 0.05)   # not the 1e3 / 255 of one scale
+    assert back[1, 2, 0, 0] == pytest.approx(7.0)
+    np.testing.assert_array_equal(models.shared_groups(49), [0, 4, 16, 49])
+    np.testing.assert_array_equal(models.shared_groups(900), [0, 4, 16, 64, 256, 900])
+    np.testing.assert_array_equal(models.shared_groups(1), [0, 1])
