@@ -30,9 +30,11 @@ import numpy as np
 from . import element_colours, fit, interp, metrics, models, pca, sh, shc, sparse
 
 DEFAULT_CLUSTERS = 16
-#: Rounds of fitting the PCA to the baked directions only (``pca.fit_pca``'s ``em_rounds``):
-#: on the Neghip bake one round gained 1.1 dB at pca260x16sh900, three 1.7 dB.
-PCA_EM_ROUNDS = 1
+#: Rounds of fitting the PCA to the baked directions only (``pca.fit_pca``'s ``em_rounds``,
+#: over-relaxed by ``pca.EM_RELAXATION``): on the Neghip bake 6 rounds gained 1.1 dB over one
+#: at pca32x64sh400 (29.34 -> 30.41) and pca128x32sh900 (34.04 -> 35.16), for about 3 and
+#: 8 s a round; more rounds gain less (plain EM: +0.2 dB from 8 to 12 rounds).
+PCA_EM_ROUNDS = 6
 _SPEC = re.compile(
     r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp|shc(\d+)|auto)$")
 #: ``<base>+r<N>``: the sparse residual samples over a base spec.

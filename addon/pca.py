@@ -30,6 +30,12 @@ KMEANS_FEATURES = 64
 #: Rounds of CPCA reassignment after k-means (Sloan et al. 2003). None by default: on the
 #: Neghip bake three rounds bought 0.02 dB at pca256x32 for three times the fit time.
 REFINEMENTS = 0
+#: Over-relaxation of the EM rounds of :func:`fit_pca`: each round moves the completed
+#: coefficients this many times the plain EM step. Plain EM (1.0) converges slowly here
+#: (half of a vertex's directions are never baked); on the Neghip bake 1.5-1.8 reached in 5
+#: rounds what plain EM reached in 8, and 2.2 diverged, so a round whose step outgrows the
+#: one before falls back to plain EM for the rest.
+EM_RELAXATION = 1.5
 #: Eigenvalues of a Gram matrix below this fraction of the largest count as zero (rank).
 RANK_TOLERANCE = 1e-12
 
@@ -214,7 +220,7 @@ def reconstruction_errors(x: np.ndarray, means: np.ndarray, bases: np.ndarray) -
 def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
             L: int = DEFAULT_SH_ORDER, ridge: float = fit.DEFAULT_RIDGE, seed: int = 0,
             sh_model=None, refinements: int = REFINEMENTS, shared: dict | None = None,
-            complete=None, em_rounds: int = 0) -> PCAModel:
+            complete=None, em_rounds: int = 0, relaxation: float = EM_RELAXATION) -> PCAModel:
     """Clustered PCA of baked radiance with budget ``pca(n_components, n_clusters)``.
 
     k-means gives the clusters; then, as in Sloan et al. 2003, each of up to
@@ -237,6 +243,7 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     complete, em_rounds : ``fit.completion`` of the bake the SH model was fitted to, and
         how many rounds of re-fitting the clusters' PCA to the coefficients it completes
         (so that the error counted is on the baked directions only; 0: none)
+    relaxation : over-relaxation of those rounds (1: plain EM; see ``EM_RELAXATION``)
 
     Returns
     -------
@@ -253,10 +260,14 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         shared["labels", n_clusters, seed] = kmeans(shared["features"], n_clusters, seed)
     labels = shared["labels", n_clusters, seed]
     means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
-    target = x
+    target, last_step = x, np.inf
     for _ in range(em_rounds if complete is not None else 0):
-        target = complete(x.reshape(v, c, k), _reconstruct(target, labels, means, bases)
-                          .reshape(v, c, k)).reshape(v, c * k).astype(np.float64)
+        step = complete(x.reshape(v, c, k), _reconstruct(target, labels, means, bases)
+                        .reshape(v, c, k)).reshape(v, c * k) - target
+        size = float(np.linalg.norm(step))
+        if size > last_step:
+            relaxation = 1.0      # diverging: plain EM, which never increases the error
+        target, last_step = target + relaxation * step, size
         means, bases = cluster_pca(target, labels, n_clusters, n_components, seed)
     x = target
     for _ in range(refinements):

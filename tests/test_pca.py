@@ -169,9 +169,19 @@ def test_em_rounds_fit_the_baked_directions_better():
     def baked_error(model):
         return ((model.evaluate_set(DIRS) - values)[mask] ** 2).sum()
 
+    def fitted(rounds, relaxation):
+        return pca.fit_pca(None, None, None, 2, 2, sh_model=high, complete=complete,
+                           em_rounds=rounds, relaxation=relaxation)
+
     plain = pca.fit_pca(None, None, None, 2, 2, sh_model=high)
-    em = pca.fit_pca(None, None, None, 2, 2, sh_model=high, complete=complete, em_rounds=3)
+    em = fitted(3, 1.0)
     assert baked_error(em) < 0.9 * baked_error(plain)
+    # over-relaxed rounds get further in as many rounds
+    assert baked_error(fitted(3, pca.EM_RELAXATION)) < baked_error(em)
+    # far too much relaxation would diverge: the rounds fall back to plain EM and still
+    # end below the fit without rounds, and finite
+    wild = baked_error(fitted(8, 3.0))
+    assert np.isfinite(wild) and wild < baked_error(plain)
 
 
 def test_shared_rows_keep_their_high_bands_within_half_a_step():
