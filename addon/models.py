@@ -235,8 +235,8 @@ class Model:
         ``dtype`` None means uint16/uint8 for a :meth:`quantized` model, else float32.
         Index arrays count at their own itemsize; shared arrays as float32 (as
         ``SHARED_BITS``-bit rows with their scales and offsets in a quantised model, see
-        :meth:`quantized`) divided by the number of vertices; integer storage adds its per-column float32 scale and offset,
-        amortised the same way.
+        :meth:`quantized`) divided by the number of vertices; integer storage adds its
+        per-column float32 scale and offset, amortised the same way.
         """
         if dtype is None:
             dtype = {None: np.float32, 16: np.uint16, 8: np.uint8}[self.bits]

@@ -33,7 +33,7 @@ REFINEMENTS = 0
 #: Over-relaxation of the EM rounds of :func:`fit_pca`: each round moves the completed
 #: coefficients this many times the plain EM step. Plain EM (1.0) converges slowly here
 #: (half of a vertex's directions are never baked); on the Neghip bake 1.5-1.8 reached in 5
-#: rounds what plain EM reached in 8, and 2.2 diverged, so a round whose step outgrows the
+#: rounds about what plain EM reached in 8, and 2.2 diverged, so a round whose step outgrows the
 #: one before falls back to plain EM for the rest.
 EM_RELAXATION = 1.5
 #: Eigenvalues of a Gram matrix below this fraction of the largest count as zero (rank).

@@ -196,7 +196,8 @@ def test_shared_rows_keep_their_high_bands_within_half_a_step():
     for lo, hi in zip([0, 4, 16], [4, 16, 49]):
         group = a[..., lo:hi]
         step = (group.max(-1) - group.min(-1)) / 255
-        assert np.all(np.abs(back[..., lo:hi] - group).max(-1) <= step / 2 + 1e-4 * np.abs(group).max())
+        slack = 1e-4 * np.abs(group).max()            # float32 rounding
+        assert np.all(np.abs(back[..., lo:hi] - group).max(-1) <= step / 2 + slack)
     assert np.all(np.abs(back[..., 4:] - a[..., 4:]) < 0.05)   # not the 1e3 / 255 of one scale
     assert back[1, 2, 0, 0] == pytest.approx(7.0)
     np.testing.assert_array_equal(models.shared_groups(49), [0, 4, 16, 49])
