@@ -126,9 +126,18 @@ def _fit_new(spec: str, bake, tolerance_db: float, sh_cache: dict):
             shared["complete"] = fit.completion(bake.mask, bake.directions, L)
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
                            sh_model=_sh(bake, L, sh_cache), shared=shared,
-                           complete=shared["complete"], em_rounds=PCA_EM_ROUNDS)
+                           complete=shared["complete"], em_rounds=pca_em_rounds(L, bake))
     fill = None if bake.mask.all() else _sh(bake, interp.DEFAULT_FILL_ORDER, sh_cache)
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
+
+
+def pca_em_rounds(L: int, bake) -> int:
+    """EM rounds of a clustered PCA over order ``L``: ``PCA_EM_ROUNDS`` when the baked
+    directions determine the order (at most half as many coefficients as directions, as a
+    vertex faces about half), else one. Below that the completion's normal matrix over all
+    directions is singular but for its ridge, and repeated rounds amplify its null space
+    (a 40-direction bake at order 19 fell from 9.9 to -10 dB in 6 rounds)."""
+    return PCA_EM_ROUNDS if (L + 1) ** 2 <= len(bake.directions) // 2 else min(PCA_EM_ROUNDS, 1)
 
 
 def _principal_channels(bake, cache: dict):

@@ -136,3 +136,21 @@ def test_auto_picks_the_fewest_bytes_of_any_family_meeting_the_tolerance():
     # a tolerance nothing meets: the most accurate mode tried, and it says so
     (_, row), = modes.fit_all(["auto"], bake, tolerance_db=500.0)
     assert any("none met 500 dB" in w for w in row["warnings"])
+
+
+def test_pca_em_rounds_only_where_the_directions_determine_the_order():
+    """Too few directions for the order (40 directions, SH 400): repeated EM rounds would
+    amplify the completion's null space, so the fit keeps one round and stays near the
+    fit without rounds; with enough directions all the rounds run and fit closer."""
+    few = _synthetic_bake(n_vertices=60, n_dirs=40, n_held=8)
+    assert modes.pca_em_rounds(19, few) == 1
+    many = _synthetic_bake(n_vertices=60, n_dirs=300, n_held=8)
+    assert modes.pca_em_rounds(3, many) == modes.PCA_EM_ROUNDS > 1
+    (_, row), = modes.fit_all(["pca4x2sh400"], few)
+    saved = modes.PCA_EM_ROUNDS
+    try:
+        modes.PCA_EM_ROUNDS = 0
+        (_, none), = modes.fit_all(["pca4x2sh400"], few)
+    finally:
+        modes.PCA_EM_ROUNDS = saved
+    assert np.isfinite(row["psnr"]) and row["psnr"] > none["psnr"] - 0.5
