@@ -33,8 +33,8 @@ REFINEMENTS = 0
 #: Over-relaxation of the EM rounds of :func:`fit_pca`: each round moves the completed
 #: coefficients this many times the plain EM step. Plain EM (1.0) converges slowly here
 #: (half of a vertex's directions are never baked); on the Neghip bake 1.5-1.8 reached in 5
-#: rounds about what plain EM reached in 8, and 2.2 diverged, so a round whose step outgrows the
-#: one before falls back to plain EM for the rest.
+#: rounds about what plain EM reached in 8, and 2.2 diverged, so a round whose step outgrows
+#: the one before falls back to plain EM for the rest.
 EM_RELAXATION = 1.5
 #: Eigenvalues of a Gram matrix below this fraction of the largest count as zero (rank).
 RANK_TOLERANCE = 1e-12
@@ -266,7 +266,8 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
                         .reshape(v, c, k)).reshape(v, c * k) - target
         size = float(np.linalg.norm(step))
         if size > last_step:
-            relaxation = 1.0      # diverging: plain EM, which never increases the error
+            relaxation = 1.0      # diverging: plain EM (monotone where the directions
+            #                       determine the order, see modes.pca_em_rounds)
         target, last_step = target + relaxation * step, size
         means, bases = cluster_pca(target, labels, n_clusters, n_components, seed)
     x = target
