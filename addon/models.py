@@ -98,26 +98,28 @@ def _rows(a: np.ndarray) -> np.ndarray:
     return a.reshape(-1, a.shape[-1])
 
 
+def _group_slices(k: int) -> list[slice]:
+    """The band groups of a shared row of ``k`` coefficients as slices."""
+    edges = shared_groups(k)
+    return [slice(int(lo), int(hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+
+
 def quantize_shared(a: np.ndarray, bits: int = SHARED_BITS):
     """:func:`quantize` of each band group (:func:`shared_groups`) of each row of
     :func:`_rows`: ``q`` of the shape of ``a``, ``scale`` and ``offset`` (rows, groups)."""
     rows = _rows(np.asarray(a))
-    edges = shared_groups(rows.shape[1])
-    q = np.empty(rows.shape, np.uint16 if bits == 16 else np.uint8)
-    scale = np.empty((len(rows), len(edges) - 1), np.float32)
-    offset = np.empty_like(scale)
-    for g, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
-        part, scale[:, g], offset[:, g] = quantize(rows[:, lo:hi].T, bits)
-        q[:, lo:hi] = part.T
+    parts = [quantize(rows[:, group].T, bits) for group in _group_slices(rows.shape[1])]
+    q = np.concatenate([part.T for part, _, _ in parts], axis=1)
+    scale = np.stack([sc for _, sc, _ in parts], axis=1)
+    offset = np.stack([off for _, _, off in parts], axis=1)
     return q.reshape(np.shape(a)), scale, offset
 
 
 def dequantize_shared(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
     rows = _rows(q)
-    edges = shared_groups(rows.shape[1])
     out = np.empty(rows.shape, np.float32)
-    for g, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
-        out[:, lo:hi] = rows[:, lo:hi] * scale[:, g:g + 1] + offset[:, g:g + 1]
+    for g, group in enumerate(_group_slices(rows.shape[1])):
+        out[:, group] = rows[:, group] * scale[:, g:g + 1] + offset[:, g:g + 1]
     return out.reshape(q.shape)
 
 

@@ -118,7 +118,8 @@ class SparseResidualModel(Model):
         v = max(self.n_vertices, 1)
         _, extra = _itemsize_and_extra(dtype, self.values.shape[1], v)
         return {"base": self.base.bytes_per_vertex(dtype),
-                "samples": len(self.values) * sample_bytes(self.values.shape[1], dtype) / v + INDPTR_BYTES,
+                "samples": (len(self.values) * sample_bytes(self.values.shape[1], dtype) / v
+                            + INDPTR_BYTES),
                 "shared": self.dirs.size * 4 / v + extra}
 
     def bytes_per_vertex(self, dtype=None) -> float:
