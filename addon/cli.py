@@ -173,8 +173,9 @@ def cmd_fit(args) -> dict:
     out = {"blend": str(path), "modes": rows, "seconds": round(time.perf_counter() - started, 3)}
     if budgets:
         out["budgets"] = [{"budget": b["budget"], "mode": row["spec"],
-                           "bytes_per_vertex": row["bytes_per_vertex_16bit"],
-                           "psnr_vertex": row["psnr_16bit"],
+                           "bytes_per_vertex": row["bytes_per_vertex_stored"],
+                           "stored_bits": row["stored_bits"],
+                           "psnr_vertex": row["psnr_stored"],
                            "candidates": b["candidates"]}
                           for row in rows for b in row.get("budgets", [])]
         out["budgets"].sort(key=lambda b: b["budget"])
@@ -283,8 +284,10 @@ def cmd_report(args) -> dict:
     path = Path(args.blend).resolve()
     summary = modes.load_summary(pipeline.fit_dir(path))
     rows = [{k: row.get(k) for k in ("spec", "name", "coefficients", "bytes_per_vertex",
-                                     "bytes_per_vertex_16bit", "bytes_per_vertex_8bit", "psnr",
-                                     "psnr_16bit", "psnr_8bit", "alpha_rmse", "fit_seconds")}
+                                     "bytes_per_vertex_16bit", "bytes_per_vertex_8bit",
+                                     "stored_bits", "bytes_per_vertex_stored", "psnr",
+                                     "psnr_16bit", "psnr_8bit", "psnr_stored", "alpha_rmse",
+                                     "fit_seconds")}
             for row in summary["modes"]]
     out = {"blend": str(path), "modes": rows}
     if args.json:
@@ -312,8 +315,9 @@ def _write_html(path: Path, rows: list[dict], out_dir: Path, scaling_json) -> Pa
                 shutil.copy(run_dir / image, out_dir / image)
     else:
         data = {"title": f"PVRT report: {path.name}", "command": " ".join(sys.argv),
-                "rows": [{"mode": r["spec"], "bytes_per_vertex": r["bytes_per_vertex_16bit"],
-                          "fit_s": r["fit_seconds"], "psnr_vertex": r["psnr_16bit"]}
+                "rows": [{"mode": r["spec"], "bytes_per_vertex": r["bytes_per_vertex_stored"],
+                          "stored_bits": r["stored_bits"], "fit_s": r["fit_seconds"],
+                          "psnr_vertex": r["psnr_stored"]}
                          for r in rows]}
     if scaling_json:
         data["scaling"] = json.loads(Path(scaling_json).read_text())["rows"]
@@ -391,8 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clustered PCA budget M[,CLUSTERS]; may repeat")
     p.add_argument("--interpolated", action="store_true", help="also the interpolated mode")
     p.add_argument("--bytes", help="per-vertex byte budgets, e.g. 300,1200: for each, the most "
-                                   "accurate mode of any family within it (held-out PSNR at "
-                                   "16 bits, shared tables amortised)")
+                                   "accurate mode of any family within it (held-out PSNR "
+                                   "and bytes as stored, in 8 or 16 bits, shared tables "
+                                   "amortised)")
     p.add_argument("--modes", help="mode specs instead of the three options above, e.g. "
                                    "sh49,pca48x16,interp")
     p.add_argument("--no-save", action="store_true",

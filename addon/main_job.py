@@ -174,12 +174,12 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
         views_psnr = row.get("image_psnrs") or []
         pooled = pixels.get(row["spec"])
         table.append({
-            "mode": row["spec"], "bytes_per_vertex": row["bytes_per_vertex_16bit"],
-            "bytes_per_vertex_float32": row["bytes_per_vertex"],
+            "mode": row["spec"], "bytes_per_vertex": row["bytes_per_vertex_stored"],
+            "stored_bits": row["stored_bits"], "bytes_per_vertex_float32": row["bytes_per_vertex"],
             "recolours_per_s": recolour_rate(surface, row["spec"]),
             "recolours_per_s_perspective": recolour_rate(surface, row["spec"], True, 10),
             "bake_s": bake_seconds, "fit_s": row["fit_seconds"],
-            "psnr_vertex": row["psnr_16bit"], "psnr_vertex_float32": row["psnr"],
+            "psnr_vertex": row["psnr_stored"], "psnr_vertex_float32": row["psnr"],
             "psnr_image": metrics.psnr_pooled([p for p, _ in pooled], [t for _, t in pooled])
             if pooled else None,
             "psnr_image_min": min(views_psnr) if views_psnr else None,

@@ -152,9 +152,10 @@ def _pca_order(match) -> int:
 
 
 def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
-                     channels: int = 4, energies=None) -> float:
-    """Stored (16-bit) bytes per vertex of mode ``spec`` before fitting it, shared tables
-    amortised over ``n_vertices`` (what ``measure`` reports as ``bytes_per_vertex_16bit``).
+                     channels: int = 4, energies=None, bits: int = 16) -> float:
+    """Stored bytes per vertex of mode ``spec`` before fitting it, its per-vertex numbers in
+    ``bits`` bits, shared tables amortised over ``n_vertices`` (what ``measure`` reports as
+    ``bytes_per_vertex_16bit`` or ``_8bit``; a sparse mode's samples are 8-bit either way).
 
     ``energies``: the bake's principal channel energies (:func:`.shc.principal_channels`),
     which set an ``shc`` mode's orders; without them its bytes are an upper bound (every
@@ -162,31 +163,33 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
     spec = parse_modes([spec])[0]
     sparse_of = split_sparse(spec)
     if sparse_of:
-        base = bytes_per_vertex(sparse_of[0], n_directions, n_vertices, channels, energies)
+        base = bytes_per_vertex(sparse_of[0], n_directions, n_vertices, channels, energies,
+                                bits)
         return sparse.bytes_per_vertex(base, sparse_of[1], n_directions, n_vertices, channels)
     m = _SPEC.match(spec)
     scale_offset = 2 * 4 / max(n_vertices, 1)           # float32 scale and offset per column
+    each = bits / 8 + scale_offset                     # bytes of one per-vertex number
     if m.group(2):
-        return channels * int(m.group(2)) * (2 + scale_offset)
+        return channels * int(m.group(2)) * each
     if m.group(6):
         L = sh.sh_order(int(m.group(6)))
         orders = [L] * channels if energies is None else shc.channel_orders(L, energies)
-        return (sum((o + 1) ** 2 for o in orders) * (2 + scale_offset)
+        return (sum((o + 1) ** 2 for o in orders) * each
                 + (channels * channels + channels) * 4 / max(n_vertices, 1))
     if spec == "auto":        # at most the interpolated mode, the largest it tries
-        return bytes_per_vertex("interp", n_directions, n_vertices, channels)
+        return bytes_per_vertex("interp", n_directions, n_vertices, channels, bits=bits)
     if spec == "sh:auto":     # at most the largest order it tries
         return bytes_per_vertex(f"sh{max(fit.DEFAULT_ORDERS)}", n_directions,
-                                n_vertices, channels)
+                                n_vertices, channels, bits=bits)
     if m.group(3):
         weights, clusters = int(m.group(3)), int(m.group(4) or DEFAULT_CLUSTERS)
         k = (_pca_order(m) + 1) ** 2
         rows = clusters * (weights + 1) * channels      # models.quantize_shared's rows
         groups = len(models.shared_groups(k)) - 1
         shared = rows * (k * models.SHARED_BITS // 8 + groups * 8)
-        return weights * (2 + scale_offset) + 2 + shared / max(n_vertices, 1)
+        return weights * each + 2 + shared / max(n_vertices, 1)     # + the uint16 label
     cols = n_directions * channels
-    return cols * (2 + scale_offset) + n_directions * 3 * 8 / max(n_vertices, 1)
+    return cols * each + n_directions * 3 * 8 / max(n_vertices, 1)
 
 
 def sh_orders_needed(specs) -> set[int]:
@@ -240,18 +243,34 @@ def measure(model, bake) -> dict:
            "psnr": metrics.psnr(pred, truth, held[1]),
            "alpha_rmse": metrics.alpha_rmse(pred, truth, held[1])}
     del pred
+    distributions = {}
     for bits in (16, 8):
         q = stored.quantized(bits)
         row[f"bytes_per_vertex_{bits}bit"] = q.bytes_per_vertex()
-        if bits == SAVE_BITS and hasattr(q, "bytes_each"):
-            row.update(bytes_distribution(q))
+        if hasattr(q, "bytes_each"):
+            distributions[bits] = bytes_distribution(q)
         row[f"psnr_{bits}bit"] = metrics.psnr(rgba(q).evaluate_set(held[2]), truth, held[1])
         del q  # before the next copy: an interpolated model's is gigabytes
+    bits = stored_bits(row)
+    row.update(stored_bits=bits, bytes_per_vertex_stored=row[f"bytes_per_vertex_{bits}bit"],
+               psnr_stored=row[f"psnr_{bits}bit"], **distributions.get(bits, {}))
     row["coefficients"] = _coefficients(stored)
     row["warnings"] = list(getattr(stored, "warnings", []))
     if bake.ramp is not None:
         row["editable_colours"] = bake.ramp.n_elements
     return row
+
+
+#: A mode is stored with 8-bit per-vertex numbers when that costs at most this much held-out
+#: PSNR against 16 bits, else with 16-bit ones. On the Neghip bake 8 bits cost SH 49-400 and
+#: clustered PCA 0.005-0.03 dB for half their per-vertex bytes (SH 400: 3,201 -> 1,601 B),
+#: the sparse and interpolated modes 0.07-0.1 dB.
+MAX_8BIT_LOSS_DB = 0.05
+
+
+def stored_bits(row: dict) -> int:
+    """8 or 16: the bits :func:`save` stores a measured mode's per-vertex numbers in."""
+    return 8 if row["psnr_16bit"] - row["psnr_8bit"] <= MAX_8BIT_LOSS_DB else 16
 
 
 #: Bins of the histogram of bytes per vertex in a measured row of a variable-size mode.
@@ -308,7 +327,7 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
 #: clustered PCA with these weights and clusters over SH 400 and SH 900, of the orders whose
 #: coefficients are at most half the directions (a vertex faces about half of them).
 BUDGET_SH_ORDERS = tuple(range(1, 31))
-BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 96, 128)
+BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
 BUDGET_PCA_CLUSTERS = (4, 8, 16, 32, 64, 128, 260)
 BUDGET_PCA_BASES = (400, 900)
 #: Budgets from which a sparse mode (:func:`sparse_candidates`) is tried, and the share of
@@ -320,12 +339,22 @@ SPARSE_BASE_SHARE = 0.5
 BUDGET_PCA_TRIED = 4
 
 
+def candidate_bits(spec: str) -> int:
+    """The bits a budget candidate's per-vertex numbers are expected to be stored in, to
+    choose what to fit (:func:`stored_bits` decides from the fit): 8 for SH, SH per channel
+    and clustered PCA, 16 for the sparse and interpolated modes, as their 8-bit losses on the
+    Neghip bake (``MAX_8BIT_LOSS_DB``) had it. A candidate kept at 16 bits may then miss its
+    budget."""
+    return 16 if spec == "interp" or split_sparse(spec) else 8
+
+
 def sparse_candidates(budget: float, n_directions: int, n_vertices: int,
                       channels: int = 4) -> list[str]:
     """The sparse mode of a budget: as base the largest clustered PCA tried at
     ``SPARSE_BASE_SHARE`` of the budget, and as many samples a vertex as the rest holds."""
     def size(spec):
-        return bytes_per_vertex(spec, n_directions, n_vertices, channels)
+        return bytes_per_vertex(spec, n_directions, n_vertices, channels,
+                                bits=candidate_bits(spec))
 
     bases = [s for s in candidates_within(SPARSE_BASE_SHARE * budget, n_directions,
                                           n_vertices, channels) if s.startswith("pca")]
@@ -342,18 +371,28 @@ def candidates_within(budget: float, n_directions: int, n_vertices: int,
                       channels: int = 4, energies=None, every_order: bool = False) -> list[str]:
     """The specs worth fitting for a budget of ``budget`` stored bytes per vertex: the
     largest SH order within it, the largest SH per decorrelated channel (its orders set by
-    ``energies``, the bake's principal channel energies; not tried without them), the
+    ``energies``, the bake's principal channel energies; not tried without them), each at
+    :func:`candidate_bits` and at 16 bits, the
     ``BUDGET_PCA_TRIED`` largest clustered PCAs within it (the most weights for each cluster
     count and base), and the interpolated mode if within it. ``every_order``: every SH and
     SH-per-channel order within it, not only the largest."""
+    def size(spec):
+        return bytes_per_vertex(spec, n_directions, n_vertices, channels, energies,
+                                candidate_bits(spec))
+
     def fits(spec):
-        return bytes_per_vertex(spec, n_directions, n_vertices, channels, energies) <= budget
+        return size(spec) <= budget
 
     supported = n_directions // 2
     out = []
     for family in ("sh", "shc") if energies is not None else ("sh",):
-        out += [s for s in (f"{family}{(L + 1) ** 2}" for L in reversed(BUDGET_SH_ORDERS))
-                if int(s[len(family):]) <= supported and fits(s)][:None if every_order else 1]
+        within = [s for s in (f"{family}{(L + 1) ** 2}" for L in reversed(BUDGET_SH_ORDERS))
+                  if int(s[len(family):]) <= supported and fits(s)]
+        # and the largest within it at 16 bits, should 8 bits cost the largest too much
+        # (the SH orders are fitted together: an extra one costs little)
+        at_16 = [s for s in within if bytes_per_vertex(s, n_directions, n_vertices, channels,
+                                                        energies, 16) <= budget][:1]
+        out += list(dict.fromkeys(within[:None if every_order else 1] + at_16))
     pcas = []
     for base in (b for b in BUDGET_PCA_BASES if b <= supported):
         for q in BUDGET_PCA_CLUSTERS:
@@ -362,7 +401,7 @@ def candidates_within(budget: float, n_directions: int, n_vertices: int,
             within = [f"pca{m}x{q}sh{base}" for m in BUDGET_PCA_WEIGHTS if m < n_vertices // q
                       and fits(f"pca{m}x{q}sh{base}")]
             pcas += within[-1:]
-    pcas.sort(key=lambda s: -bytes_per_vertex(s, n_directions, n_vertices, channels))
+    pcas.sort(key=lambda s: -size(s))
     out += pcas[:BUDGET_PCA_TRIED]
     if budget >= SPARSE_MIN_BUDGET:
         out += sparse_candidates(budget, n_directions, n_vertices, channels)
@@ -375,8 +414,9 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     """For each per-vertex byte budget, the most accurate mode within it.
 
     Every candidate of every budget (:func:`candidates_within`) is fitted once and measured
-    (held-out PSNR over faced directions, at the 16 bits it is stored in); a budget chooses
-    the best whose measured 16-bit bytes, shared tables amortised, are within it.
+    (held-out PSNR over faced directions, in the bits it is stored in: :func:`stored_bits`);
+    a budget chooses the best whose measured stored bytes, shared tables amortised, are
+    within it.
 
     Returns
     -------
@@ -395,14 +435,15 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     fitted = fit_all(specs, bake, progress=progress, cache=cache) if specs else []
     chosen, keep = [], {}
     for budget in budgets:
-        within = [(m, r) for m, r in fitted if r["bytes_per_vertex_16bit"] <= budget]
-        best = max(within, key=lambda mr: mr[1]["psnr_16bit"], default=None)
+        within = [(m, r) for m, r in fitted if r["bytes_per_vertex_stored"] <= budget]
+        best = max(within, key=lambda mr: mr[1]["psnr_stored"], default=None)
         chosen.append({
             "budget": budget, "spec": best and best[1]["spec"],
-            "bytes_per_vertex": best and best[1]["bytes_per_vertex_16bit"],
-            "psnr_vertex": best and best[1]["psnr_16bit"],
-            "candidates": [{"spec": r["spec"], "bytes_per_vertex": r["bytes_per_vertex_16bit"],
-                            "psnr_vertex": r["psnr_16bit"]} for _, r in within]})
+            "bytes_per_vertex": best and best[1]["bytes_per_vertex_stored"],
+            "psnr_vertex": best and best[1]["psnr_stored"],
+            "candidates": [{"spec": r["spec"], "bytes_per_vertex": r["bytes_per_vertex_stored"],
+                            "stored_bits": r["stored_bits"], "psnr_vertex": r["psnr_stored"]}
+                           for _, r in within]})
         if best:
             keep[best[1]["spec"]] = best
     return list(keep.values()), chosen
@@ -415,7 +456,7 @@ AUTO_FIRST_BUDGET = 64.0
 
 def fit_auto(bake, tolerance_db: float, cache: dict | None = None):
     """The mode of any family with the fewest stored bytes per vertex whose held-out PSNR
-    (16-bit, :func:`measure`) meets ``tolerance_db``.
+    (as stored, :func:`measure`) meets ``tolerance_db``.
 
     The candidates of a byte budget (:func:`candidates_within`, every SH order within it) are
     fitted and measured, from ``AUTO_FIRST_BUDGET`` doubling up to the interpolated mode's
@@ -438,8 +479,8 @@ def fit_auto(bake, tolerance_db: float, cache: dict | None = None):
         for spec in new:
             model = fit_mode(spec, bake, tolerance_db, cache)
             tried[spec] = (model, measure(model, bake))
-        meeting = [(r["bytes_per_vertex_16bit"], s) for s, (_, r) in tried.items()
-                   if r["psnr_16bit"] >= tolerance_db]
+        meeting = [(r["bytes_per_vertex_stored"], s) for s, (_, r) in tried.items()
+                   if r["psnr_stored"] >= tolerance_db]
         if meeting or budget >= largest:
             break
         budget *= 2
@@ -447,28 +488,24 @@ def fit_auto(bake, tolerance_db: float, cache: dict | None = None):
         spec = min(meeting)[1]
         how = f"the fewest bytes meeting {tolerance_db:g} dB"
     else:
-        spec = max(tried, key=lambda s: tried[s][1]["psnr_16bit"])
+        spec = max(tried, key=lambda s: tried[s][1]["psnr_stored"])
         how = f"none met {tolerance_db:g} dB: the most accurate"
     model, row = tried[spec]
     model.warnings = list(getattr(model, "warnings", [])) + [
-        f"auto: {spec} ({row['bytes_per_vertex_16bit']:.0f} B/vertex, "
-        f"{row['psnr_16bit']:.1f} dB), {how} of {len(tried)} modes tried"]
+        f"auto: {spec} ({row['bytes_per_vertex_stored']:.0f} B/vertex, "
+        f"{row['psnr_stored']:.1f} dB), {how} of {len(tried)} modes tried"]
     return model
 
 
-#: Bits per stored per-vertex number in the fit folder: the bytes per vertex reported as
-#: ``bytes_per_vertex_16bit`` are then the bytes on disk, for a loss measured by ``measure``.
-SAVE_BITS = 16
-
-
 def save(fit_dir, fitted: list[tuple], inputs_hash: str = "") -> Path:
-    """Each model as ``<name>.npz`` (quantised to ``SAVE_BITS``) and a ``summary.json`` of
-    the measured rows."""
+    """Each model as ``<name>.npz`` (its per-vertex numbers in its row's ``stored_bits``, see
+    :func:`stored_bits`: the row's ``bytes_per_vertex_stored`` are the bytes on disk; 16 for a
+    row not measured) and a ``summary.json`` of the rows."""
     fit_dir = Path(fit_dir)
     fit_dir.mkdir(parents=True, exist_ok=True)
     for model, row in fitted:
         tmp = fit_dir / f".{file_stem(row['spec'])}.tmp.npz"
-        np.savez(tmp, **model.quantized_arrays(SAVE_BITS))
+        np.savez(tmp, **model.quantized_arrays(row.get("stored_bits", 16)))
         tmp.replace(fit_dir / f"{file_stem(row['spec'])}.npz")
     summary = {"inputs_hash": inputs_hash, "modes": [row for _, row in fitted]}
     (fit_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float))

@@ -24,7 +24,7 @@ PAPER_TABLE1 = {
 
 REPORT_KEYS = ("title", "machine", "command", "vertices", "rows", "images", "scaling")
 
-COLUMNS = (("mode", "mode"), ("bytes_per_vertex", "bytes/vertex"),
+COLUMNS = (("mode", "mode"), ("bytes_per_vertex", "bytes/vertex"), ("stored_bits", "bits"),
            ("recolours_per_s", "recolours/s"), ("bake_s", "bake s"), ("fit_s", "fit s"),
            ("psnr_vertex", "per-vertex PSNR dB"), ("psnr_image", "image PSNR dB (pooled)"),
            ("psnr_image_min", "worst view dB"), ("psnr_image_max", "best view dB"),
@@ -182,7 +182,7 @@ def _plot_bytes(rows, path: Path):
         h = r["bytes_histogram"]
         edges = np.asarray(h["edges"], np.float64)
         ax.stairs(h["counts"], edges, label=r["mode"])
-    ax.set_xlabel("stored bytes of a vertex (16-bit)")
+    ax.set_xlabel("stored bytes of a vertex")
     ax.set_ylabel("vertices")
     ax.legend(fontsize=8)
     _save(plt, fig, path, dpi=100)

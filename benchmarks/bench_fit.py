@@ -46,8 +46,8 @@ CLEAN_SAMPLES = 8
 
 def best_under(rows, family, budget):
     fits = [r for r in rows if re.match(r"[a-z]+", r["spec"]).group() == family
-            and r["bytes_per_vertex_16bit"] <= budget]
-    return max(fits, key=lambda r: r["psnr_16bit"]) if fits else None
+            and r["bytes_per_vertex_stored"] <= budget]
+    return max(fits, key=lambda r: r["psnr_stored"]) if fits else None
 
 
 def subset_bake(path: Path, bake, idx, name: str, samples: int, seed: int,
@@ -112,11 +112,11 @@ def main():
     budgets = {}
     for label, budget in BUDGETS.items():
         best = {f: best_under(rows, f, budget) for f in ("sh", "shc", "pca")}
-        budgets[label] = {f: b and {k: b[k] for k in ("spec", "bytes_per_vertex_16bit",
-                                                      "psnr_16bit")}
+        budgets[label] = {f: b and {k: b[k] for k in ("spec", "stored_bits",
+                                                      "bytes_per_vertex_stored", "psnr_stored")}
                           for f, b in best.items()}
         s, p = best["sh"], best["pca"]
-        budgets[label]["pca_gain_db"] = (p["psnr_16bit"] - s["psnr_16bit"]) if s and p else None
+        budgets[label]["pca_gain_db"] = (p["psnr_stored"] - s["psnr_stored"]) if s and p else None
     interp_row = next(r for r in rows if r["spec"] == "interp")
     by_spec = {row["spec"]: model for model, row in fitted}
     limit = interp_limit(path, bake, by_spec["interp"])
@@ -134,8 +134,9 @@ def main():
         "budgets": budgets,
         "interp": limit,
         "modes": [{k: r[k] for k in ("spec", "coefficients", "bytes_per_vertex",
-                                     "bytes_per_vertex_16bit", "bytes_per_vertex_8bit", "psnr",
-                                     "psnr_16bit", "psnr_8bit", "alpha_rmse", "fit_seconds")}
+                                     "bytes_per_vertex_16bit", "bytes_per_vertex_8bit",
+                                     "stored_bits", "psnr", "psnr_16bit", "psnr_8bit",
+                                     "alpha_rmse", "fit_seconds")}
                   for r in rows],
         "bake": bake_figures,
     }

@@ -1,8 +1,8 @@
 """Sparse residual samples (``<base>+r<N>``) on the full Neghip bake: one JSON line.
 
-For each mode: stored (16-bit) bytes per vertex with their spread over the vertices and
-split (base, samples, shared tables), per-vertex held-out PSNR over faced directions at 16
-bits, fit seconds (the sparse part alone: its base is fitted first, as its own mode), and
+For each mode: stored bytes per vertex (``modes.stored_bits``) with their spread over the
+vertices and split (base, samples, shared tables), per-vertex held-out PSNR over faced
+directions as stored, fit seconds (the sparse part alone: its base is fitted first, as its own mode), and
 the recolour rate of the stored model through ``recolour.Recolourer`` (numpy, without the
 mesh write that ``make bench-live`` adds) towards one direction and towards one direction
 per vertex. The bases and the interpolated mode are measured beside them.
@@ -57,8 +57,9 @@ def main() -> None:
     rng = np.random.default_rng(0)
     rows = []
     for model, row in fitted:
-        stored = model.quantized(modes.SAVE_BITS)
-        out = {k: row.get(k) for k in ("spec", "bytes_per_vertex_16bit", "psnr_16bit",
+        stored = model.quantized(row["stored_bits"])
+        out = {k: row.get(k) for k in ("spec", "stored_bits", "bytes_per_vertex_stored",
+                                       "psnr_stored",
                                        "fit_seconds", "bytes_per_vertex_percentiles",
                                        "bytes_split")}
         out.update(recolour_rates(stored, rng))

@@ -54,12 +54,45 @@ def test_save_and_load_round_trip(tmp_path):
     for model, row in fitted:
         again = modes.load(tmp_path, row["spec"])
         d = np.array([0.0, 0.6, 0.8])
-        stored = model.quantized(modes.SAVE_BITS)  # saved in 16 bits, as the table counts
-        assert again.bits == 16
+        stored = model.quantized(row["stored_bits"])  # saved in its bits, as the table counts
+        assert again.bits == row["stored_bits"]
         np.testing.assert_allclose(again.evaluate(d), stored.evaluate(d), rtol=1e-6, atol=1e-6)
-        assert again.bytes_per_vertex() == pytest.approx(row["bytes_per_vertex_16bit"])
+        assert again.bytes_per_vertex() == pytest.approx(row["bytes_per_vertex_stored"])
     with pytest.raises(ValueError, match="no fitted mode"):
         modes.load(tmp_path, "sh400")
+
+
+def test_a_mode_is_stored_in_8_bits_only_where_they_cost_next_to_nothing(tmp_path):
+    # the signal is exactly order 3: SH 16 recovers it, and 8 bits would cost it dearly
+    (_, exact), = modes.fit_all(["sh16"], _synthetic_bake())
+    assert exact["psnr_16bit"] - exact["psnr_8bit"] > modes.MAX_8BIT_LOSS_DB
+    assert exact["stored_bits"] == 16
+    assert exact["bytes_per_vertex_stored"] == exact["bytes_per_vertex_16bit"]
+    # order 6 fitted at order 3: the fit's error dwarfs 8-bit steps
+    fitted = modes.fit_all(["sh16"], _synthetic_bake(order=6))
+    (_, row), = fitted
+    assert 0 <= row["psnr_16bit"] - row["psnr_8bit"] <= modes.MAX_8BIT_LOSS_DB
+    assert row["stored_bits"] == 8 and row["psnr_stored"] == row["psnr_8bit"]
+    assert row["bytes_per_vertex_stored"] == row["bytes_per_vertex_8bit"] \
+        < 0.6 * row["bytes_per_vertex_16bit"]
+    modes.save(tmp_path, fitted)
+    with np.load(tmp_path / "sh16.npz") as arrays:
+        assert arrays["coeffs"].dtype == np.uint8
+    again = modes.load(tmp_path, "sh16")
+    assert again.bits == 8 and again.bytes_per_vertex() == pytest.approx(
+        row["bytes_per_vertex_stored"])
+
+
+def test_a_budget_counts_a_mode_in_the_bits_it_is_stored_in():
+    bake = _synthetic_bake(n_vertices=200, order=9)      # beyond every order within it
+    budget = 250.0           # SH 49 in 8 bits (204 B) fits it, in 16 bits (408 B) not
+    _, (chosen,) = modes.fit_within_bytes([budget], bake)
+    (_, sh25), = modes.fit_all(["sh25"], bake)            # the largest SH within it at 16 bits
+    assert sh25["bytes_per_vertex_16bit"] <= budget < modes.bytes_per_vertex("sh36", 300, 200)
+    assert chosen["bytes_per_vertex"] <= budget
+    assert chosen["psnr_vertex"] > sh25["psnr_16bit"] + 1
+    assert {"spec": "sh49", "stored_bits": 8} in [
+        {k: c[k] for k in ("spec", "stored_bits")} for c in chosen["candidates"]]
 
 
 def test_bake_without_heldout_is_refused():
@@ -86,12 +119,15 @@ def test_budget_candidates_are_within_it_and_of_every_family():
     v, d = 20_000, 4000
     for budget in (150, 300, 1200, 40_000):
         specs = modes.candidates_within(budget, d, v)
-        assert specs and all(modes.bytes_per_vertex(s, d, v) <= budget for s in specs)
+        assert specs and all(modes.bytes_per_vertex(s, d, v, bits=modes.candidate_bits(s))
+                             <= budget for s in specs)
         sh_specs = [s for s in specs if s.startswith("sh")]
-        assert len(sh_specs) == 1
-        order = modes.sh.sh_order(int(sh_specs[0][2:]))
-        assert order == max(modes.BUDGET_SH_ORDERS) or \
-            modes.bytes_per_vertex(f"sh{(order + 2) ** 2}", d, v) > budget   # the largest
+        assert 1 <= len(sh_specs) <= 2       # the largest at 8 bits and the largest at 16
+        for bits, spec in zip((8, 16), sh_specs + sh_specs[-1:]):
+            order = modes.sh.sh_order(int(spec[2:]))
+            assert modes.bytes_per_vertex(spec, d, v, bits=bits) <= budget
+            assert order == max(modes.BUDGET_SH_ORDERS) or \
+                modes.bytes_per_vertex(f"sh{(order + 2) ** 2}", d, v, bits=bits) > budget
         assert 1 <= sum(s.startswith("pca") and "+r" not in s for s in specs) \
             <= modes.BUDGET_PCA_TRIED
         # from SPARSE_MIN_BUDGET one sparse mode, its base within half the budget
@@ -99,7 +135,7 @@ def test_budget_candidates_are_within_it_and_of_every_family():
         assert len(sparse_specs) == (budget >= modes.SPARSE_MIN_BUDGET)
         for s in sparse_specs:
             base, n = modes.split_sparse(s)
-            assert modes.bytes_per_vertex(base, d, v) <= modes.SPARSE_BASE_SHARE * budget
+            assert modes.bytes_per_vertex(base, d, v, bits=8) <= modes.SPARSE_BASE_SHARE * budget
             assert modes.bytes_per_vertex(f"{base}+r{n + 1}", d, v) > budget   # the most
         assert ("interp" in specs) == (modes.bytes_per_vertex("interp", d, v) <= budget)
     assert modes.candidates_within(10, d, v) == []

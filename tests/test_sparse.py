@@ -197,7 +197,8 @@ def test_specs_bytes_and_fit_all(tmp_path):
     assert sum(row["bytes_histogram"]["counts"]) == 60
     modes.save(tmp_path, fitted_modes)
     loaded = modes.load(tmp_path, "sh16+r40")
-    assert loaded.kind == "sparse" and loaded.bits == 16
-    assert loaded.bytes_per_vertex() == pytest.approx(row["bytes_per_vertex_16bit"])
-    np.testing.assert_allclose(loaded.evaluate(DIRS[3]),
-                               fitted_modes[1][0].quantized(16).evaluate(DIRS[3]), atol=1e-6)
+    assert loaded.kind == "sparse" and loaded.bits == row["stored_bits"]
+    assert loaded.bytes_per_vertex() == pytest.approx(row["bytes_per_vertex_stored"])
+    np.testing.assert_allclose(
+        loaded.evaluate(DIRS[3]),
+        fitted_modes[1][0].quantized(row["stored_bits"]).evaluate(DIRS[3]), atol=1e-6)
