@@ -19,7 +19,9 @@ less time:
 - Interpolated, one direction: the containing triangle and weights are found once; each
   vertex is a weighted sum of three stored samples.
 - PCA, per-vertex directions: per-vertex SH coefficients are rebuilt from the clusters once
-  (cached, ``V*C*K`` floats), then the SH per-vertex path.
+  (cached, ``V*C*K`` floats, laid out (C, K, V)), then one row-wise dot with the basis rows
+  (K, V) (at SH 900 on 16k vertices: 21 ms here, against 120 ms for the SH path's transpose
+  of the basis and its dot, both measured while the machine was busy).
 - SH per-vertex basis: :func:`sh_basis_rows`, float32, in place, (K, V); the basis of one
   direction: :func:`sh_basis_one`, Python floats (no numpy call per band).
 - Anything else (and interpolated with per-vertex directions) calls ``model.evaluate``.
@@ -272,24 +274,27 @@ class Recolourer:
         return out
 
     # --------------------------------------------------------------- per-vertex directions
-    def _sh_per_vertex(self, d: np.ndarray, coeffs=None) -> np.ndarray:
+    def _sh_per_vertex(self, d: np.ndarray) -> np.ndarray:
         b = np.ascontiguousarray(sh_basis_rows(d, self.order).T)       # (V, K)
-        return np.einsum("vck,vk->vc", self.model.coeffs if coeffs is None else coeffs, b)
+        return np.einsum("vck,vk->vc", self.model.coeffs, b)
 
     def _pca_per_vertex(self, d: np.ndarray) -> np.ndarray:
-        """Per-vertex SH coefficients rebuilt once from the clusters, then the SH path."""
+        """Per-vertex SH coefficients rebuilt once from the clusters, laid out (C, K, V) so
+        that they meet the basis rows (K, V) without transposing either."""
         if self._pca_coeffs is None:
             m = self.model
             v, c, k = len(m.weights), m.means.shape[1], m.means.shape[2]
             if v * c * k * 4 > TRANSPOSED_COPY_LIMIT:
                 return np.asarray(m.evaluate(d), dtype=np.float32)
-            x = np.empty((v, c, k), np.float32)
+            x = np.empty((c, k, v), np.float32)
             for q in range(len(m.means)):
                 idx = m.members[q]
                 if len(idx):
-                    x[idx] = m.means[q] + np.einsum("nm,mck->nck", m.weights[idx], m.bases[q])
+                    x[:, :, idx] = (m.means[q] + np.einsum(
+                        "nm,mck->nck", m.weights[idx], m.bases[q])).transpose(1, 2, 0)
             self._pca_coeffs = x
-        return self._sh_per_vertex(d, self._pca_coeffs)
+        rows = sh_basis_rows(d, self.order)                             # (K, V)
+        return np.ascontiguousarray(np.einsum("ckv,kv->cv", self._pca_coeffs, rows).T)
 
     def colours(self, dirs: np.ndarray) -> np.ndarray:
         """Premultiplied RGBA (V, C) float32 towards ``dirs`` (3,) or (V, 3) unit vectors."""
