@@ -113,10 +113,11 @@ def test_mode_bytes_match_the_fitted_models():
         dirs, mask, rng.uniform(0, 1, (v * d, 4)).astype(np.float32), 1, 0, "ray",
         bake_cache.HeldOut(held, np.ones((v, 8), bool),
                            rng.uniform(0, 1, (v * 8, 4)).astype(np.float32), 4))
-    for _, row in modes.fit_all(["sh16", "pca8x4sh49", "interp"], result):
-        want = row["bytes_per_vertex_16bit"]
-        got = modes.bytes_per_vertex(row["spec"], d, v)
-        assert got == pytest.approx(want, rel=0.02), (row["spec"], got, want)
+    for _, row in modes.fit_all(["sh16", "pca8x4sh49", "interp", "sh9+r10"], result):
+        for bits in (16, 8):
+            want = row[f"bytes_per_vertex_{bits}bit"]
+            got = modes.bytes_per_vertex(row["spec"], d, v, bits=bits)
+            assert got == pytest.approx(want, rel=0.02), (row["spec"], bits, got, want)
 
 
 def test_estimate_prints_the_plan_and_bakes_nothing(tmp_path, capsys):
