@@ -249,8 +249,9 @@ class Recolourer:
     def _pca_one(self, d: np.ndarray) -> np.ndarray:
         m = self.model
         y = sh_basis_one(d, self.order)
-        means = m.means @ y                      # (Q, C)
-        bases = m.bases @ y                      # (Q, M, C)
+        # one matrix-vector product each (a stacked matmul calls BLAS once per (C, K) slice)
+        means = (m.means.reshape(-1, y.size) @ y).reshape(m.means.shape[:2])     # (Q, C)
+        bases = (m.bases.reshape(-1, y.size) @ y).reshape(m.bases.shape[:3])     # (Q, M, C)
         ws = self._weights_sorted
         sorted_out = np.empty((self.n_vertices, self.channels), np.float32)
         for q in range(len(means)):
