@@ -283,7 +283,8 @@ def fit_sparse(values, mask, dirs, base: Model, samples_per_vertex: float,
 
 def bytes_per_vertex(base_bytes: float, samples_per_vertex: float, n_directions: int,
                      n_vertices: int, channels: int = 4) -> float:
-    """Stored (16-bit base) bytes per vertex of a sparse mode before fitting it."""
+    """Stored bytes per vertex of a sparse mode before fitting it, its base's being
+    ``base_bytes`` (in whichever bits it is stored in) and its samples ``SAMPLE_BITS``-bit."""
     v = max(n_vertices, 1)
     return (base_bytes + samples_per_vertex * sample_bytes(channels) + INDPTR_BYTES
             + n_directions * 3 * 4 / v + 2 * 4 * channels / v)
