@@ -304,29 +304,31 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
 
     Returns
     -------
-    function ``complete(x, x_hat) -> (V, C, K) float32`` of two (V, C, K) arrays
+    function ``complete(x, x_hat, rows=slice(None)) -> (n, C, K) float32`` of two (n, C, K)
+    arrays, the vertices ``rows`` (a slice of the mask's) in order
     """
     mask = np.asarray(mask, dtype=bool)
     basis = sh.sh_basis(dirs, L)
     k = basis.shape[1]
     w = 4.0 * np.pi / len(basis)
     full_inv = np.linalg.inv(w * (basis.T @ basis) + ridge * np.eye(k)).astype(np.float32)
-    rows, inverse = mask_groups(mask)
-    members = group_members(inverse, len(rows))
+    group_rows, inverse = mask_groups(mask)
 
-    normals: list = []  # float32 normal matrix of each baked group, built on first use
+    normals: dict = {}  # float32 normal matrix of each baked group, built on first use
 
-    def complete(x, x_hat):
+    def complete(x, x_hat, rows=slice(None)):
         shape = np.shape(x)
         r = (np.asarray(x, np.float32) - np.asarray(x_hat, np.float32)).reshape(-1, k)
         out = max(ridge, UNDERDETERMINED_RIDGE) * r  # vertices with no baked direction
         if not normals:
-            for g, gram in _group_grams(basis, rows):
-                lam = ridge_for(rows[g].sum(), k, ridge)
-                normals.append((g, (w * gram + lam * np.eye(k)).astype(np.float32)))
-        for g, normal in normals:
-            idx = (shape[1] * members[g][:, None] + np.arange(shape[1])).ravel()
-            out[idx] = r[idx] @ normal
+            for g, gram in _group_grams(basis, group_rows):
+                lam = ridge_for(group_rows[g].sum(), k, ridge)
+                normals[g] = (w * gram + lam * np.eye(k)).astype(np.float32)
+        groups = inverse[rows]
+        for g, members in enumerate(group_members(groups, len(group_rows))):
+            if len(members) and g in normals:
+                idx = (shape[1] * members[:, None] + np.arange(shape[1])).ravel()
+                out[idx] = r[idx] @ normals[g]
         return np.asarray(x_hat, np.float32) + (out @ full_inv).reshape(shape)
 
     return complete

@@ -260,15 +260,22 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         shared["labels", n_clusters, seed] = kmeans(shared["features"], n_clusters, seed)
     labels = shared["labels", n_clusters, seed]
     means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
-    target, last_step = x, np.inf
-    for _ in range(em_rounds if complete is not None else 0):
-        step = complete(x.reshape(v, c, k), _reconstruct(target, labels, means, bases)
-                        .reshape(v, c, k)).reshape(v, c * k) - target
+    rounds = em_rounds if complete is not None else 0
+    target, last_step = (x.copy() if rounds else x), np.inf
+    for _ in range(rounds):
+        step = np.empty(x.shape, np.float32)
+        for rows in _vertex_blocks(v):    # the E step in blocks: its temporaries are small
+            t = target[rows]
+            recon = _reconstruct(t, labels[rows], means, bases).reshape(-1, c, k)
+            step[rows] = complete(x[rows].reshape(-1, c, k), recon, rows).reshape(-1, c * k) - t
         size = float(np.linalg.norm(step))
         if size > last_step:
             relaxation = 1.0      # diverging: plain EM (monotone where the directions
             #                       determine the order, see modes.pca_em_rounds)
-        target, last_step = target + relaxation * step, size
+        for rows in _vertex_blocks(v):
+            target[rows] += relaxation * step[rows]
+        last_step = size
+        del step
         means, bases = cluster_pca(target, labels, n_clusters, n_components, seed)
     x = target
     for _ in range(refinements):
@@ -280,6 +287,15 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
     return PCAModel(_weights(x, labels, means, bases), labels, means.reshape(n_clusters, c, k),
                     bases.reshape(n_clusters, n_components, c, k))
+
+
+#: Vertices per block of an EM round's E step (:func:`fit_pca`): on the refined Neghip mesh
+#: (70k vertices at SH 900) the whole-array E step's temporaries took about 10 GB.
+EM_BLOCK_VERTICES = 16384
+
+
+def _vertex_blocks(n: int):
+    return (slice(i, i + EM_BLOCK_VERTICES) for i in range(0, n, EM_BLOCK_VERTICES))
 
 
 def _weights(x, labels, means, bases):

@@ -184,6 +184,31 @@ def test_em_rounds_fit_the_baked_directions_better():
     assert np.isfinite(wild) and wild < baked_error(plain)
 
 
+def test_em_rounds_in_vertex_blocks_fit_as_in_one(monkeypatch):
+    """The E step runs in blocks of vertices (to bound its memory on large meshes); blocks
+    that split mask groups and clusters give the fit of one block."""
+    values = low_rank_sharp(80, DIRS, seed=3)
+    normals = np.random.default_rng(4).normal(size=(80, 3))
+    mask = directions.faced_mask(normals / np.linalg.norm(normals, axis=1, keepdims=True), DIRS)
+    high = fit.fit_sh(values, mask, DIRS, 8)
+    complete = fit.completion(mask, DIRS, 8)
+
+    def fitted():
+        return pca.fit_pca(None, None, None, 2, 3, sh_model=high, complete=complete,
+                           em_rounds=4)
+
+    whole = fitted()
+    monkeypatch.setattr(pca, "EM_BLOCK_VERTICES", 7)
+    blocks = fitted()
+    np.testing.assert_array_equal(blocks.labels, whole.labels)
+    d = np.array([0.0, 0.6, 0.8])
+    np.testing.assert_allclose(blocks.evaluate(d), whole.evaluate(d), rtol=1e-4, atol=1e-5)
+    # and the completion of a block is that block of the whole completion
+    x, x_hat = high.coeffs, 0.5 * high.coeffs
+    np.testing.assert_allclose(complete(x[10:33], x_hat[10:33], slice(10, 33)),
+                               complete(x, x_hat)[10:33], rtol=1e-5, atol=1e-6)
+
+
 def test_shared_rows_keep_their_high_bands_within_half_a_step():
     """A basis row whose first coefficients are 1,000 times its last (the low bands of a
     radiance basis against its high ones) keeps its high bands to their own step."""
