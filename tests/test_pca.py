@@ -159,12 +159,17 @@ def test_shared_preparation_is_reused_and_tied_to_its_model():
         pca.fit_pca(None, None, None, 2, 3, sh_model=models.SHModel(high.coeffs), shared=shared)
 
 
-def test_em_rounds_fit_the_baked_directions_better():
+def _half_faced_fit():
+    """Sharp radiance on 80 vertices that each face about half of ``DIRS``: values, mask,
+    its order-8 SH fit and that fit's completion."""
     values = low_rank_sharp(80, DIRS, seed=3)
     normals = np.random.default_rng(4).normal(size=(80, 3))
     mask = directions.faced_mask(normals / np.linalg.norm(normals, axis=1, keepdims=True), DIRS)
-    high = fit.fit_sh(values, mask, DIRS, 8)
-    complete = fit.completion(mask, DIRS, 8)
+    return values, mask, fit.fit_sh(values, mask, DIRS, 8), fit.completion(mask, DIRS, 8)
+
+
+def test_em_rounds_fit_the_baked_directions_better():
+    values, mask, high, complete = _half_faced_fit()
 
     def baked_error(model):
         return ((model.evaluate_set(DIRS) - values)[mask] ** 2).sum()
@@ -187,11 +192,7 @@ def test_em_rounds_fit_the_baked_directions_better():
 def test_em_rounds_in_vertex_blocks_fit_as_in_one(monkeypatch):
     """The E step runs in blocks of vertices (to bound its memory on large meshes); blocks
     that split mask groups and clusters give the fit of one block."""
-    values = low_rank_sharp(80, DIRS, seed=3)
-    normals = np.random.default_rng(4).normal(size=(80, 3))
-    mask = directions.faced_mask(normals / np.linalg.norm(normals, axis=1, keepdims=True), DIRS)
-    high = fit.fit_sh(values, mask, DIRS, 8)
-    complete = fit.completion(mask, DIRS, 8)
+    _, _, high, complete = _half_faced_fit()
 
     def fitted():
         return pca.fit_pca(None, None, None, 2, 3, sh_model=high, complete=complete,
