@@ -787,6 +787,7 @@ def unregister() -> None:
     stop_watcher()
     remove_handlers(_HANDLERS)
     forget_models()
+    recolour.stop_threads()
 
 
 def forget_models() -> None:

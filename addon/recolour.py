@@ -20,8 +20,10 @@ less time:
   vertex is a weighted sum of three stored samples.
 - PCA, per-vertex directions: per-vertex SH coefficients are rebuilt from the clusters once
   (cached, ``V*C*K`` floats, laid out (C, K, V)), then one row-wise dot with the basis rows
-  (K, V) (at SH 900 on 16k vertices: 21 ms here, against 120 ms for the SH path's transpose
-  of the basis and its dot, both measured while the machine was busy).
+  (K, V).
+- Both per-vertex paths run one block of vertices per core on a thread pool
+  (:func:`vertex_blocks`; numpy releases the GIL): on 16k vertices, 2 cores, SH 900 clustered
+  PCA takes 24 ms against 54 ms in one thread, SH 400 13 against 37 ms.
 - SH per-vertex basis: :func:`sh_basis_rows`, float32, in place, (K, V); the basis of one
   direction: :func:`sh_basis_one`, Python floats (no numpy call per band).
 - Anything else (and interpolated with per-vertex directions) calls ``model.evaluate``.
@@ -33,6 +35,8 @@ perspective ``d_v = normalize(eye - p_v)``, orthographic ``d = `` the view's bac
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
 import numpy as np
@@ -131,6 +135,7 @@ def sh_basis_one(d, L: int) -> np.ndarray:
     return np.array(out, np.float32)
 
 
+@lru_cache(maxsize=None)
 def _recurrence_constants(L):
     """Per band ``l``: the ``a`` and ``a*b`` factors of ``sh._legendre_rows`` (float32 columns)."""
     out = []
@@ -144,36 +149,39 @@ def _recurrence_constants(L):
         out.append((a.astype(np.float32)[:, None], (a * b).astype(np.float32)[:, None]))
     return out
 
+
 def sh_basis_rows(d, L):
     """Float32 SH basis of (V, 3) unit directions as rows, shape (K, V).
 
-    The recurrences of ``sh.sh_basis`` vectorised over ``m`` and written in place in float32:
-    about 15x faster than ``sh.sh_basis(...).astype(float32)`` on 16k directions (0.75 ms at
-    L = 6, 27 ms at L = 19 here), equal to it within 2e-5.
+    The recurrences of ``sh.sh_basis`` vectorised over ``m`` and written in place in float32
+    (no temporaries; the real basis' sqrt(2) folded into the powers of ``x + iy``): about 15x
+    faster than ``sh.sh_basis(...).astype(float32)`` on 16k directions, equal to it within
+    3e-5 up to L = 29.
     """
     d = np.asarray(d, np.float32)
     V = len(d)
     x, y, z = (np.ascontiguousarray(d[:, i]) for i in range(3))
     K = (L + 1) ** 2
     out = np.empty((K, V), np.float32)
+    # sqrt(2) Re and Im of (x + iy)^m, m >= 1
     re = np.empty((L + 1, V), np.float32); im = np.empty((L + 1, V), np.float32)
     re[0] = 1.0; im[0] = 0.0
     tmp = np.empty(V, np.float32)
     for m in range(1, L + 1):
         np.multiply(x, re[m - 1], out=re[m]); np.multiply(y, im[m - 1], out=tmp); re[m] -= tmp
         np.multiply(x, im[m - 1], out=im[m]); np.multiply(y, re[m - 1], out=tmp); im[m] += tmp
-    s2 = np.sqrt(2.0)
-    prev2 = np.zeros((L + 1, V), np.float32); prev1 = np.zeros((L + 1, V), np.float32)
-    cur = np.zeros((L + 1, V), np.float32)
+    re[1:] *= np.float32(np.sqrt(2.0)); im[1:] *= np.float32(np.sqrt(2.0))
+    prev2, prev1, cur, scratch = (np.zeros((L + 1, V), np.float32) for _ in range(4))
     sectoral = 0.5 / np.sqrt(np.pi)
     consts = _recurrence_constants(L)
     for l in range(L + 1):
         if l >= 2:
             a, ab = consts[l]
-            t = prev1[:l - 1] * z
-            t *= a
-            t -= ab * prev2[:l - 1]
-            cur[:l - 1] = t
+            n = l - 1
+            np.multiply(prev1[:n], z, out=cur[:n])
+            cur[:n] *= a
+            np.multiply(prev2[:n], ab, out=scratch[:n])
+            cur[:n] -= scratch[:n]
         if l >= 1:
             np.multiply(z, np.float32(np.sqrt(2.0 * l + 1.0)) * prev1[l - 1], out=cur[l - 1])
             sectoral *= np.sqrt((2.0 * l + 1.0) / (2.0 * l))
@@ -181,11 +189,47 @@ def sh_basis_rows(d, L):
         c = l * l + l
         out[c] = cur[0]
         if l:
-            q = cur[1:l + 1] * np.float32(s2)
-            np.multiply(q, re[1:l + 1], out=out[c + 1:c + l + 1])
-            np.multiply(q, im[1:l + 1], out=out[c - l:c][::-1])
+            np.multiply(cur[1:l + 1], re[1:l + 1], out=out[c + 1:c + l + 1])
+            np.multiply(cur[1:l + 1], im[1:l + 1], out=out[c - l:c][::-1])
         prev2, prev1, cur = prev1, cur, prev2
     return out
+
+
+#: Fewest vertices in a block of the per-vertex (perspective) paths, which run one block per
+#: core (numpy releases the GIL in its loops): below it numpy's per-call cost (the basis
+#: recurrence makes about 500 calls at SH 900) outweighs a block's work.
+MIN_BLOCK_VERTICES = 4096
+
+
+def vertex_blocks(n: int) -> list[slice]:
+    """Slices covering ``range(n)``: one per core, each of at least ``MIN_BLOCK_VERTICES``
+    (one slice for fewer vertices)."""
+    count = max(1, min(os.cpu_count() or 1, n // MIN_BLOCK_VERTICES))
+    step = -(-n // count) if n else 1
+    return [slice(a, min(a + step, n)) for a in range(0, n, step)] or [slice(0, 0)]
+
+
+@lru_cache(maxsize=1)
+def _pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=os.cpu_count() or 1,
+                              thread_name_prefix="pvrt-recolour")
+
+
+def stop_threads() -> None:
+    """Shut the per-vertex paths' thread pool down (unregister); the next use starts one."""
+    if _pool.cache_info().currsize:
+        _pool().shutdown()
+        _pool.cache_clear()
+
+
+def map_blocks(fn, blocks: list[slice]) -> None:
+    """Call ``fn(i, blocks[i])`` for every block on the thread pool (in this thread when
+    there is one), re-raising the first error."""
+    if len(blocks) == 1:
+        fn(0, blocks[0])
+        return
+    for _ in _pool().map(fn, range(len(blocks)), blocks):
+        pass
 
 
 class Recolourer:
@@ -276,12 +320,20 @@ class Recolourer:
 
     # --------------------------------------------------------------- per-vertex directions
     def _sh_per_vertex(self, d: np.ndarray) -> np.ndarray:
-        b = np.ascontiguousarray(sh_basis_rows(d, self.order).T)       # (V, K)
-        return np.einsum("vck,vk->vc", self.model.coeffs, b)
+        coeffs = self.model.coeffs
+        out = np.empty((self.n_vertices, self.channels), np.float32)
+
+        def block(_, s):
+            b = np.ascontiguousarray(sh_basis_rows(d[s], self.order).T)    # (n, K)
+            np.einsum("vck,vk->vc", coeffs[s], b, out=out[s])
+
+        map_blocks(block, vertex_blocks(self.n_vertices))
+        return out
 
     def _pca_per_vertex(self, d: np.ndarray) -> np.ndarray:
-        """Per-vertex SH coefficients rebuilt once from the clusters, laid out (C, K, V) so
-        that they meet the basis rows (K, V) without transposing either."""
+        """Per-vertex SH coefficients rebuilt once from the clusters, one (C, K, n) array per
+        vertex block (:func:`vertex_blocks`), so that they meet the block's basis rows (K, n)
+        without transposing either."""
         if self._pca_coeffs is None:
             m = self.model
             v, c, k = len(m.weights), m.means.shape[1], m.means.shape[2]
@@ -293,9 +345,16 @@ class Recolourer:
                 if len(idx):
                     x[:, :, idx] = (m.means[q] + np.einsum(
                         "nm,mck->nck", m.weights[idx], m.bases[q])).transpose(1, 2, 0)
-            self._pca_coeffs = x
-        rows = sh_basis_rows(d, self.order)                             # (K, V)
-        return np.ascontiguousarray(np.einsum("ckv,kv->cv", self._pca_coeffs, rows).T)
+            self._pca_blocks = vertex_blocks(v)
+            self._pca_coeffs = [x[:, :, s].copy() for s in self._pca_blocks]
+        out = np.empty((self.channels, self.n_vertices), np.float32)
+
+        def block(i, s):
+            rows = sh_basis_rows(d[s], self.order)                     # (K, n)
+            np.einsum("ckv,kv->cv", self._pca_coeffs[i], rows, out=out[:, s])
+
+        map_blocks(block, self._pca_blocks)
+        return np.ascontiguousarray(out.T)
 
     def colours(self, dirs: np.ndarray) -> np.ndarray:
         """Premultiplied RGBA (V, C) float32 towards ``dirs`` (3,) or (V, 3) unit vectors."""

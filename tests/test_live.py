@@ -143,6 +143,33 @@ def test_fast_paths_match_model_evaluate():
         assert r.colours(one).dtype == np.float32
 
 
+def test_per_vertex_paths_run_in_blocks_on_threads(monkeypatch):
+    import threading
+    from pvrt.addon.pca import PCAModel
+    monkeypatch.setattr(recolour, "MIN_BLOCK_VERTICES", 64)
+    monkeypatch.setattr(recolour.os, "cpu_count", lambda: 3)
+    assert [(s.start, s.stop) for s in recolour.vertex_blocks(300)] == [
+        (0, 100), (100, 200), (200, 300)]
+    assert recolour.vertex_blocks(100) == [slice(0, 100)]
+    rng = np.random.default_rng(4)
+    v, K = 300, 36
+    dirs = recolour.normalize(rng.standard_normal((v, 3)))
+    shm = _sh_model(v, K)
+    pca = PCAModel(rng.standard_normal((v, 3)), rng.integers(0, 4, v),
+                   rng.standard_normal((4, 4, K)), rng.standard_normal((4, 3, 4, K)))
+    threads = []
+    rows = recolour.sh_basis_rows
+    monkeypatch.setattr(recolour, "sh_basis_rows",
+                        lambda d, L: threads.append(threading.current_thread().name) or rows(d, L))
+    for model in (shm, pca):
+        threads.clear()
+        got = recolour.Recolourer(model).colours(dirs)
+        np.testing.assert_allclose(got, model.evaluate(dirs), rtol=2e-4, atol=2e-4)
+        assert len(threads) == 3 and any(t.startswith("pvrt-recolour") for t in threads)
+    recolour.stop_threads()                                  # as unregister does
+    assert not [t for t in threading.enumerate() if t.name.startswith("pvrt-recolour")]
+
+
 def _keyframed_camera():
     cam = _camera()
     for frame, loc, rot in ((1, (4, -5, 3), (1.1, 0, 0.6)), (10, (-3, 2, 6), (0.3, 0.2, -2.0))):
