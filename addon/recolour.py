@@ -288,7 +288,7 @@ class Recolourer:
         y = sh_basis_one(d, self.order)
         if self._coeffs_t is not None:
             return (y @ self._coeffs_t).reshape(self.n_vertices, self.channels)
-        return self.model.coeffs.reshape(-1, self.K) @ y
+        return (self.model.coeffs.reshape(-1, self.K) @ y).reshape(self.n_vertices, self.channels)
 
     def _pca_one(self, d: np.ndarray) -> np.ndarray:
         m = self.model

@@ -124,7 +124,10 @@ def test_view_matrix_directions():
     np.testing.assert_allclose(d[1], np.array([-1.0, 0, 5]) / np.sqrt(26))
 
 
-def test_fast_paths_match_model_evaluate():
+@pytest.mark.parametrize("copy_limit", [recolour.TRANSPOSED_COPY_LIMIT, 0])
+def test_fast_paths_match_model_evaluate(monkeypatch, copy_limit):
+    # copy_limit 0: the paths for models too large for a transposed or rebuilt copy
+    monkeypatch.setattr(recolour, "TRANSPOSED_COPY_LIMIT", copy_limit)
     from pvrt.addon.interp import InterpModel
     from pvrt.addon.pca import PCAModel
     from pvrt.addon.directions import fibonacci_sphere
@@ -140,7 +143,7 @@ def test_fast_paths_match_model_evaluate():
         r = recolour.Recolourer(model)
         np.testing.assert_allclose(r.colours(one), model.evaluate(one), rtol=2e-4, atol=2e-4)
         np.testing.assert_allclose(r.colours(dirs), model.evaluate(dirs), rtol=2e-4, atol=2e-4)
-        assert r.colours(one).dtype == np.float32
+        assert r.colours(one).dtype == np.float32 and r.colours(one).shape == (v, 4)
 
 
 def test_per_vertex_paths_run_in_blocks_on_threads(monkeypatch):
