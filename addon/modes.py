@@ -309,9 +309,7 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
     for i, spec in enumerate(specs):
         started = time.perf_counter()
         model = fit_mode(spec, bake, tolerance_db, cache)
-        later_bases = {(split_sparse(s) or (None,))[0] for s in specs[i + 1:]}
-        for base in set(cache.get("residuals", {})) - later_bases:
-            del cache["residuals"][base]                 # the size of the bake's values
+        _release(cache, specs[i + 1:])
         if bake.ramp is not None:
             model = element_colours.EditableModel(model, bake.ramp)
         seconds = time.perf_counter() - started
@@ -321,6 +319,30 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
         if progress:
             progress(i + 1, len(specs), row)
     return out
+
+
+def _release(cache: dict, later: list[str]) -> None:
+    """Drop from :func:`fit_mode`'s ``cache`` what no spec in ``later`` uses: a sparse
+    base's residual (the size of the bake's values), a PCA base's preparation (its float64
+    coefficients and completion: over 4 GB at SH 1600 on the refined Neghip mesh) and the SH
+    fits of the orders no later spec needs. Nothing when an ``auto`` or ``sh:auto`` spec
+    follows (it may try any order) or an SH-per-channel one (the data set its orders). The
+    fitted modes stay (``cache['models']``)."""
+    later_bases = {(split_sparse(s) or (None,))[0] for s in later}
+    for base in set(cache.get("residuals", {})) - later_bases:
+        del cache["residuals"][base]
+    if any(s in ("auto", "sh:auto") or (split_sparse(s) or (s,))[0].startswith("shc")
+           for s in later):
+        return
+    needed = sh_orders_needed(later)
+    pca_bases = {_pca_order(m) for m in (_SPEC.match((split_sparse(s) or (s,))[0])
+                                         for s in later) if m.group(3)}
+    for key in [k for k in cache if isinstance(k, tuple) and k[0] == "pca"
+                and k[1] not in pca_bases]:
+        del cache[key]
+    for L in [k for k in cache if isinstance(k, int) and k not in needed]:
+        del cache[L]
+    cache["wanted"] = set(cache.get("wanted", ())) & needed
 
 
 #: What ``fit_within_bytes`` chooses from: every SH order up to 30 (961 coefficients) and
@@ -432,6 +454,9 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     energies, _ = _principal_channels(bake, cache)
     specs = list(dict.fromkeys(s for b in budgets for s in candidates_within(
         b, n_directions, n_vertices, channels, energies)))
+    # by base order, so that fit_all releases each base's SH fit and PCA preparation once
+    # its last candidate is fitted
+    specs.sort(key=lambda s: max(sh_orders_needed([s]), default=-1))
     fitted = fit_all(specs, bake, progress=progress, cache=cache) if specs else []
     chosen, keep = [], {}
     for budget in budgets:

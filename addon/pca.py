@@ -264,7 +264,7 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     target, last_step = (x.copy() if rounds else x), np.inf
     for _ in range(rounds):
         step = np.empty(x.shape, np.float32)
-        for rows in _vertex_blocks(v):    # the E step in blocks: its temporaries are small
+        for rows in _vertex_blocks(v, c * k):    # the E step in blocks: its temporaries are small
             t = target[rows]
             recon = _reconstruct(t, labels[rows], means, bases).reshape(-1, c, k)
             step[rows] = complete(x[rows].reshape(-1, c, k), recon, rows).reshape(-1, c * k) - t
@@ -272,7 +272,7 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         if size > last_step:
             relaxation = 1.0      # diverging: plain EM (monotone where the directions
             #                       determine the order, see modes.pca_em_rounds)
-        for rows in _vertex_blocks(v):
+        for rows in _vertex_blocks(v, c * k):
             target[rows] += relaxation * step[rows]
         last_step = size
         del step
@@ -289,13 +289,15 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
                     bases.reshape(n_clusters, n_components, c, k))
 
 
-#: Vertices per block of an EM round's E step (:func:`fit_pca`): on the refined Neghip mesh
-#: (70k vertices at SH 900) the whole-array E step's temporaries took about 10 GB.
-EM_BLOCK_VERTICES = 16384
+#: Values (vertices x C*K coefficients) per block of an EM round's E step (:func:`fit_pca`):
+#: 16,384 vertices at SH 900. On the refined Neghip mesh (70k vertices at SH 900) the
+#: whole-array E step's temporaries took about 10 GB.
+EM_BLOCK_VALUES = 16384 * 4 * 900
 
 
-def _vertex_blocks(n: int):
-    return (slice(i, i + EM_BLOCK_VERTICES) for i in range(0, n, EM_BLOCK_VERTICES))
+def _vertex_blocks(n: int, width: int):
+    step = max(1, EM_BLOCK_VALUES // max(width, 1))
+    return (slice(i, i + step) for i in range(0, n, step))
 
 
 def _weights(x, labels, means, bases):

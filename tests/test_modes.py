@@ -115,6 +115,29 @@ def test_pca_base_order_in_the_spec_and_shared_fits():
     np.testing.assert_array_equal(fitted["pca4x4sh100"].labels, fitted["pca6x4sh100"].labels)
 
 
+def test_fit_all_releases_each_base_once_no_later_mode_needs_it():
+    bake = _synthetic_bake()
+
+    def held_after_each(specs):
+        cache, held = {}, []
+
+        def progress(done, total, row):     # called once a mode is fitted and released
+            held.append(sorted(str(k) for k in cache if isinstance(k, (int, tuple))))
+
+        rows = [r for _, r in modes.fit_all(specs, bake, progress=progress, cache=cache)]
+        return held, rows
+
+    held, rows = held_after_each(["pca4x4sh16", "sh9", "pca4x4sh25", "sh25"])
+    # SH orders 3, 2 and 4 are fitted together; the PCA preparation of order 4 goes with
+    # its last PCA, its SH fit with the last mode of that order
+    assert held == [["2", "4"], ["4"], ["4"], []]
+    alone = modes.fit_all(["pca4x4sh25"], bake)[0][1]
+    assert rows[2]["psnr"] == alone["psnr"]
+    # an SH-per-channel mode later takes its orders from the data: nothing is released
+    held, _ = held_after_each(["sh16", "shc16"])
+    assert held[0] == ["3"] and held[1] == []
+
+
 def test_budget_candidates_are_within_it_and_of_every_family():
     v, d = 20_000, 4000
     for budget in (150, 300, 1200, 40_000):

@@ -199,7 +199,9 @@ def test_em_rounds_in_vertex_blocks_fit_as_in_one(monkeypatch):
                            em_rounds=4)
 
     whole = fitted()
-    monkeypatch.setattr(pca, "EM_BLOCK_VERTICES", 7)
+    _, c, k = high.coeffs.shape
+    monkeypatch.setattr(pca, "EM_BLOCK_VALUES", 7 * c * k)             # 7 vertices a block
+    assert [s.start for s in pca._vertex_blocks(20, c * k)] == [0, 7, 14]
     blocks = fitted()
     np.testing.assert_array_equal(blocks.labels, whole.labels)
     d = np.array([0.0, 0.6, 0.8])
