@@ -346,12 +346,16 @@ def _release(cache: dict, later: list[str]) -> None:
 
 
 #: What ``fit_within_bytes`` chooses from: every SH order up to 30 (961 coefficients) and
-#: clustered PCA with these weights and clusters over SH 400 and SH 900, of the orders whose
-#: coefficients are at most half the directions (a vertex faces about half of them).
+#: clustered PCA with these weights and clusters over SH 400, 900 and 1,600, of the orders
+#: whose coefficients are at most half the directions (a vertex faces about half of them).
+#: SH 1,600 pays where its tables amortise: on the refined Neghip mesh (70k vertices)
+#: ``pca256x32sh1600`` gave 38.45 dB at 1,031 B (8 bits) against 36.42 dB for the best over
+#: SH 900 at 1,139 B; on the 16,650-vertex mesh ``pca80x32sh1600`` 34.9 dB at 1,188 B
+#: against 35.5.
 BUDGET_SH_ORDERS = tuple(range(1, 31))
 BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
 BUDGET_PCA_CLUSTERS = (4, 8, 16, 32, 64, 128, 260)
-BUDGET_PCA_BASES = (400, 900)
+BUDGET_PCA_BASES = (400, 900, 1600)
 #: Budgets from which a sparse mode (:func:`sparse_candidates`) is tried, and the share of
 #: the budget its base may take (set from ``make bench-sparse``, see the README).
 SPARSE_MIN_BUDGET = 2000.0
@@ -438,14 +442,17 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     Every candidate of every budget (:func:`candidates_within`) is fitted once and measured
     (held-out PSNR over faced directions, in the bits it is stored in: :func:`stored_bits`);
     a budget chooses the best whose measured stored bytes, shared tables amortised, are
-    within it.
+    within it. A candidate stored in 16 bits whose 8-bit storage is within a budget its
+    16 bits are not is a candidate there in 8 bits (:func:`stored_as`), and a mode that two
+    budgets choose in different bits is kept in the fewer, within both.
 
     Returns
     -------
-    fitted : ``[(model, row), ...]`` of the chosen modes (each once, in budget order)
-    chosen : one dict per budget: ``budget``, ``spec``, ``bytes_per_vertex``, ``psnr_vertex``
-        (None for both when nothing fits it) and ``candidates`` (spec, bytes, PSNR of each
-        candidate tried)
+    fitted : ``[(model, row), ...]`` of the chosen modes (each once, in budget order; the
+        row's stored figures those of the bits chosen)
+    chosen : one dict per budget: ``budget``, ``spec``, ``stored_bits``,
+        ``bytes_per_vertex``, ``psnr_vertex`` (None when nothing fits it) and
+        ``candidates`` (spec, stored bits, bytes, PSNR of each candidate within it)
     """
     n_vertices, n_directions = bake.mask.shape
     channels = bake.values.shape[2]     # RGBA, or an editable bake's element channels
@@ -458,20 +465,55 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     # its last candidate is fitted
     specs.sort(key=lambda s: max(sh_orders_needed([s]), default=-1))
     fitted = fit_all(specs, bake, progress=progress, cache=cache) if specs else []
-    chosen, keep = [], {}
+    variants = [(i, bits) for i, (_, r) in enumerate(fitted)
+                for bits in dict.fromkeys((r["stored_bits"], 8))]
+
+    def size(v):
+        return fitted[v[0]][1][f"bytes_per_vertex_{v[1]}bit"]
+
+    def psnr(v):
+        return fitted[v[0]][1][f"psnr_{v[1]}bit"]
+
+    picks = []
     for budget in budgets:
-        within = [(m, r) for m, r in fitted if r["bytes_per_vertex_stored"] <= budget]
-        best = max(within, key=lambda mr: mr[1]["psnr_stored"], default=None)
-        chosen.append({
-            "budget": budget, "spec": best and best[1]["spec"],
-            "bytes_per_vertex": best and best[1]["bytes_per_vertex_stored"],
-            "psnr_vertex": best and best[1]["psnr_stored"],
-            "candidates": [{"spec": r["spec"], "bytes_per_vertex": r["bytes_per_vertex_stored"],
-                            "stored_bits": r["stored_bits"], "psnr_vertex": r["psnr_stored"]}
-                           for _, r in within]})
+        within = [v for v in variants if size(v) <= budget]
+        best_of = {}                                   # each candidate's best bits within
+        for v in within:
+            if v[0] not in best_of or psnr(v) > psnr(best_of[v[0]]):
+                best_of[v[0]] = v
+        picks.append((budget, max(within, key=psnr, default=None), list(best_of.values())))
+    bits_of: dict = {}
+    for _, best, _ in picks:
         if best:
-            keep[best[1]["spec"]] = best
+            bits_of[best[0]] = min(best[1], bits_of.get(best[0], 16))
+    keep = {i: (fitted[i][0], stored_as(*fitted[i], bits)) for i, bits in bits_of.items()}
+    chosen = []
+    for budget, best, within in picks:
+        row = best and keep[best[0]][1]
+        chosen.append({
+            "budget": budget, "spec": row and row["spec"],
+            "stored_bits": row and row["stored_bits"],
+            "bytes_per_vertex": row and row["bytes_per_vertex_stored"],
+            "psnr_vertex": row and row["psnr_stored"],
+            "candidates": [{"spec": fitted[i][1]["spec"], "stored_bits": bits,
+                            "bytes_per_vertex": size((i, bits)), "psnr_vertex": psnr((i, bits))}
+                           for i, bits in within]})
     return list(keep.values()), chosen
+
+
+def stored_as(model, row: dict, bits: int) -> dict:
+    """A copy of measured ``row`` with its stored figures (``stored_bits``,
+    ``bytes_per_vertex_stored``, ``psnr_stored`` and a variable-size mode's bytes
+    distribution) those of storage in ``bits`` bits; ``row`` itself if it is stored so."""
+    if bits == row["stored_bits"]:
+        return row
+    out = dict(row, stored_bits=bits, bytes_per_vertex_stored=row[f"bytes_per_vertex_{bits}bit"],
+               psnr_stored=row[f"psnr_{bits}bit"])
+    stored = model.model if isinstance(model, element_colours.EditableModel) else model
+    quantized = stored.quantized(bits)
+    if hasattr(quantized, "bytes_each"):
+        out.update(bytes_distribution(quantized))
+    return out
 
 
 #: The first per-vertex byte budget ``auto`` tries; it doubles until a mode meets the

@@ -95,6 +95,29 @@ def test_a_budget_counts_a_mode_in_the_bits_it_is_stored_in():
         {k: c[k] for k in ("spec", "stored_bits")} for c in chosen["candidates"]]
 
 
+def test_a_budget_takes_a_16_bit_mode_in_8_bits_where_only_those_fit(tmp_path, monkeypatch):
+    bake = _synthetic_bake(n_vertices=200)             # exactly order 3: SH 16 stays 16-bit
+    (_, sh16), = modes.fit_all(["sh16"], bake)
+    assert sh16["stored_bits"] == 16
+    budget = 100.0                   # SH 16 in 8 bits (64 B) is within it, in 16 (128 B) not
+    assert sh16["bytes_per_vertex_8bit"] <= budget < sh16["bytes_per_vertex_16bit"]
+    fitted, (chosen,) = modes.fit_within_bytes([budget], bake)
+    assert (chosen["spec"], chosen["stored_bits"]) == ("sh16", 8)
+    assert chosen["psnr_vertex"] == pytest.approx(sh16["psnr_8bit"])
+    assert {"spec": "sh16", "stored_bits": 8} in [
+        {k: c[k] for k in ("spec", "stored_bits")} for c in chosen["candidates"]]
+    (model, row), = fitted
+    assert row["bytes_per_vertex_stored"] == chosen["bytes_per_vertex"] <= budget
+    modes.save(tmp_path, fitted)                       # and it is saved in those 8 bits
+    assert modes.load(tmp_path, "sh16").bits == 8
+    # two budgets choosing it in 8 and in 16 bits (it the only candidate) keep it in 8,
+    # within both
+    monkeypatch.setattr(modes, "candidates_within", lambda *a, **k: ["sh16"])
+    fitted, chosen = modes.fit_within_bytes([budget, sh16["bytes_per_vertex_16bit"] + 1], bake)
+    assert [c["spec"] for c in chosen] == ["sh16", "sh16"]
+    assert [c["stored_bits"] for c in chosen] == [8, 8] and len(fitted) == 1
+
+
 def test_bake_without_heldout_is_refused():
     bake = _synthetic_bake()
     bake.heldout = None
@@ -162,6 +185,10 @@ def test_budget_candidates_are_within_it_and_of_every_family():
             assert modes.bytes_per_vertex(f"{base}+r{n + 1}", d, v) > budget   # the most
         assert ("interp" in specs) == (modes.bytes_per_vertex("interp", d, v) <= budget)
     assert modes.candidates_within(10, d, v) == []
+    # PCA over SH 1,600 where 70k vertices amortise its tables, and only where the
+    # directions determine it (a vertex faces about half of them)
+    assert any(s.endswith("sh1600") for s in modes.candidates_within(1200, 4000, 70_000))
+    assert not any(s.endswith("sh1600") for s in modes.candidates_within(1200, 3000, 70_000))
 
 
 def test_fit_within_bytes_chooses_the_most_accurate_mode_within_each_budget():
