@@ -22,8 +22,8 @@ less time:
   (cached, ``V*C*K`` floats, laid out (C, K, V)), then one row-wise dot with the basis rows
   (K, V).
 - Both per-vertex paths run one block of vertices per core on a thread pool
-  (:func:`vertex_blocks`; numpy releases the GIL): on 16k vertices, 2 cores, SH 900 clustered
-  PCA takes 24 ms against 54 ms in one thread, SH 400 13 against 37 ms.
+  (:func:`vertex_blocks`; numpy releases the GIL): on Neghip's 16,650 vertices and 2 cores,
+  ``pca256x16sh900`` takes 26-30 ms against 47-53 ms in one thread, SH 400 13 against 37 ms.
 - SH per-vertex basis: :func:`sh_basis_rows`, float32, in place, (K, V); the basis of one
   direction: :func:`sh_basis_one`, Python floats (no numpy call per band).
 - Anything else (and interpolated with per-vertex directions) calls ``model.evaluate``.
@@ -154,9 +154,9 @@ def sh_basis_rows(d, L):
     """Float32 SH basis of (V, 3) unit directions as rows, shape (K, V).
 
     The recurrences of ``sh.sh_basis`` vectorised over ``m`` and written in place in float32
-    (no temporaries; the real basis' sqrt(2) folded into the powers of ``x + iy``): about 15x
-    faster than ``sh.sh_basis(...).astype(float32)`` on 16k directions, equal to it within
-    3e-5 up to L = 29.
+    (into preallocated rows; the real basis' sqrt(2) folded into the powers of ``x + iy``):
+    about 15x faster than ``sh.sh_basis(...).astype(float32)`` on 16k directions, equal to it
+    within 3e-5 up to L = 29.
     """
     d = np.asarray(d, np.float32)
     V = len(d)
