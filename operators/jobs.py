@@ -15,7 +15,9 @@ def _bake_args(props, path, editable: bool = False):
 
 
 def _fit_args(props, path):
-    return ["fit", path, "--no-save", "--modes", props.modes]
+    budgets = props.byte_budgets.strip()
+    return ["fit", path, "--no-save"] + (["--bytes", budgets] if budgets else
+                                         ["--modes", props.modes])
 
 
 def _estimate_args(props, path):
@@ -170,7 +172,10 @@ def draw_jobs(layout, context):
     box.prop(props, "editable_colours")
     if props.editable_colours:
         box.label(text=_editable_cost(context), icon="INFO")
-    box.prop(props, "modes")
+    row = box.row()
+    row.active = not props.byte_budgets.strip()          # budgets choose the modes instead
+    row.prop(props, "modes")
+    box.prop(props, "byte_budgets")
     if running():
         box.progress(factor=props.job_progress, type="BAR", text=props.status or "working")
         box.operator("pvrt.cancel_job", icon="CANCEL")

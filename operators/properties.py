@@ -49,6 +49,11 @@ class PVRT_SceneProperties(bpy.types.PropertyGroup):
                                                 "interp, auto, or <base>+r<N> (a base "
                                                 "plus N sparse samples a vertex, e.g. "
                                                 "pca48x16+r100)")
+    byte_budgets: bpy.props.StringProperty(
+        name="Byte Budgets", default="",
+        description="Per-vertex byte budgets, e.g. 300,1200: fit, for each, the most accurate "
+                    "mode of any family within it (as stored, shared tables amortised) "
+                    "instead of the modes above; empty: fit the modes above")
     job_progress: bpy.props.FloatProperty(name="Progress", min=0.0, max=1.0, subtype="FACTOR")
     status: bpy.props.StringProperty(name="Status", default="")
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from pvrt.addon import cli, live, pipeline, scene, worker
+from test_live import _FakeLayout
 
 
 def _wait(job, timeout=300):
@@ -65,10 +66,43 @@ def test_sidebar_fit_step_passes_its_modes_to_the_cli():
     from pvrt.addon import modes
     from pvrt.operators import jobs
 
-    props = SimpleNamespace(modes="sh49,pca16x32,interp")
+    props = SimpleNamespace(modes="sh49,pca16x32,interp", byte_budgets="")
     args = cli.build_parser().parse_args(jobs._fit_args(props, "x.blend"))
     assert args.func is cli.cmd_fit and args.no_save
     assert modes.parse_modes(args.modes) == ["sh49", "pca16x32", "interp"]
+    assert args.bytes is None
+    # byte budgets, when given, choose the modes instead
+    props.byte_budgets = " 300,1200 "
+    args = cli.build_parser().parse_args(jobs._fit_args(props, "x.blend"))
+    assert args.bytes == "300,1200" and args.modes is None
+
+
+class _RowLayout(_FakeLayout):
+    """Also records whether each property is drawn active (a row of its own per row())."""
+
+    active = True
+
+    def row(self, **kw):
+        return _RowLayout(self.log)
+
+    def prop(self, data, name, **kw):
+        super().prop(data, name, **kw)
+        self.log.append(("active", name, self.active))
+
+
+def test_sidebar_shows_byte_budgets_and_dims_the_modes_they_replace():
+    import types
+
+    from pvrt.operators import jobs
+
+    props = bpy.context.scene.pvrt
+    ctx = types.SimpleNamespace(scene=bpy.context.scene)
+    for budgets, modes_active in (("", True), ("300,1200", False)):
+        props.byte_budgets = budgets
+        log = []
+        jobs.draw_jobs(_RowLayout(log), ctx)
+        assert ("active", "modes", modes_active) in log
+        assert ("active", "byte_budgets", True) in log
 
 
 def test_fit_within_byte_budgets_from_the_command_line(tiny_blend, capsys):
