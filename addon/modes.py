@@ -48,6 +48,11 @@ def split_sparse(spec: str) -> tuple[str, int] | None:
     return (m.group("base"), int(m.group("n"))) if m else None
 
 
+def base_spec(spec: str) -> str:
+    """The base of a sparse spec (``'pca48x16'`` for ``'pca48x16+r100'``), else ``spec``."""
+    return (split_sparse(spec) or (spec,))[0]
+
+
 def parse_modes(text) -> list[str]:
     """``"sh49,sh400,pca49"`` (or a list) -> validated list of specs."""
     specs = text.split(",") if isinstance(text, str) else list(text)
@@ -196,7 +201,7 @@ def sh_orders_needed(specs) -> set[int]:
     """SH orders ``L`` that fitting ``specs`` uses (modes, PCA bases, interpolation fill)."""
     out = set()
     for spec in parse_modes(specs):
-        spec = (split_sparse(spec) or (spec,))[0]
+        spec = base_spec(spec)
         m = _SPEC.match(spec)
         if m.group(2) or m.group(6):      # (shc: its first channel's; the data set the others)
             out.add(sh.sh_order(int(m.group(2) or m.group(6))))
@@ -331,12 +336,11 @@ def _release(cache: dict, later: list[str]) -> None:
     later_bases = {(split_sparse(s) or (None,))[0] for s in later}
     for base in set(cache.get("residuals", {})) - later_bases:
         del cache["residuals"][base]
-    if any(s in ("auto", "sh:auto") or (split_sparse(s) or (s,))[0].startswith("shc")
-           for s in later):
+    if any(s in ("auto", "sh:auto") or base_spec(s).startswith("shc") for s in later):
         return
     needed = sh_orders_needed(later)
-    pca_bases = {_pca_order(m) for m in (_SPEC.match((split_sparse(s) or (s,))[0])
-                                         for s in later) if m.group(3)}
+    pca_bases = {_pca_order(m) for m in (_SPEC.match(base_spec(s)) for s in later)
+                 if m.group(3)}
     for key in [k for k in cache if isinstance(k, tuple) and k[0] == "pca"
                 and k[1] not in pca_bases]:
         del cache[key]

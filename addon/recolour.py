@@ -331,9 +331,9 @@ class Recolourer:
         return out
 
     def _pca_per_vertex(self, d: np.ndarray) -> np.ndarray:
-        """Per-vertex SH coefficients rebuilt once from the clusters, one (C, K, n) array per
-        vertex block (:func:`vertex_blocks`), so that they meet the block's basis rows (K, n)
-        without transposing either."""
+        """Per-vertex SH coefficients rebuilt once from the clusters, laid out (C, K, V) so
+        that each vertex block (:func:`vertex_blocks`) meets its basis rows (K, n) without
+        transposing either."""
         if self._pca_coeffs is None:
             m = self.model
             v, c, k = len(m.weights), m.means.shape[1], m.means.shape[2]
@@ -345,15 +345,14 @@ class Recolourer:
                 if len(idx):
                     x[:, :, idx] = (m.means[q] + np.einsum(
                         "nm,mck->nck", m.weights[idx], m.bases[q])).transpose(1, 2, 0)
-            self._pca_blocks = vertex_blocks(v)
-            self._pca_coeffs = [x[:, :, s].copy() for s in self._pca_blocks]
+            self._pca_coeffs = x
         out = np.empty((self.channels, self.n_vertices), np.float32)
 
-        def block(i, s):
+        def block(_, s):
             rows = sh_basis_rows(d[s], self.order)                     # (K, n)
-            np.einsum("ckv,kv->cv", self._pca_coeffs[i], rows, out=out[:, s])
+            np.einsum("ckv,kv->cv", self._pca_coeffs[:, :, s], rows, out=out[:, s])
 
-        map_blocks(block, self._pca_blocks)
+        map_blocks(block, vertex_blocks(self.n_vertices))
         return np.ascontiguousarray(out.T)
 
     def colours(self, dirs: np.ndarray) -> np.ndarray:
