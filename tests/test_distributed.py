@@ -138,10 +138,18 @@ class _ClientDied(Exception):
     pass
 
 
-def _settle(client, timeout=30.0):
-    """Wait until tasks that were already running have finished their chunk."""
+def _settle(client, timeout=60.0):
+    """Wait until tasks that were already running have finished their chunk.
+
+    The scheduler forgets a cancelled task at once, but the worker thread rendering it
+    runs on and writes its chunk, so ask the workers what still occupies a thread.
+    """
+    def running(dask_worker):  # local, so that it is pickled by value for the workers
+        return len(dask_worker.state.all_running_tasks)
+
     deadline = time.time() + timeout
-    while any(client.processing().values()) and time.time() < deadline:
+    while any(client.run(running).values()):
+        assert time.time() < deadline, "dask workers still busy after the bake stopped"
         time.sleep(0.05)
 
 
