@@ -74,14 +74,16 @@ def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarr
 
 
 #: Shared arrays of at least this many dimensions (a CPCA model's per-cluster means and
-#: bases, ``(..., C, K)`` with K SH coefficients last) are stored in ``SHARED_BITS`` bits in a
-#: quantised model, whatever the per-vertex bits: one scale and offset per row (one channel
-#: of a cluster's mean or of one basis vector) and SH band group (:func:`shared_groups`).
-#: Smaller shared arrays (directions) stay float32. On the Neghip bake, 8 bits in band
-#: groups cost 0.01 dB at pca260x16sh900 where 8 bits per whole row cost 0.5 dB: a row's
-#: low bands are tens of times its high ones.
+#: bases, ``(..., C, K)`` with K SH coefficients last) are stored in a quantised model in
+#: ``SHARED_MEAN_BITS`` bits a number on average, whatever the per-vertex bits: each band
+#: group (:func:`shared_groups`) of each row (one channel of a cluster's mean or of one
+#: basis vector) has its own bits, 0 to ``SHARED_MAX_BITS``, scale and offset
+#: (:func:`quantize_shared`). Smaller shared arrays (directions) stay float32. On the
+#: Neghip bake, 8 bits in band groups cost 0.01 dB at pca260x16sh900 where 8 bits per whole
+#: row cost 0.5 dB: a row's low bands are tens of times its high ones.
 SHARED_QUANTISED_NDIM = 3
-SHARED_BITS = 8
+SHARED_MEAN_BITS = 5
+SHARED_MAX_BITS = 8
 
 
 def shared_groups(k: int) -> np.ndarray:
@@ -104,18 +106,137 @@ def _group_slices(k: int) -> list[slice]:
     return [slice(int(lo), int(hi)) for lo, hi in zip(edges[:-1], edges[1:])]
 
 
-def quantize_shared(a: np.ndarray, bits: int = SHARED_BITS):
-    """:func:`quantize` of each band group (:func:`shared_groups`) of each row of
-    :func:`_rows`: ``q`` of the shape of ``a``, ``scale`` and ``offset`` (rows, groups)."""
-    rows = _rows(np.asarray(a))
-    parts = [quantize(rows[:, group].T, bits) for group in _group_slices(rows.shape[1])]
-    q = np.concatenate([part.T for part, _, _ in parts], axis=1)
-    scale = np.stack([sc for _, sc, _ in parts], axis=1)
-    offset = np.stack([off for _, _, off in parts], axis=1)
-    return q.reshape(np.shape(a)), scale, offset
+def _quantize_groups(group: np.ndarray, bits: np.ndarray):
+    """Each row of ``group`` (rows, n) in its own ``bits`` (rows,) bits: integers, scale and
+    offset per row, and the squared error per row. A row at 0 bits is its mean."""
+    lo = group.min(axis=1)
+    span = group.max(axis=1) - lo
+    levels = (1 << bits.astype(np.int64)) - 1
+    scale = np.where((span > 0) & (levels > 0), span / np.maximum(levels, 1), 1.0)
+    q = np.clip(np.rint((group - lo[:, None]) / scale[:, None]), 0, levels[:, None])
+    offset = np.where(levels > 0, lo, group.mean(axis=1))
+    scale = np.where(levels > 0, scale, 0.0)
+    back = q * scale[:, None] + offset[:, None]
+    return q.astype(np.uint8), scale, offset, ((back - group) ** 2).sum(axis=1)
 
 
-def dequantize_shared(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
+def allocate_bits(errors: np.ndarray, sizes: np.ndarray, mean_bits: float) -> np.ndarray:
+    """Bits for each item that minimise the summed error within a mean bits a number.
+
+    Parameters
+    ----------
+    errors : (items, B + 1) float, item ``i``'s weighted squared error at ``b`` bits (b = 0..B)
+    sizes : (items,) int, numbers in item ``i``
+    mean_bits : at most this many bits a number on average over all items
+
+    Returns
+    -------
+    (items,) uint8: for a Lagrange multiplier ``lam``, each item's ``b`` minimising
+    ``errors[i, b] + lam * sizes[i] * b``, with the smallest ``lam`` (bisected in log scale)
+    whose mean is within ``mean_bits``.
+    """
+    b = np.arange(errors.shape[1])
+    total = sizes.sum()
+
+    def choose(log_lam):
+        return np.argmin(errors + np.exp2(log_lam) * sizes[:, None] * b, axis=1)
+
+    lo, hi = -300.0, 300.0        # hi: every item at 0 bits, within any mean
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if (choose(mid) * sizes).sum() > mean_bits * total:
+            lo = mid
+        else:
+            hi = mid
+    return choose(hi).astype(np.uint8)
+
+
+def _pack(values: np.ndarray, bits: int) -> np.ndarray:
+    """``values`` (n,) of at most ``bits`` bits each as a little-endian bit stream (uint8)."""
+    planes = (values[:, None].astype(np.uint8) >> np.arange(bits, dtype=np.uint8)) & 1
+    return np.packbits(planes.reshape(-1), bitorder="little")
+
+
+def _unpack(stream: np.ndarray, bits: int, n: int) -> np.ndarray:
+    planes = np.unpackbits(stream, count=n * bits, bitorder="little").reshape(n, bits)
+    return (planes << np.arange(bits, dtype=np.uint8)).sum(axis=1, dtype=np.uint8)
+
+
+def _streams(bits: np.ndarray, sizes: np.ndarray):
+    """(b, g, rows) of each bit stream of a packed table, in stored order: bits 1 to
+    ``SHARED_MAX_BITS``, then band group, then row."""
+    for b in range(1, SHARED_MAX_BITS + 1):
+        for g in range(bits.shape[1]):
+            rows = np.flatnonzero(bits[:, g] == b)
+            if len(rows):
+                yield b, g, rows
+
+
+def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
+                    mean_bits: float = SHARED_MEAN_BITS) -> dict[str, np.ndarray]:
+    """A shared table in ``mean_bits`` bits a number on average, bits allocated where the
+    model needs them.
+
+    Each band group (:func:`shared_groups`) of each row of :func:`_rows` is quantised
+    uniformly in its own bits (0 to ``SHARED_MAX_BITS``; at 0 bits it is its mean), chosen
+    by :func:`allocate_bits` to minimise the squared error weighted by the row's
+    ``row_weights`` (how much of the reconstruction the row carries, e.g. the summed squared
+    weights of a CPCA basis vector; equal weights when None).
+
+    Returns
+    -------
+    ``{"": packed, "_bits", "_scale", "_offset", "_shape"}``: the bit streams (uint8, 1-D),
+    the bits, scale and offset of each row's group (rows, groups; uint8, float32, float32)
+    and ``a``'s shape (int64); :func:`dequantize_shared` inverts it.
+    """
+    a = np.asarray(a)
+    rows = _rows(a)
+    weights = np.ones(len(rows)) if row_weights is None else np.asarray(row_weights, float)
+    groups = _group_slices(rows.shape[1])
+    blocks = list(_blocks(rows))                 # float64 temporaries a block at a time
+    errors = np.empty((len(rows), len(groups), SHARED_MAX_BITS + 1))
+    for part in blocks:
+        block = rows[part].astype(np.float64)
+        for b in range(SHARED_MAX_BITS + 1):
+            for g, group in enumerate(groups):
+                errors[part, g, b] = _quantize_groups(block[:, group],
+                                                      np.full(len(block), b))[3]
+    sizes = np.array([s.stop - s.start for s in groups])
+    bits = allocate_bits((errors * weights[:, None, None]).reshape(-1, SHARED_MAX_BITS + 1),
+                         np.tile(sizes, len(rows)), mean_bits).reshape(len(rows), len(groups))
+    scale = np.empty(bits.shape, np.float32)
+    offset = np.empty(bits.shape, np.float32)
+    q = [np.empty((len(rows), n), np.uint8) for n in sizes]
+    for part in blocks:
+        block = rows[part].astype(np.float64)
+        for g, group in enumerate(groups):
+            q[g][part], scale[part, g], offset[part, g], _ = _quantize_groups(
+                block[:, group], bits[part, g])
+    packed = [_pack(q[g][rows_b].reshape(-1), b) for b, g, rows_b in _streams(bits, sizes)]
+    return {"": np.concatenate(packed) if packed else np.zeros(0, np.uint8), "_bits": bits,
+            "_scale": scale, "_offset": offset, "_shape": np.array(a.shape, np.int64)}
+
+
+def dequantize_shared(arrays: dict[str, np.ndarray]) -> np.ndarray:
+    """Inverse of :func:`quantize_shared` (its dict) as float32."""
+    bits, scale, offset = arrays["_bits"], arrays["_scale"], arrays["_offset"]
+    shape = tuple(int(n) for n in arrays["_shape"])
+    groups = _group_slices(shape[-1])
+    sizes = np.array([s.stop - s.start for s in groups])
+    q = [np.zeros((len(bits), n), np.float32) for n in sizes]
+    stream, at = arrays[""], 0
+    for b, g, rows_b in _streams(bits, sizes):
+        n = len(rows_b) * sizes[g]
+        length = (n * b + 7) // 8
+        q[g][rows_b] = _unpack(stream[at:at + length], b, n).reshape(len(rows_b), sizes[g])
+        at += length
+    out = np.concatenate([q[g] * scale[:, g:g + 1] + offset[:, g:g + 1]
+                          for g in range(len(groups))], axis=1)
+    return out.reshape(shape)
+
+
+def _dequantize_shared_8bit(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """The table of a model saved before bits were allocated: 8 bits in every group."""
     rows = _rows(q)
     out = np.empty(rows.shape, np.float32)
     for g, group in enumerate(_group_slices(rows.shape[1])):
@@ -185,11 +306,13 @@ class Model:
         """Every stored array plus ``kind``; the arrays are the model's own (not copies).
 
         A :meth:`quantized` model stores each per-vertex array ``f`` as its integers ``f``
-        with ``f_scale`` and ``f_offset``, so the saved size matches :meth:`bytes_per_vertex`.
+        with ``f_scale`` and ``f_offset``, and each quantised shared array as the arrays of
+        :func:`quantize_shared` (``f``, ``f_bits``, ...), so the saved size matches
+        :meth:`bytes_per_vertex`.
         """
         out = {f: getattr(self, f) for f in self.per_vertex + self.indices + self.shared}
-        for f, (q, scale, offset) in self._packed.items():
-            out.update({f: q, f + "_scale": scale, f + "_offset": offset})
+        for f, parts in self._packed.items():
+            out.update({f + suffix: part for suffix, part in parts.items()})
         out["kind"] = np.array(self.kind)
         return out
 
@@ -197,23 +320,31 @@ class Model:
     def from_arrays(cls, arrays) -> "Model":
         """Rebuild from :meth:`to_arrays` output (e.g. an ``np.load``-ed ``.npz``)."""
         fields = {f: np.asarray(arrays[f]) for f in cls.per_vertex + cls.indices + cls.shared}
-        packed = {f: (fields[f], np.asarray(arrays[f + "_scale"]),
-                      np.asarray(arrays[f + "_offset"]))
-                  for f in cls.per_vertex + cls.shared if f + "_scale" in arrays}
-        for f, triple in packed.items():
-            fields[f] = (dequantize_shared if f in cls.shared else dequantize)(*triple)
+        packed = {}
+        for f in cls.per_vertex + cls.shared:
+            suffixes = ("", "_scale", "_offset") + (("_bits", "_shape") if f + "_bits" in arrays
+                                                    else ())
+            if f + "_scale" in arrays:
+                packed[f] = {suffix: np.asarray(arrays[f + suffix]) for suffix in suffixes}
+        for f, parts in packed.items():
+            if "_bits" in parts:
+                fields[f] = dequantize_shared(parts)
+            else:
+                fields[f] = (_dequantize_shared_8bit if f in cls.shared else dequantize)(
+                    parts[""], parts["_scale"], parts["_offset"])
         model = cls(**fields)
         if packed:
             model._packed = packed
-            model.bits = 8 * packed[cls.per_vertex[0]][0].itemsize
+            model.bits = 8 * packed[cls.per_vertex[0]][""].itemsize
         return model
 
     def quantized(self, bits: int = 16) -> "Model":
         """Copy whose per-vertex arrays are quantised to ``bits`` bits (evaluated dequantised).
 
         Shared arrays of ``SHARED_QUANTISED_NDIM`` or more dimensions are stored in
-        ``SHARED_BITS`` bits whatever ``bits`` is. Quantising an already quantised model starts
-        again from its dequantised values.
+        ``SHARED_MEAN_BITS`` bits a number on average whatever ``bits`` is, allocated by
+        :meth:`shared_row_weights`. Quantising an already quantised model starts again from
+        its dequantised values.
         """
         return type(self).from_arrays(self.quantized_arrays(bits))
 
@@ -226,18 +357,30 @@ class Model:
             arrays.update({f: q, f + "_scale": scale, f + "_offset": offset})
         for f in self.shared:
             if arrays[f].ndim >= SHARED_QUANTISED_NDIM:
-                q, scale, offset = quantize_shared(arrays[f])
-                arrays.update({f: q, f + "_scale": scale, f + "_offset": offset})
+                arrays.update({f + suffix: part for suffix, part in self._shared_q(f).items()})
         arrays["kind"] = np.array(self.kind)
         return arrays
+
+    def _shared_q(self, field: str) -> dict[str, np.ndarray]:
+        """:func:`quantize_shared` of ``field``, kept: a model is measured at 16 and 8 bits
+        with the same tables (the tables are never changed in place)."""
+        kept = self.__dict__.setdefault("_shared_kept", {})
+        if field not in kept:
+            kept[field] = quantize_shared(getattr(self, field), self.shared_row_weights(field))
+        return kept[field]
+
+    def shared_row_weights(self, field: str) -> np.ndarray | None:
+        """How much of the reconstruction each row of shared table ``field`` carries
+        (:func:`_rows` order), to weight its quantisation error; None: all alike."""
+        return None
 
     def bytes_per_vertex(self, dtype=None) -> float:
         """Bytes per vertex if the per-vertex arrays were stored as ``dtype``.
 
         ``dtype`` None means uint16/uint8 for a :meth:`quantized` model, else float32.
-        Index arrays count at their own itemsize; shared arrays as float32 (as
-        ``SHARED_BITS``-bit rows with their scales and offsets in a quantised model, see
-        :meth:`quantized`) divided by the number of vertices; integer storage adds its
+        Index arrays count at their own itemsize; shared arrays as float32 (as every
+        stored array of :func:`quantize_shared` in a quantised model, see :meth:`quantized`)
+        divided by the number of vertices; integer storage adds its
         per-column float32 scale and offset, amortised the same way.
         """
         if dtype is None:
@@ -253,8 +396,8 @@ class Model:
             total += a[0].size * a.itemsize
         for f in self.shared:
             a = getattr(self, f)
-            if f in self._packed:  # integer rows with float32 scales and offsets
-                total += sum(part.nbytes for part in self._packed[f]) / v
+            if f in self._packed:  # bit streams with their bits, scales and offsets
+                total += sum(part.nbytes for part in self._packed[f].values()) / v
             else:
                 total += a.size * 4 / v
         return total

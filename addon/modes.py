@@ -191,7 +191,8 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
         k = (_pca_order(m) + 1) ** 2
         rows = clusters * (weights + 1) * channels      # models.quantize_shared's rows
         groups = len(models.shared_groups(k)) - 1
-        shared = rows * (k * models.SHARED_BITS // 8 + groups * 8)
+        # SHARED_MEAN_BITS a number, and per band group its bits, float32 scale and offset
+        shared = rows * (k * models.SHARED_MEAN_BITS / 8 + groups * 9)
         return weights * each + 2 + shared / max(n_vertices, 1)     # + the uint16 label
     cols = n_directions * channels
     return cols * each + n_directions * 3 * 8 / max(n_vertices, 1)
@@ -350,23 +351,28 @@ def _release(cache: dict, later: list[str]) -> None:
 
 
 #: What ``fit_within_bytes`` chooses from: every SH order up to 30 (961 coefficients) and
-#: clustered PCA with these weights and clusters over SH 400, 900 and 1,600, of the orders
-#: whose coefficients are at most half the directions (a vertex faces about half of them).
+#: clustered PCA with these weights over SH 400, 900 and 1,600, of the orders whose
+#: coefficients are at most half the directions (a vertex faces about half of them), each
+#: with as many clusters as the budget holds (:func:`pca_candidates`).
 #: SH 1,600 pays where its tables amortise: on the refined Neghip mesh (70k vertices)
 #: ``pca256x32sh1600`` gave 38.45 dB at 1,031 B (8 bits) against 36.42 dB for the best over
 #: SH 900 at 1,139 B; on the 16,650-vertex mesh ``pca80x32sh1600`` 34.9 dB at 1,188 B
-#: against 35.5.
+#: against 35.5 (8-bit tables).
 BUDGET_SH_ORDERS = tuple(range(1, 31))
-BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
-BUDGET_PCA_CLUSTERS = (4, 8, 16, 32, 64, 128, 260)
+BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 96, 128, 160, 192, 256)
 BUDGET_PCA_BASES = (400, 900, 1600)
+#: The share of a budget the per-vertex weights of the best clustered PCA took, the rest
+#: its clusters' tables: 0.13-0.25 on both Neghip meshes at 300 B and 1.2 KB
+#: (``pca64x48sh400``, ``pca256x24sh900``, ``pca64x64sh900``, ``pca256x32sh1600``,
+#: ``pca160x64sh1600``). Each base is tried at the ``BUDGET_PCA_PER_BASE`` weight counts
+#: whose shares are nearest it.
+PCA_WEIGHT_SHARE = 0.2
+BUDGET_PCA_PER_BASE = 2
+MIN_BUDGET_CLUSTERS = 2
 #: Budgets from which a sparse mode (:func:`sparse_candidates`) is tried, and the share of
 #: the budget its base may take (set from ``make bench-sparse``, see the README).
 SPARSE_MIN_BUDGET = 2000.0
 SPARSE_BASE_SHARE = 0.5
-#: Clustered PCA candidates fitted per budget (the largest that fit it, one per cluster
-#: count and base, most bytes first): a larger model of one family is not always better.
-BUDGET_PCA_TRIED = 4
 
 
 def candidate_bits(spec: str) -> int:
@@ -397,14 +403,36 @@ def sparse_candidates(budget: float, n_directions: int, n_vertices: int,
     return [f"{base}+r{n}"] if n >= 1 else []
 
 
+def pca_candidates(budget: float, n_directions: int, n_vertices: int,
+                   channels: int = 4) -> list[str]:
+    """The clustered PCAs a budget tries: over each base of ``BUDGET_PCA_BASES`` the
+    directions determine, at the ``BUDGET_PCA_PER_BASE`` weight counts whose share of the
+    budget is nearest ``PCA_WEIGHT_SHARE``, with as many clusters as the rest holds (at
+    least ``MIN_BUDGET_CLUSTERS``, each with more vertices than weights); bases in order."""
+    out = []
+    for base in (b for b in BUDGET_PCA_BASES if b <= n_directions // 2):
+        fitting = []
+        for m in BUDGET_PCA_WEIGHTS:
+            def size(q):
+                return bytes_per_vertex(f"pca{m}x{q}sh{base}", n_directions, n_vertices,
+                                        channels, bits=candidate_bits("pca"))
+            one, two = size(1), size(2)          # the size is affine in the clusters
+            q = int((budget - one) // (two - one)) + 1 if budget >= one else 0
+            q = min(q, (n_vertices - 1) // m)
+            if q >= MIN_BUDGET_CLUSTERS and size(q) <= budget:
+                fitting.append((abs(m * candidate_bits("pca") / 8 / budget - PCA_WEIGHT_SHARE),
+                                f"pca{m}x{q}sh{base}"))
+        out += [spec for _, spec in sorted(fitting)[:BUDGET_PCA_PER_BASE]]
+    return out
+
+
 def candidates_within(budget: float, n_directions: int, n_vertices: int,
                       channels: int = 4, energies=None, every_order: bool = False) -> list[str]:
     """The specs worth fitting for a budget of ``budget`` stored bytes per vertex: the
     largest SH order within it, the largest SH per decorrelated channel (its orders set by
     ``energies``, the bake's principal channel energies; not tried without them), each at
-    :func:`candidate_bits` and at 16 bits, the
-    ``BUDGET_PCA_TRIED`` largest clustered PCAs within it (the most weights for each cluster
-    count and base), and the interpolated mode if within it. ``every_order``: every SH and
+    :func:`candidate_bits` and at 16 bits, the clustered PCAs of :func:`pca_candidates`,
+    and the interpolated mode if within it. ``every_order``: every SH and
     SH-per-channel order within it, not only the largest."""
     def size(spec):
         return bytes_per_vertex(spec, n_directions, n_vertices, channels, energies,
@@ -423,16 +451,7 @@ def candidates_within(budget: float, n_directions: int, n_vertices: int,
         at_16 = [s for s in within if bytes_per_vertex(s, n_directions, n_vertices, channels,
                                                         energies, 16) <= budget][:1]
         out += list(dict.fromkeys(within[:None if every_order else 1] + at_16))
-    pcas = []
-    for base in (b for b in BUDGET_PCA_BASES if b <= supported):
-        for q in BUDGET_PCA_CLUSTERS:
-            if q > n_vertices:
-                continue
-            within = [f"pca{m}x{q}sh{base}" for m in BUDGET_PCA_WEIGHTS if m < n_vertices // q
-                      and fits(f"pca{m}x{q}sh{base}")]
-            pcas += within[-1:]
-    pcas.sort(key=lambda s: -size(s))
-    out += pcas[:BUDGET_PCA_TRIED]
+    out += pca_candidates(budget, n_directions, n_vertices, channels)
     if budget >= SPARSE_MIN_BUDGET:
         out += sparse_candidates(budget, n_directions, n_vertices, channels)
     if fits("interp"):

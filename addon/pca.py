@@ -172,6 +172,17 @@ class PCAModel(Model):
     def name(self) -> str:
         return f"pca{self.weights.shape[1]}"
 
+    def shared_row_weights(self, field: str) -> np.ndarray:
+        """A mean's rows weigh its cluster's vertex count, a basis vector's rows the summed
+        squares of its weights over the cluster: what an error in the row adds to the
+        reconstructed coefficients' squared error."""
+        channels = self.means.shape[1]
+        if field == "means":
+            return np.repeat(np.bincount(self.labels, minlength=len(self.means)), channels)
+        energy = np.stack([np.square(self.weights[idx], dtype=np.float64).sum(axis=0)
+                           for idx in self.members])
+        return np.repeat(energy.reshape(-1), channels)
+
     def evaluate(self, dirs: np.ndarray) -> np.ndarray:
         """Radiance towards ``dirs`` (3,) or (V, 3); returns (V, C) float32."""
         d = check_dirs(dirs, self.n_vertices)

@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 
@@ -174,8 +176,13 @@ def test_budget_candidates_are_within_it_and_of_every_family():
             assert modes.bytes_per_vertex(spec, d, v, bits=bits) <= budget
             assert order == max(modes.BUDGET_SH_ORDERS) or \
                 modes.bytes_per_vertex(f"sh{(order + 2) ** 2}", d, v, bits=bits) > budget
-        assert 1 <= sum(s.startswith("pca") and "+r" not in s for s in specs) \
-            <= modes.BUDGET_PCA_TRIED
+        pcas = [s for s in specs if s.startswith("pca") and "+r" not in s]
+        assert 1 <= len(pcas) <= len(modes.BUDGET_PCA_BASES) * modes.BUDGET_PCA_PER_BASE
+        for s in pcas:                    # as many clusters as the budget holds
+            m, q, base = map(int, re.match(r"pca(\d+)x(\d+)sh(\d+)", s).groups())
+            assert q >= modes.MIN_BUDGET_CLUSTERS and q * m < v
+            assert modes.bytes_per_vertex(f"pca{m}x{q + 1}sh{base}", d, v, bits=8) > budget \
+                or (q + 1) * m >= v
         # from SPARSE_MIN_BUDGET one sparse mode, its base within half the budget
         sparse_specs = [s for s in specs if "+r" in s]
         assert len(sparse_specs) == (budget >= modes.SPARSE_MIN_BUDGET)

@@ -96,18 +96,28 @@ def test_bytes_round_trip_and_quantisation():
     shared = 2 * (1 + 4) * 4 * 49 * 4 / 50
     assert model.bytes_per_vertex() == pytest.approx(4 * 4 + 2 + shared)
     q = model.quantized(16)
-    # means and bases in 8 bits, a float32 scale and offset per row (2 clusters x (1 + 4)
-    # vectors x 4 channels) and band group (coefficients 0-3, 4-15, 16-48)
-    shared8 = 2 * (1 + 4) * 4 * (49 + 3 * 8) / 50
-    assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared8 + 4 * 8 / 50)
+    # means and bases as bit streams of SHARED_MEAN_BITS a number on average, with bits, a
+    # float32 scale and offset per row (2 clusters x (1 + 4) vectors x 4 channels) and band
+    # group (coefficients 0-3, 4-15, 16-48), and the tables' shapes
+    stored = q.to_arrays()
+    rows, groups = 2 * (1 + 4) * 4, 3
+    for f, n_rows in (("means", 2 * 4), ("bases", 2 * 4 * 4)):
+        assert stored[f + "_bits"].shape == stored[f + "_scale"].shape == (n_rows, groups)
+        assert stored[f].dtype == np.uint8 and stored[f].ndim == 1
+    numbers = np.concatenate([(stored[f + "_bits"] * [4, 12, 33]).reshape(-1)
+                              for f in ("means", "bases")])
+    assert numbers.sum() <= models.SHARED_MEAN_BITS * rows * 49
+    shared_q = sum(a.nbytes for k, a in stored.items() if k.startswith(("means", "bases")))
+    assert shared_q <= rows * (49 * models.SHARED_MEAN_BITS / 8 + groups * 9) + 8 * 7 + 2 * 24
+    assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared_q / 50 + 4 * 8 / 50)
     assert q.bytes_per_vertex() == pytest.approx(modes.bytes_per_vertex("pca4x2sh49", 8, 50),
-                                                 abs=4 * 8 / 50)  # (the estimate: 16-bit scales)
+                                                 abs=(8 * 7 + 2 * 24) / 50)  # shapes, padding
     assert q.bases.dtype == np.float32  # evaluated dequantised
     again = modes.load_model(q.to_arrays())
     assert again.to_arrays()["bases"].dtype == np.uint8
     np.testing.assert_allclose(again.evaluate_set(HELD), q.evaluate_set(HELD), atol=1e-6)
     ref = model.evaluate_set(HELD)
-    assert metrics.psnr(q.evaluate_set(HELD), ref) > 60     # 8-bit tables: about 65 dB
+    assert metrics.psnr(q.evaluate_set(HELD), ref) > 45     # 5 bits on average: about 51 dB
     np.testing.assert_array_equal(q.labels, model.labels)
     with pytest.raises(ValueError, match="clusters"):
         pca.fit_pca(None, None, None, 4, 70000, sh_model=models.SHModel(np.zeros((5, 1, 4))))
@@ -217,17 +227,88 @@ def test_shared_rows_keep_their_high_bands_within_half_a_step():
     radiance basis against its high ones) keeps its high bands to their own step."""
     rng = np.random.default_rng(3)
     a = rng.normal(size=(2, 3, 4, 49)) * np.where(np.arange(49) < 4, 1e3, 1.0)
-    a[1, 2, 0] = 7.0                      # a constant group (span 0) comes back exact
-    q, scale, offset = models.quantize_shared(a)
-    assert q.dtype == np.uint8 and scale.shape == (24, 3)
-    back = models.dequantize_shared(q, scale, offset)
-    for lo, hi in zip([0, 4, 16], [4, 16, 49]):
+    a[1, 2, 0] = 7.0                      # a constant row comes back exact, in 0 bits
+    parts = models.quantize_shared(a, mean_bits=8)
+    assert parts[""].dtype == np.uint8 and parts["_bits"].shape == (24, 3)
+    row = np.ravel_multi_index((1, 2, 0), (2, 3, 4))
+    np.testing.assert_array_equal(parts["_bits"][row], 0)
+    # (a group of 4 may come out closer in 7 bits than in 8: the least error is chosen)
+    assert np.all(np.delete(parts["_bits"], row, axis=0) >= 7)
+    back = models.dequantize_shared(parts)
+    levels = (2.0 ** parts["_bits"].reshape(2, 3, 4, 3)) - 1
+    for g, (lo, hi) in enumerate(zip([0, 4, 16], [4, 16, 49])):
         group = a[..., lo:hi]
-        step = (group.max(-1) - group.min(-1)) / 255
+        step = (group.max(-1) - group.min(-1)) / np.maximum(levels[..., g], 1)
         slack = 1e-4 * np.abs(group).max()            # float32 rounding
         assert np.all(np.abs(back[..., lo:hi] - group).max(-1) <= step / 2 + slack)
     assert np.all(np.abs(back[..., 4:] - a[..., 4:]) < 0.05)   # not the 1e3 / 255 of one scale
-    assert back[1, 2, 0, 0] == pytest.approx(7.0)
+    np.testing.assert_allclose(back[1, 2, 0], 7.0)
     np.testing.assert_array_equal(models.shared_groups(49), [0, 4, 16, 49])
     np.testing.assert_array_equal(models.shared_groups(900), [0, 4, 16, 64, 256, 900])
     np.testing.assert_array_equal(models.shared_groups(1), [0, 1])
+
+
+@pytest.mark.parametrize("bits", range(1, 9))
+def test_bit_streams_round_trip(bits):
+    values = np.random.default_rng(bits).integers(0, 1 << bits, size=37).astype(np.uint8)
+    stream = models._pack(values, bits)
+    assert stream.nbytes == (37 * bits + 7) // 8
+    np.testing.assert_array_equal(models._unpack(stream, bits, 37), values)
+
+
+def test_bits_go_where_the_error_weighs_and_stay_within_their_mean():
+    # two items of 10 numbers: the first's error weighs 4**6 times the second's
+    b = np.arange(9)
+    errors = np.stack([4.0 ** (6 - b), 4.0 ** -b])
+    bits = models.allocate_bits(errors, np.array([10, 10]), mean_bits=4)
+    assert bits.sum() * 10 <= 4 * 20
+    assert bits[0] - bits[1] >= 5, bits          # ~log4 of the weight apart, within the mean
+    np.testing.assert_array_equal(models.allocate_bits(errors, np.array([10, 10]), 0), [0, 0])
+    np.testing.assert_array_equal(models.allocate_bits(errors, np.array([10, 10]), 8), [8, 8])
+
+
+def test_weighted_rows_get_more_bits_and_less_error_than_uniform_bits():
+    """A table whose first rows carry 1,000 times the weight (a cluster's mean and leading
+    basis vectors against its last): weighting by it lowers the weighted error against
+    every group in the same bits, at the same mean bits."""
+    rng = np.random.default_rng(8)
+    a = rng.normal(size=(8, 2, 49)).astype(np.float32)
+    weights = np.repeat(np.where(np.arange(8) < 2, 1000.0, 1.0), 2)
+    parts = models.quantize_shared(a, weights, mean_bits=5)
+    sizes = np.array([4, 12, 33])
+    mean = (parts["_bits"] * sizes).sum() / (16 * 49)
+    assert mean <= 5
+    assert parts["_bits"][:4].min() > parts["_bits"][4:].max()
+    rows = a.reshape(16, 49).astype(np.float64)
+    uniform = sum((weights * models._quantize_groups(rows[:, lo:hi], np.full(16, 5))[3]).sum()
+                  for lo, hi in ((0, 4), (4, 16), (16, 49)))       # every group in 5 bits
+    unweighted = models.quantize_shared(a, None, mean_bits=5)
+
+    def weighted_error(p):
+        return (weights[:, None] * ((models.dequantize_shared(p) - a).reshape(16, 49)) ** 2).sum()
+
+    assert weighted_error(parts) < 0.5 * min(uniform, weighted_error(unweighted))
+
+
+def test_a_model_saved_with_8bit_tables_still_loads():
+    """Models saved before the tables' bits were allocated (every group in 8 bits, one
+    integer per number) load to their dequantised tables."""
+    values = low_rank_sharp(50, DIRS, seed=4)
+    model = pca.fit_pca(values, np.ones(values.shape[:2], bool), DIRS, 4, 2, L=6)
+    arrays = model.quantized_arrays(8)
+    for f in ("means", "bases"):                   # as the old quantize_shared stored them
+        rows = getattr(model, f).reshape(-1, 49)
+        q = np.empty(rows.shape, np.uint8)
+        scale, offset = np.empty((len(rows), 3), np.float32), np.empty((len(rows), 3), np.float32)
+        for g, (lo, hi) in enumerate([(0, 4), (4, 16), (16, 49)]):
+            low, span = rows[:, lo:hi].min(1), np.ptp(rows[:, lo:hi], axis=1)
+            scale[:, g] = np.where(span > 0, span / 255, 1)
+            offset[:, g] = low
+            q[:, lo:hi] = np.rint((rows[:, lo:hi] - low[:, None]) / scale[:, g:g + 1])
+        for suffix in ("_bits", "_shape"):
+            del arrays[f + suffix]
+        arrays.update({f: q.reshape(getattr(model, f).shape), f + "_scale": scale,
+                       f + "_offset": offset})
+    old = modes.load_model(arrays)
+    assert old.to_arrays()["bases"].shape == model.bases.shape
+    assert metrics.psnr(old.evaluate_set(HELD), model.evaluate_set(HELD)) > 60
