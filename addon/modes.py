@@ -359,14 +359,15 @@ def _release(cache: dict, later: list[str]) -> None:
 #: SH 900 at 1,139 B; on the 16,650-vertex mesh ``pca80x32sh1600`` 34.9 dB at 1,188 B
 #: against 35.5 (8-bit tables).
 BUDGET_SH_ORDERS = tuple(range(1, 31))
-BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 96, 128, 160, 192, 256)
+BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 80, 96, 128, 160, 192, 256, 320)
 BUDGET_PCA_BASES = (400, 900, 1600)
-#: The share of a budget the per-vertex weights of the best clustered PCA took, the rest
-#: its clusters' tables: 0.13-0.25 on both Neghip meshes at 300 B and 1.2 KB
-#: (``pca64x48sh400``, ``pca256x24sh900``, ``pca64x64sh900``, ``pca256x32sh1600``,
-#: ``pca160x64sh1600``). Each base is tried at the ``BUDGET_PCA_PER_BASE`` weight counts
-#: whose shares are nearest it.
-PCA_WEIGHT_SHARE = 0.2
+#: The share of a budget the per-vertex weights of the best clustered PCA take, the rest
+#: its clusters' tables. On the 16,650-vertex Neghip mesh with 5-bit tables, at 300 B over
+#: SH 900: 48 weights (a share of 0.16) 31.82 dB, 64 (0.21) 31.99, 80 (0.27) 32.05, 96
+#: (0.32) 31.98; at 1.2 KB over SH 1,600: 192 (0.16) 36.77, 256 (0.22) 37.04, 320 (0.28)
+#: 37.04. Each base is tried at the ``BUDGET_PCA_PER_BASE`` weight counts whose shares are
+#: nearest it.
+PCA_WEIGHT_SHARE = 0.25
 BUDGET_PCA_PER_BASE = 2
 MIN_BUDGET_CLUSTERS = 2
 #: Budgets from which a sparse mode (:func:`sparse_candidates`) is tried, and the share of
