@@ -80,7 +80,10 @@ def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarr
 #: basis vector) has its own bits, 0 to ``SHARED_MAX_BITS``, scale and offset
 #: (:func:`quantize_shared`). Smaller shared arrays (directions) stay float32. On the
 #: Neghip bake, 8 bits in band groups cost 0.01 dB at pca260x16sh900 where 8 bits per whole
-#: row cost 0.5 dB: a row's low bands are tens of times its high ones.
+#: row cost 0.5 dB: a row's low bands are tens of times its high ones. Against 8 bits in
+#: every group, 5 allocated cost pca64x32sh400 0.065 dB and pca256x16sh900 0.11 dB for 37%
+#: fewer table bytes (286 -> 213 B and 1,187 -> 858 B a vertex), which buy more clusters:
+#: at 300 B 30.72 -> 32.05 dB, at 1.2 KB 35.51 -> 37.04 dB (README, 2026-12-18).
 SHARED_QUANTISED_NDIM = 3
 SHARED_MEAN_BITS = 5
 SHARED_MAX_BITS = 8

@@ -354,10 +354,11 @@ def _release(cache: dict, later: list[str]) -> None:
 #: clustered PCA with these weights over SH 400, 900 and 1,600, of the orders whose
 #: coefficients are at most half the directions (a vertex faces about half of them), each
 #: with as many clusters as the budget holds (:func:`pca_candidates`).
-#: SH 1,600 pays where its tables amortise: on the refined Neghip mesh (70k vertices)
-#: ``pca256x32sh1600`` gave 38.45 dB at 1,031 B (8 bits) against 36.42 dB for the best over
-#: SH 900 at 1,139 B; on the 16,650-vertex mesh ``pca80x32sh1600`` 34.9 dB at 1,188 B
-#: against 35.5 (8-bit tables).
+#: SH 1,600 pays where its tables amortise: with 8-bit tables, on the refined Neghip mesh
+#: (70k vertices) ``pca256x32sh1600`` gave 38.45 dB at 1,031 B against 36.42 dB for the best
+#: over SH 900 at 1,139 B, on the 16,650-vertex mesh ``pca80x32sh1600`` 34.9 dB at 1,188 B
+#: against 35.5; with 5-bit tables there ``pca256x14sh1600`` 37.04 dB at 1,169 B against
+#: 35.96 for ``pca256x25sh900``.
 BUDGET_SH_ORDERS = tuple(range(1, 31))
 BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 80, 96, 128, 160, 192, 256, 320)
 BUDGET_PCA_BASES = (400, 900, 1600)
