@@ -405,6 +405,21 @@ def sparse_candidates(budget: float, n_directions: int, n_vertices: int,
     return [f"{base}+r{n}"] if n >= 1 else []
 
 
+def _most_clusters(budget: float, weights: int, base: int, n_directions: int,
+                   n_vertices: int, channels: int) -> int:
+    """The most clusters of ``weights`` weights over SH ``base`` within ``budget`` (0 if
+    none), each with more vertices than weights."""
+    def size(q):
+        return bytes_per_vertex(f"pca{weights}x{q}sh{base}", n_directions, n_vertices,
+                                channels, bits=candidate_bits("pca"))
+
+    one, two = size(1), size(2)                  # the size is affine in the clusters
+    if budget < one:
+        return 0
+    q = min(int((budget - one) // (two - one)) + 1, (n_vertices - 1) // weights)
+    return q if size(q) <= budget else q - 1
+
+
 def pca_candidates(budget: float, n_directions: int, n_vertices: int,
                    channels: int = 4) -> list[str]:
     """The clustered PCAs a budget tries: over each base of ``BUDGET_PCA_BASES`` the
@@ -415,15 +430,10 @@ def pca_candidates(budget: float, n_directions: int, n_vertices: int,
     for base in (b for b in BUDGET_PCA_BASES if b <= n_directions // 2):
         fitting = []
         for m in BUDGET_PCA_WEIGHTS:
-            def size(q):
-                return bytes_per_vertex(f"pca{m}x{q}sh{base}", n_directions, n_vertices,
-                                        channels, bits=candidate_bits("pca"))
-            one, two = size(1), size(2)          # the size is affine in the clusters
-            q = int((budget - one) // (two - one)) + 1 if budget >= one else 0
-            q = min(q, (n_vertices - 1) // m)
-            if q >= MIN_BUDGET_CLUSTERS and size(q) <= budget:
-                fitting.append((abs(m * candidate_bits("pca") / 8 / budget - PCA_WEIGHT_SHARE),
-                                f"pca{m}x{q}sh{base}"))
+            q = _most_clusters(budget, m, base, n_directions, n_vertices, channels)
+            if q >= MIN_BUDGET_CLUSTERS:
+                share = m * candidate_bits("pca") / 8 / budget
+                fitting.append((abs(share - PCA_WEIGHT_SHARE), f"pca{m}x{q}sh{base}"))
         out += [spec for _, spec in sorted(fitting)[:BUDGET_PCA_PER_BASE]]
     return out
 
