@@ -109,6 +109,11 @@ def _group_slices(k: int) -> list[slice]:
     return [slice(int(lo), int(hi)) for lo, hi in zip(edges[:-1], edges[1:])]
 
 
+def _group_sizes(k: int) -> np.ndarray:
+    """Coefficients in each band group of a shared row of ``k`` coefficients."""
+    return np.diff(shared_groups(k))
+
+
 def _quantize_groups(group: np.ndarray, bits: np.ndarray):
     """Each row of ``group`` (rows, n) in its own ``bits`` (rows,) bits: integers, scale and
     offset per row, and the squared error per row. A row at 0 bits is its mean."""
@@ -204,7 +209,7 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
             for g, group in enumerate(groups):
                 errors[part, g, b] = _quantize_groups(block[:, group],
                                                       np.full(len(block), b))[3]
-    sizes = np.array([s.stop - s.start for s in groups])
+    sizes = _group_sizes(rows.shape[1])
     bits = allocate_bits((errors * weights[:, None, None]).reshape(-1, SHARED_MAX_BITS + 1),
                          np.tile(sizes, len(rows)), mean_bits).reshape(len(rows), len(groups))
     scale = np.empty(bits.shape, np.float32)
@@ -225,7 +230,7 @@ def dequantize_shared(arrays: dict[str, np.ndarray]) -> np.ndarray:
     bits, scale, offset = arrays["_bits"], arrays["_scale"], arrays["_offset"]
     shape = tuple(int(n) for n in arrays["_shape"])
     groups = _group_slices(shape[-1])
-    sizes = np.array([s.stop - s.start for s in groups])
+    sizes = _group_sizes(shape[-1])
     q = [np.zeros((len(bits), n), np.float32) for n in sizes]
     stream, at = arrays[""], 0
     for b, g, rows_b in _streams(bits, sizes):
