@@ -65,6 +65,7 @@ BACKOFF = 1.5
 _models: dict[int, dict[str, object]] = {}       # obj.session_uid -> {name: model}
 _recolourers: dict[tuple[int, str], recolour.Recolourer] = {}
 _positions: dict[int, tuple[tuple, np.ndarray]] = {}  # uid -> (matrix key, (V, 3))
+_triangles: dict[int, tuple] = {}   # uid -> (mesh counts, triangles, closed, positions, planes)
 _watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0}
 _stats: dict[int, dict] = {}                      # uid -> {"times": deque, "ms": float}
 _blas = {}                                        # "libs": threadpoolctl's BLAS controllers
@@ -137,8 +138,9 @@ def load(obj, name: str) -> None:
     raise KeyError(f"model {name!r} of {obj.name!r}: {where} (known: {model_names(obj)})")
 
 
-def last_directions(obj) -> np.ndarray | None:
-    """The directions ``obj`` was last recoloured for in this session (None before)."""
+def last_directions(obj) -> tuple | None:
+    """``(dirs, seen)`` of ``obj``'s last recolour in this session (None before): the
+    arguments of :func:`recolour_direction`."""
     return _last_dirs.get(_uid(obj))
 
 
@@ -386,24 +388,77 @@ def _one_thread(libs):
             lib.set_num_threads(n)
 
 
+def _triangle_planes(obj):
+    """``(triangles, (normals, corners))`` of ``obj``'s mesh in world space; the planes are
+    None when the mesh is not closed (:data:`recolour.MAX_OPEN_EDGE_SHARE`). The triangles
+    and whether they close are kept while the mesh's counts stay, the planes while
+    :func:`world_positions` does."""
+    pos = world_positions(obj)
+    mesh = obj.data
+    counts = (len(mesh.vertices), len(mesh.polygons), len(mesh.loops))
+    cached = _triangles.get(_uid(obj))
+    if cached is not None and cached[0] == counts:
+        if cached[3] is pos:                             # positions unchanged since
+            return cached[1], cached[4]
+        tri, closed = cached[1], cached[2]
+    else:
+        mesh.calc_loop_triangles()
+        tri = np.empty(3 * len(mesh.loop_triangles), np.int32)
+        mesh.loop_triangles.foreach_get("vertices", tri)
+        tri = tri.reshape(-1, 3)
+        closed = recolour.open_edge_share(tri) <= recolour.MAX_OPEN_EDGE_SHARE
+    mirrored = np.linalg.det(np.array(obj.matrix_world)[:3, :3]) < 0
+    planes = recolour.triangle_planes(tri, pos, mirrored) if closed else None
+    _triangles[_uid(obj)] = (counts, tri, closed, pos, planes)
+    return tri, planes
+
+
+def facing_vertices(obj, eye) -> np.ndarray | None:
+    """(V,) bool: the vertices of ``obj``'s triangles that face ``eye`` (world space), the
+    only ones a perspective view of its closed surface shows (:func:`recolour.facing_vertices`);
+    None (every vertex) when the mesh is not closed."""
+    tri, planes = _triangle_planes(obj)
+    if planes is None:
+        return None
+    return recolour.facing_vertices(tri, *planes, eye, len(obj.data.vertices))
+
+
 def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
-                       update: str = "update") -> np.ndarray:
-    """Recolour ``obj`` for ``dirs`` (3,) or (V, 3); returns the colours written."""
+                       update: str = "update", seen: np.ndarray | None = None) -> np.ndarray:
+    """Recolour ``obj`` for ``dirs`` (3,) or (V, 3); returns the colours written.
+
+    ``seen``: (V,) bool, the vertices to recolour (:func:`facing_vertices`); the others keep
+    the colours they have (another view may show them).
+    """
     t0 = time.perf_counter()
     rec = recolourer(obj, name)
     with _blas_threads(rec.stored_values):
-        colours = rec.colours(dirs)
+        colours = rec.colours(dirs, seen)
+    if seen is not None:
+        colour_attribute(obj.data)                  # made right first, to read it back
+        shown = read_colours(obj)
+        shown[seen] = colours[seen]
+        colours = shown
     write_colours(obj, colours, update)
-    _last_dirs[_uid(obj)] = dirs
+    _last_dirs[_uid(obj)] = (dirs, seen)
     _note(obj, time.perf_counter() - t0)
     return colours
 
 
+def recolour_eye(obj, eye, name: str | None = None) -> np.ndarray:
+    """Recolour ``obj`` for a perspective view from ``eye`` (world space): per-vertex
+    directions, only the vertices that face it where that saves work."""
+    dirs = recolour.normalize(np.asarray(eye, np.float64)[None, :] - world_positions(obj))
+    seen = facing_vertices(obj, eye) if recolourer(obj, name).culls else None
+    return recolour_direction(obj, dirs, name, seen=seen)
+
+
 def recolour_view(obj, view_matrix, perspective: bool, name: str | None = None) -> np.ndarray:
     """Recolour for a world-to-view matrix (``RegionView3D.view_matrix``)."""
-    pos = world_positions(obj) if perspective else None
-    return recolour_direction(obj, recolour.view_directions(np.array(view_matrix), pos,
-                                                            perspective), name)
+    to_world = np.linalg.inv(np.array(view_matrix, np.float64))
+    if perspective:
+        return recolour_eye(obj, to_world[:3, 3], name)
+    return recolour_direction(obj, recolour.camera_directions(to_world, None, False), name)
 
 
 def recolour_camera(obj, camera=None, scene=None, name: str | None = None) -> np.ndarray:
@@ -412,10 +467,10 @@ def recolour_camera(obj, camera=None, scene=None, name: str | None = None) -> np
     camera = camera or scene.camera
     if camera is None:
         raise ValueError("the scene has no camera")
-    persp = getattr(camera.data, "type", "PERSP") != "ORTHO"
-    pos = world_positions(obj) if persp else None
-    dirs = recolour.camera_directions(np.array(camera.matrix_world), pos, persp)
-    return recolour_direction(obj, dirs, name)
+    m = np.array(camera.matrix_world)
+    if getattr(camera.data, "type", "PERSP") != "ORTHO":
+        return recolour_eye(obj, m[:3, 3], name)
+    return recolour_direction(obj, recolour.camera_directions(m, None, False), name)
 
 
 def _note(obj, seconds: float) -> None:
@@ -792,8 +847,8 @@ def unregister() -> None:
 
 def forget_models() -> None:
     """Drop every model, recolourer and cache of this session (a new file, or unregister)."""
-    for cache in (_models, _recolourers, _positions, _stats, _editable, _mixed, _last_dirs,
-                  _valid_colours):
+    for cache in (_models, _recolourers, _positions, _triangles, _stats, _editable, _mixed,
+                  _last_dirs, _valid_colours):
         cache.clear()
 
 

@@ -66,11 +66,11 @@ def apply_colours(obj, force: bool = False) -> float | None:
     live.recolourer(obj, name).set_colours(colours)
     if obj.modifiers.get(live.MODIFIER) is not None or live.model_name(obj).startswith("gpu"):
         live.write_packed_coefficients(obj, live.get_model(obj, name).coeffs)
-    dirs = live.last_directions(obj)
-    if dirs is None:
+    last = live.last_directions(obj)
+    if last is None:
         live.recolour_for_scene_or_last(obj)
     else:
-        live.recolour_direction(obj, dirs, name)
+        live.recolour_direction(obj, last[0], name, seen=last[1])
     return time.perf_counter() - t0
 
 

@@ -67,18 +67,23 @@ def open_or_import(source: str, out: Path, *, preset=None, iso=None, max_vertice
 
 
 def recolour_rate(surface, name: str, perspective: bool = False, repeats: int = 30) -> float:
-    """Recolours per second of mode ``name`` (evaluate + write + mesh update), median-based."""
+    """Recolours per second of mode ``name`` (evaluate + write + mesh update), median-based.
+
+    Views from seeded random directions; perspective ones from three bounding radii off the
+    surface's centre, as the live preview recolours them (:func:`live.recolour_eye`)."""
     rng = np.random.default_rng(0)
     views = rng.normal(size=(repeats + 3, 3))
     views /= np.linalg.norm(views, axis=1, keepdims=True)
     pos = live.world_positions(surface)
+    centre = 0.5 * (pos.min(0) + pos.max(0))
+    radius = 0.5 * float(np.linalg.norm(pos.max(0) - pos.min(0)))
     times = []
     for v in views:
-        d = v if not perspective else v * 5.0 - pos
-        if perspective:
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
         t0 = time.perf_counter()
-        live.recolour_direction(surface, d, name=name)
+        if perspective:
+            live.recolour_eye(surface, centre + 3.0 * radius * v, name)
+        else:
+            live.recolour_direction(surface, v, name=name)
         times.append(time.perf_counter() - t0)
     return float(1.0 / np.median(times[3:]))
 

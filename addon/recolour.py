@@ -12,21 +12,25 @@ less time:
   for the model's own ``(V, C, K)`` layout at 400). The copy is skipped above
   ``TRANSPOSED_COPY_LIMIT`` bytes.
 - SH, per-vertex directions: the basis of every vertex (V, K) once, then a row-wise dot with
-  ``np.einsum('vck,vk->vc')`` (no (V, C, K) temporary).
+  ``np.einsum('vck,vk->vc')`` (no (V, C, K) temporary). From ``CULL_MIN_COEFFICIENTS`` on,
+  only the vertices of the triangles that face the eye (:func:`facing_vertices`): the only
+  ones a closed surface shows.
 - Clustered PCA, one direction: every cluster's mean and basis projected onto ``Y(d)``
   (Q x (M+1) x C numbers), then per vertex its cluster's projected mean plus ``M`` weights
   dotted with its cluster's projected basis.
 - Interpolated, one direction: the containing triangle and weights are found once; each
   vertex is a weighted sum of three stored samples.
 - PCA, per-vertex directions: per-vertex SH coefficients are rebuilt from the clusters once
-  (cached, ``V*C*K`` floats, laid out (C, K, V)), then one row-wise dot with the basis rows
-  (K, V).
+  (cached, ``V*C*K`` floats, laid out (C, K, V)), then dotted with the basis one band at a
+  time (:func:`sh_dot_rows`, no (K, V) basis in memory).
 - Both per-vertex paths run one block of vertices per core on a thread pool
   (:func:`vertex_blocks`; numpy releases the GIL): on Neghip's 16,650 vertices and 2 cores,
   ``pca256x16sh900`` takes 26-30 ms against 47-53 ms in one thread, SH 400 13 against 37 ms.
 - SH per-vertex basis: :func:`sh_basis_rows`, float32, in place, (K, V); the basis of one
   direction: :func:`sh_basis_one`, Python floats (no numpy call per band).
-- Anything else (and interpolated with per-vertex directions) calls ``model.evaluate``.
+- Interpolated, per-vertex directions: each seen vertex's direction located on the grid, its
+  three samples blended.
+- Anything else calls ``model.evaluate``.
 
 Directions (ARCHITECTURE.md) point from the surface towards the viewer, world space:
 perspective ``d_v = normalize(eye - p_v)``, orthographic ``d = `` the view's backward axis.
@@ -80,6 +84,61 @@ def view_directions(view_matrix: np.ndarray, positions: np.ndarray | None,
     """Same as :func:`camera_directions` for a world-to-view matrix (``RegionView3D.view_matrix``)."""
     return camera_directions(np.linalg.inv(np.asarray(view_matrix, np.float64)), positions,
                              perspective)
+
+
+def triangle_planes(triangles: np.ndarray, positions: np.ndarray,
+                    mirrored: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Front normals (T, 3), unnormalised, and first corners (T, 3) of ``triangles``.
+
+    ``triangles``: (T, 3) vertex indices, counter-clockwise seen from their front (as Blender
+    winds them); ``positions``: (V, 3) world space; ``mirrored``: the object's matrix has a
+    negative determinant (Blender then draws the other winding as front).
+    """
+    tri = np.asarray(triangles, dtype=np.intp)
+    p = np.asarray(positions, dtype=np.float64)
+    corners = p[tri[:, 0]]
+    normals = np.cross(p[tri[:, 1]] - corners, p[tri[:, 2]] - corners)
+    return (-normals if mirrored else normals), corners
+
+
+#: Largest share of open edges (:func:`open_edge_share`) of a surface that the perspective
+#: recolour treats as closed: marching cubes leaves a few (18 of Neghip's 99,864 directed
+#: edges, 0.02 %), through which a back face may show stale colours over a few pixels.
+MAX_OPEN_EDGE_SHARE = 1e-3
+
+
+def open_edge_share(triangles: np.ndarray) -> float:
+    """Share of the directed edges of ``triangles`` (T, 3) not met exactly once in each
+    direction: 0 for a closed, consistently wound surface (every point of it seen from
+    outside lies behind a front face first), 1 for no triangles."""
+    tri = np.asarray(triangles, dtype=np.int64)
+    if not len(tri):
+        return 1.0
+    a, b = tri.ravel(), np.roll(tri, -1, axis=1).ravel()
+    n = int(tri.max()) + 1
+    forward, backward = np.sort(a * n + b), np.sort(b * n + a)
+    repeated = np.zeros(len(forward), dtype=bool)
+    repeated[1:] = forward[1:] == forward[:-1]
+    repeated[:-1] |= repeated[1:]
+    at = np.minimum(np.searchsorted(backward, forward), len(backward) - 1)
+    open_ = repeated | (backward[at] != forward)
+    return float(np.count_nonzero(open_)) / len(forward)
+
+
+def facing_vertices(triangles: np.ndarray, normals: np.ndarray, corners: np.ndarray,
+                    eye: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V,) bool: the vertices of the triangles whose front faces ``eye`` (world space).
+
+    On a closed surface (:func:`open_edge_share`) seen from outside, drawn with back faces culled
+    (the display material) or only its front-most layer (Cycles' first hit), no other
+    vertex touches a pixel: the per-vertex recolour may skip them.
+    ``normals``, ``corners``: :func:`triangle_planes`.
+    """
+    to_eye = np.asarray(eye, dtype=np.float64)[None, :] - corners
+    front = np.einsum("ti,ti->t", normals, to_eye) > 0.0
+    seen = np.zeros(n_vertices, dtype=bool)
+    seen[np.asarray(triangles)[front].ravel()] = True
+    return seen
 
 
 def sh_basis32(dirs: np.ndarray, L: int) -> np.ndarray:
@@ -150,19 +209,16 @@ def _recurrence_constants(L):
     return out
 
 
-def sh_basis_rows(d, L):
-    """Float32 SH basis of (V, 3) unit directions as rows, shape (K, V).
+def _sh_bands(d, L, out=None):
+    """Yield ``(l, rows)``: the float32 SH basis of band ``l`` of (V, 3) unit directions,
+    (2l + 1, V), for l = 0..L in turn (:func:`sh_basis_rows`).
 
-    The recurrences of ``sh.sh_basis`` vectorised over ``m`` and written in place in float32
-    (into preallocated rows; the real basis' sqrt(2) folded into the powers of ``x + iy``):
-    about 15x faster than ``sh.sh_basis(...).astype(float32)`` on 16k directions, equal to it
-    within 3e-5 up to L = 29.
+    ``out``: (K, V) float32 that the bands are written into (each ``rows`` a view of it);
+    without it one (2L + 1, V) buffer is reused, so a band is valid until the next.
     """
     d = np.asarray(d, np.float32)
     V = len(d)
     x, y, z = (np.ascontiguousarray(d[:, i]) for i in range(3))
-    K = (L + 1) ** 2
-    out = np.empty((K, V), np.float32)
     # sqrt(2) Re and Im of (x + iy)^m, m >= 1
     re = np.empty((L + 1, V), np.float32); im = np.empty((L + 1, V), np.float32)
     re[0] = 1.0; im[0] = 0.0
@@ -172,6 +228,7 @@ def sh_basis_rows(d, L):
         np.multiply(x, im[m - 1], out=im[m]); np.multiply(y, re[m - 1], out=tmp); im[m] += tmp
     re[1:] *= np.float32(np.sqrt(2.0)); im[1:] *= np.float32(np.sqrt(2.0))
     prev2, prev1, cur, scratch = (np.zeros((L + 1, V), np.float32) for _ in range(4))
+    buffer = np.empty((2 * L + 1, V), np.float32) if out is None else None
     sectoral = 0.5 / np.sqrt(np.pi)
     consts = _recurrence_constants(L)
     for l in range(L + 1):
@@ -186,14 +243,55 @@ def sh_basis_rows(d, L):
             np.multiply(z, np.float32(np.sqrt(2.0 * l + 1.0)) * prev1[l - 1], out=cur[l - 1])
             sectoral *= np.sqrt((2.0 * l + 1.0) / (2.0 * l))
         cur[l] = sectoral
-        c = l * l + l
-        out[c] = cur[0]
+        rows = buffer[:2 * l + 1] if out is None else out[l * l:(l + 1) ** 2]
+        rows[l] = cur[0]
         if l:
-            np.multiply(cur[1:l + 1], re[1:l + 1], out=out[c + 1:c + l + 1])
-            np.multiply(cur[1:l + 1], im[1:l + 1], out=out[c - l:c][::-1])
+            np.multiply(cur[1:l + 1], re[1:l + 1], out=rows[l + 1:])
+            np.multiply(cur[1:l + 1], im[1:l + 1], out=rows[:l][::-1])
+        yield l, rows
         prev2, prev1, cur = prev1, cur, prev2
+
+
+def sh_basis_rows(d, L):
+    """Float32 SH basis of (V, 3) unit directions as rows, shape (K, V).
+
+    The recurrences of ``sh.sh_basis`` vectorised over ``m`` and written in place in float32
+    (into preallocated rows; the real basis' sqrt(2) folded into the powers of ``x + iy``):
+    about 15x faster than ``sh.sh_basis(...).astype(float32)`` on 16k directions, equal to it
+    within 3e-5 up to L = 29.
+    """
+    out = np.empty(((L + 1) ** 2, len(d)), np.float32)
+    for _ in _sh_bands(d, L, out):
+        pass
     return out
 
+
+def sh_dot_rows(coeffs: np.ndarray, d, L: int, out: np.ndarray | None = None) -> np.ndarray:
+    """``sum_k coeffs[:, k, v] * Y_k(d_v)``, (C, V) float32, for coefficients ``coeffs``
+    (C, K, V) and (V, 3) unit directions, one band at a time.
+
+    Same as ``np.einsum('ckv,kv->cv', coeffs, sh_basis_rows(d, L))`` without writing the
+    (K, V) basis and reading it back: at SH 1,600 on Neghip's 16,650 vertices (2 cores)
+    49 against 74 ms a frame (medians of 12).
+    """
+    out = np.empty((coeffs.shape[0], len(d)), np.float32) if out is None else out
+    out[...] = 0.0
+    part = np.empty_like(out)
+    for l, rows in _sh_bands(d, L):
+        np.einsum("ckv,kv->cv", coeffs[:, l * l:(l + 1) ** 2], rows, out=part)
+        out += part
+    return out
+
+
+#: Fewest SH coefficients a vertex for which the per-vertex path skips the vertices no view
+#: shows (:func:`facing_vertices`): below it finding them costs about what it saves (on
+#: Neghip's 16,650 vertices about 1 ms; SH 400 then runs at 63-68 against 40-47 frames a
+#: second, SH 900 at 22 against 14-16, SH 100-256 level).
+CULL_MIN_COEFFICIENTS = 400
+
+#: Bytes of coefficients the SH per-vertex path gathers at a time for the seen vertices
+#: (they stay in cache for their dot with the basis).
+GATHER_BYTES = 2 ** 20
 
 #: Fewest vertices in a block of the per-vertex (perspective) paths, which run one block per
 #: core (numpy releases the GIL in its loops): below it numpy's per-call cost (the basis
@@ -282,6 +380,9 @@ class Recolourer:
             self.stored_values = self._base.stored_values + int(model.values.size)
         else:
             self.n_vertices = int(getattr(model, "n_vertices"))
+        #: Whether per-vertex recolours save work on vertices outside ``seen``.
+        self.culls = (self._base.culls if self.kind == "sparse" else self.kind == "interp" or
+                      self.kind == "sh" and self.K >= CULL_MIN_COEFFICIENTS)
 
     # ------------------------------------------------------------------ shared direction
     def _sh_one(self, d: np.ndarray) -> np.ndarray:
@@ -319,26 +420,20 @@ class Recolourer:
         return out
 
     # --------------------------------------------------------------- per-vertex directions
-    def _sh_per_vertex(self, d: np.ndarray) -> np.ndarray:
-        coeffs = self.model.coeffs
-        out = np.empty((self.n_vertices, self.channels), np.float32)
-
-        def block(_, s):
-            b = np.ascontiguousarray(sh_basis_rows(d[s], self.order).T)    # (n, K)
-            np.einsum("vck,vk->vc", coeffs[s], b, out=out[s])
-
-        map_blocks(block, vertex_blocks(self.n_vertices))
-        return out
-
-    def _pca_per_vertex(self, d: np.ndarray) -> np.ndarray:
+    def _pca_per_vertex(self, d: np.ndarray) -> np.ndarray | None:
         """Per-vertex SH coefficients rebuilt once from the clusters, laid out (C, K, V) so
         that each vertex block (:func:`vertex_blocks`) meets its basis rows (K, n) without
-        transposing either."""
+        transposing either (None above ``TRANSPOSED_COPY_LIMIT`` bytes).
+
+        Every vertex: gathering the seen vertices' columns of this layout reads as many
+        cache lines as all of them, and the vertex-major layout of :meth:`_sh_per_vertex` needs
+        the basis transposed, which costs more than the product (SH 1,600 on Neghip: 7.9
+        against 20 recolours a second)."""
         if self._pca_coeffs is None:
             m = self.model
             v, c, k = len(m.weights), m.means.shape[1], m.means.shape[2]
             if v * c * k * 4 > TRANSPOSED_COPY_LIMIT:
-                return np.asarray(m.evaluate(d), dtype=np.float32)
+                return None
             x = np.empty((c, k, v), np.float32)
             for q in range(len(m.means)):
                 idx = m.members[q]
@@ -349,19 +444,79 @@ class Recolourer:
         out = np.empty((self.channels, self.n_vertices), np.float32)
 
         def block(_, s):
-            rows = sh_basis_rows(d[s], self.order)                     # (K, n)
-            np.einsum("ckv,kv->cv", self._pca_coeffs[:, :, s], rows, out=out[:, s])
+            sh_dot_rows(self._pca_coeffs[:, :, s], d[s], self.order, out=out[:, s])
 
         map_blocks(block, vertex_blocks(self.n_vertices))
         return np.ascontiguousarray(out.T)
 
-    def colours(self, dirs: np.ndarray) -> np.ndarray:
-        """Premultiplied RGBA (V, C) float32 towards ``dirs`` (3,) or (V, 3) unit vectors."""
+    def _sh_per_vertex(self, d: np.ndarray, seen) -> np.ndarray:
+        """Colours (V, C) towards ``d`` (V, 3), only for the ``seen`` vertices (all without
+        it; the others are zero).
+
+        One block of vertices per core (:func:`vertex_blocks`): its basis (n, K), then a
+        row-wise dot with the coefficients; seen ones are gathered ``GATHER_BYTES`` at a
+        time, which stay in cache for the dot (the model's (V, C, K) layout keeps each
+        vertex's coefficients together: only the seen ones are read).
+        """
+        coeffs = self.model.coeffs
+        ids = None if seen is None else np.flatnonzero(seen)
+        n = self.n_vertices if ids is None else len(ids)
+        done = np.empty((n, self.channels), np.float32)
+        step = max(1, GATHER_BYTES // (coeffs[0].size * coeffs.itemsize))
+
+        def block(_, s):
+            rows = sh_basis_rows(d[s] if ids is None else d[ids[s]], self.order)
+            b = np.ascontiguousarray(rows.T)                                   # (n, K)
+            if ids is None:
+                np.einsum("vck,vk->vc", coeffs[s], b, out=done[s])
+                return
+            for a in range(s.start, s.stop, step):
+                z = min(a + step, s.stop)
+                np.einsum("vck,vk->vc", coeffs[ids[a:z]], b[a - s.start:z - s.start],
+                          out=done[a:z])
+
+        map_blocks(block, vertex_blocks(n))
+        return self._spread(done, ids)
+
+    def _interp_per_vertex(self, d: np.ndarray, seen) -> np.ndarray:
+        """Colours (V, C) towards ``d`` (V, 3) of the ``seen`` vertices (all without it; the
+        others are zero): each located on the direction grid, its three samples blended."""
+        m = self.model
+        ids = np.arange(self.n_vertices) if seen is None else np.flatnonzero(seen)
+        tri, w = m.grid.locate(d[ids])
+        done = np.einsum("vjc,vj->vc", m.samples[ids[:, None], m.grid.triangles[tri]],
+                         w.astype(np.float32))
+        return self._spread(done, None if seen is None else ids)
+
+    def _spread(self, done: np.ndarray, ids) -> np.ndarray:
+        """(V, C): the rows ``done`` of vertices ``ids`` (every vertex if None), zero elsewhere."""
+        if ids is None:
+            return done
+        out = np.zeros((self.n_vertices, self.channels), np.float32)
+        out[ids] = done
+        return out
+
+    def colours(self, dirs: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:
+        """Premultiplied RGBA (V, C) float32 towards ``dirs`` (3,) or (V, 3) unit vectors.
+
+        ``seen``: (V,) bool, the vertices whose colours are needed (:func:`facing_vertices`);
+        the others come back zero. It saves work where :attr:`culls` (per-vertex directions).
+        """
         d = np.asarray(dirs, dtype=np.float64)
         if d.shape != (3,) and d.shape != (self.n_vertices, 3):
             raise ValueError(f"dirs must be (3,) or ({self.n_vertices}, 3), got {d.shape}")
+        if seen is not None:
+            seen = np.asarray(seen, dtype=bool)
+            if seen.shape != (self.n_vertices,):
+                raise ValueError(f"seen must be ({self.n_vertices},), got {seen.shape}")
+        out = self._colours(d, seen)       # a new array each call, whichever the path
+        if seen is not None:
+            out[~seen] = 0.0                # where the path computed them anyway
+        return out
+
+    def _colours(self, d: np.ndarray, seen) -> np.ndarray:
         if self.kind == "sparse":
-            out = np.array(self._base.colours(d), np.float32)
+            out = self._base.colours(d, seen)
             out += self.model.correction(d)
             return out
         if d.ndim == 1:
@@ -372,10 +527,14 @@ class Recolourer:
             if self.kind == "interp":
                 return self._interp_one(d)
         elif self.kind == "sh":
-            return self._sh_per_vertex(d)
+            return self._sh_per_vertex(d, seen)
+        elif self.kind == "interp":
+            return self._interp_per_vertex(d, seen)
         elif self.kind == "pca":
-            return self._pca_per_vertex(d)
-        return np.asarray(self.model.evaluate(d), dtype=np.float32)
+            out = self._pca_per_vertex(d)
+            if out is not None:
+                return out
+        return np.array(self.model.evaluate(d), dtype=np.float32)     # owned: zeroed above
 
 
 class MixingRecolourer:
@@ -392,7 +551,8 @@ class MixingRecolourer:
         self.name = self.inner.name
         self.n_vertices = self.inner.n_vertices
         self.stored_values = self.inner.stored_values
-        self._last = None                        # (dirs, channels) of the last call
+        self.culls = self.inner.culls
+        self._last = None                  # (dirs, seen, channels) of the last call
         self.set_colours(colours)
 
     def set_colours(self, colours) -> None:
@@ -402,19 +562,25 @@ class MixingRecolourer:
         self.colours_now = tuple(map(tuple, np.asarray(colours, np.float64).tolist()))
         self.matrix = mix_matrix(colours)
 
-    def channels(self, dirs: np.ndarray) -> np.ndarray:
-        """(V, E + 1) element channels towards ``dirs``, kept for the same ``dirs`` again."""
+    def channels(self, dirs: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:
+        """(V, E + 1) element channels towards ``dirs`` (of the ``seen`` vertices, as
+        :meth:`Recolourer.colours`), kept for the same arguments again."""
         d = np.asarray(dirs, dtype=np.float64)
-        if self._last is not None and self._last[0].shape == d.shape and \
-                np.array_equal(self._last[0], d):
-            return self._last[1]
-        out = self.inner.colours(d)
-        self._last = (d.copy(), out)
+        if self._last is not None and _same(self._last[0], d) and _same(self._last[1], seen):
+            return self._last[2]
+        out = self.inner.colours(d, seen)
+        self._last = (d.copy(), None if seen is None else np.array(seen, bool), out)
         return out
 
-    def colours(self, dirs: np.ndarray) -> np.ndarray:
+    def colours(self, dirs: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:
         """Premultiplied RGBA (V, 4) float32 towards ``dirs`` (3,) or (V, 3)."""
-        return self.channels(dirs) @ self.matrix
+        return self.channels(dirs, seen) @ self.matrix
+
+
+def _same(a, b) -> bool:
+    if a is None or b is None:
+        return a is b
+    return a.shape == np.shape(b) and np.array_equal(a, b)
 
 
 def rgba(colours: np.ndarray) -> np.ndarray:

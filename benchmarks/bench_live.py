@@ -3,8 +3,11 @@
 Prints one JSON line (last line of stdout). Each recolour = directions for the view (per-vertex
 ones included) + model evaluation + ``foreach_set`` into ``pvrt_color`` + ``mesh.update()``.
 Models are random but shaped like fitted ones (speed does not depend on the values):
-SH 49 / 400 coefficients, clustered PCA ``pca49x16`` over 400 SH coefficients (the
-``modes.py`` default), interpolated over 4096 directions (the bake's count). Also the native
+SH 49 / 400 / 1,600 coefficients, clustered PCA ``pca49x16`` over 400 SH coefficients (the
+``modes.py`` default) and ``pca256x14sh1600`` (a 1.2 KB budget's choice on Neghip),
+interpolated over 4096 directions (the bake's count). Per-vertex (perspective) recolours go
+through ``live.recolour_eye`` as the preview does: only the vertices that face the camera where
+the model's path saves work on the others (``seen_share``). Also the native
 Geometry Nodes path: seconds per re-evaluation after the scene camera moved, per SH order.
 
     make bench-live          (or: .venv/bin/python benchmarks/bench_live.py [--quick])
@@ -83,21 +86,29 @@ def bench_recolours(obj, cam, seconds, rng, V):
     one = recolour.normalize(m[:3, 2])
     pos = live.world_positions(obj)
 
+    eye = m[:3, 3]
+    dirs = recolour.camera_directions(m, pos, True)
+
     def run(name, model, per_vertex=False):
         live.attach_model(obj, model, store_attributes=False)
         r = live.recolourer(obj, model.name)
-
-        def step():
-            d = recolour.camera_directions(m, pos, True) if per_vertex else one
-            live.write_colours(obj, r.colours(d))
+        # evaluate, write and update; for a perspective view as the live preview does it:
+        # directions, the vertices that face the eye (where that saves work) and the merge
+        step = (lambda: live.recolour_eye(obj, eye, model.name)) if per_vertex else \
+            (lambda: live.write_colours(obj, r.colours(one)))
         sec, n = timed(step, seconds)
-        ev, _ = timed(lambda: r.colours(recolour.camera_directions(m, pos, True)
-                                        if per_vertex else one), seconds / 2)
+        seen = live.facing_vertices(obj, eye) if per_vertex and r.culls else None
+        ev, _ = timed(lambda: r.colours(dirs, seen) if per_vertex else r.colours(one),
+                      seconds / 2)
         out[name] = {"recolours_per_s": round(1.0 / sec, 1), "ms": round(1e3 * sec, 3),
                      "evaluate_ms": round(1e3 * ev, 3), "runs": n}
-        # the fast path equals the model's own evaluate
-        d = recolour.camera_directions(m, pos, True) if per_vertex else one
-        out[name]["max_abs_diff_vs_evaluate"] = float(np.abs(r.colours(d) - model.evaluate(d)).max())
+        if per_vertex:
+            out[name]["seen_share"] = 1.0 if seen is None else round(float(seen.mean()), 3)
+        # the fast path equals the model's own evaluate (on the vertices it recolours)
+        d = dirs if per_vertex else one
+        keep = slice(None) if seen is None else seen
+        out[name]["max_abs_diff_vs_evaluate"] = float(
+            np.abs(r.colours(d, seen)[keep] - model.evaluate(d)[keep]).max())
         live._recolourers.clear()
         del live.models_of(obj)[model.name]
 
@@ -108,13 +119,18 @@ def bench_recolours(obj, cam, seconds, rng, V):
     run("sh400_one_direction", sh400)
     run("sh400_per_vertex", sh400, per_vertex=True)
     del sh400
-    Q, M, K = 16, 49, 400
-    pca = PCAModel(rng.standard_normal((V, M), dtype=np.float32), rng.integers(0, Q, V),
-                   rng.standard_normal((Q, 4, K), dtype=np.float32),
-                   rng.standard_normal((Q, M, 4, K), dtype=np.float32))
-    run("pca49x16_one_direction", pca)
-    run("pca49x16_per_vertex", pca, per_vertex=True)
-    del pca
+    sh1600 = SHModel(rng.standard_normal((V, 4, 1600), dtype=np.float32))
+    run("sh1600_per_vertex", sh1600, per_vertex=True)
+    del sh1600
+    for M, Q, K in ((49, 16, 400), (256, 14, 1600)):     # the modes.py default, a 1.2 KB one
+        pca = PCAModel(rng.standard_normal((V, M), dtype=np.float32), rng.integers(0, Q, V),
+                       rng.standard_normal((Q, 4, K), dtype=np.float32),
+                       rng.standard_normal((Q, M, 4, K), dtype=np.float32))
+        name = f"pca{M}x{Q}" + ("" if K == 400 else f"sh{K}")
+        if K == 400:
+            run(f"{name}_one_direction", pca)
+        run(f"{name}_per_vertex", pca, per_vertex=True)
+        del pca
     D = 4096
     interp = InterpModel(rng.random((V, D, 4), dtype=np.float32), fibonacci_sphere(D))
     run("interp4096_one_direction", interp)

@@ -83,7 +83,7 @@ def test_small_recolours_run_blas_on_one_thread(monkeypatch):
     seen = []
     colours = recolour.Recolourer.colours
     monkeypatch.setattr(recolour.Recolourer, "colours",
-                        lambda self, d: seen.append(blas_threads()) or colours(self, d))
+                        lambda self, d, *a: seen.append(blas_threads()) or colours(self, d, *a))
     before = blas_threads()
     live.recolour_direction(obj, recolour.normalize([0.2, -0.7, 0.4]))
     assert seen[-1] and all(n == 1 for n in seen[-1])
@@ -146,6 +146,134 @@ def test_fast_paths_match_model_evaluate(monkeypatch, copy_limit):
         assert r.colours(one).dtype == np.float32 and r.colours(one).shape == (v, 4)
 
 
+# an octahedron wound counter-clockwise seen from outside
+_OCTA_POINTS = np.array([[1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
+                        np.float64)
+_OCTA = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4],
+                  [1, 0, 5], [2, 1, 5], [3, 2, 5], [0, 3, 5]])
+
+
+def test_open_edge_share_finds_holes_and_flipped_faces():
+    assert recolour.open_edge_share(_OCTA) == 0.0
+    assert recolour.open_edge_share(_OCTA[1:]) == pytest.approx(3 / 21)   # one face missing
+    flipped = _OCTA.copy()
+    flipped[0] = flipped[0][::-1]
+    assert recolour.open_edge_share(flipped) == pytest.approx(6 / 24)     # it and 3 neighbours
+    assert recolour.open_edge_share(np.zeros((0, 3), int)) == 1.0
+
+
+def test_facing_vertices_are_those_of_the_triangles_facing_the_eye():
+    normals, corners = recolour.triangle_planes(_OCTA, _OCTA_POINTS)
+    np.testing.assert_allclose(np.sign(np.einsum("ti,ti->t", normals, corners)), 1.0)  # outward
+    above = recolour.facing_vertices(_OCTA, normals, corners, [0.1, 0.2, 10.0], 6)
+    assert above.tolist() == [True] * 5 + [False]          # all but the bottom vertex
+    # just outside one face, only its plane has the eye in front
+    near = recolour.facing_vertices(_OCTA, normals, corners, [0.4, 0.4, 0.4], 6)
+    assert near.tolist() == [True, True, False, False, True, False]
+    mirrored = recolour.facing_vertices(_OCTA, *recolour.triangle_planes(
+        _OCTA, _OCTA_POINTS, mirrored=True), [0.1, 0.2, 10.0], 6)
+    assert mirrored.tolist() == [True] * 4 + [False, True]
+
+
+def test_sh_dot_rows_equals_the_basis_product():
+    rng = np.random.default_rng(5)
+    for L in (0, 3, 12):
+        v, K = 37, (L + 1) ** 2
+        d = recolour.normalize(rng.standard_normal((v, 3)))
+        coeffs = rng.standard_normal((3, K, 2 * v)).astype(np.float32)[:, :, ::2]  # a view
+        want = np.einsum("ckv,kv->cv", coeffs, recolour.sh_basis_rows(d, L))
+        out = np.full((3, 2 * v), 7.0, np.float32)
+        got = recolour.sh_dot_rows(coeffs, d, L, out=out[:, 1::2])
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+        assert np.all(out[:, ::2] == 7.0)                          # only its view written
+
+
+def _front_vertices(obj, eye):
+    """Vertices of the polygons Blender itself finds facing ``eye`` (its own normals)."""
+    mesh = obj.data
+    m = np.array(obj.matrix_world)
+    seen = np.zeros(len(mesh.vertices), bool)
+    for p in mesh.polygons:
+        centre = m[:3, :3] @ np.array(p.center) + m[:3, 3]
+        normal = np.linalg.inv(m[:3, :3]).T @ np.array(p.normal)
+        if normal @ (eye - centre) > 0:
+            seen[list(p.vertices)] = True
+    return seen
+
+
+def test_perspective_recolour_skips_the_vertices_no_front_face_has(tmp_path):
+    obj = _surface(subdivisions=2)
+    v = len(obj.data.vertices)
+    model = _sh_model(v, recolour.CULL_MIN_COEFFICIENTS, seed=2)
+    model.coeffs[:, :, 1:] *= 0.1
+    live.attach_model(obj, model)
+    assert live.set_model(obj, model.name)
+    assert obj.modifiers.get(live.MODIFIER) is None            # renders the Python colours
+    assert live.recolourer(obj).culls
+    cam = _camera(location=(0.5, -3.5, 0.8), rotation=(1.35, 0.0, 0.05))
+    eye = np.array(cam.matrix_world.translation)
+    seen = _front_vertices(obj, eye)
+    assert 0.3 * v < seen.sum() < 0.8 * v
+    live.write_colours(obj, np.tile([1.0, 0.0, 1.0, 1.0], (v, 1)).astype(np.float32))
+    live.recolour_camera(obj, cam)
+    got = live.read_colours(obj)
+    dirs = recolour.normalize(eye - _world_positions(obj))
+    np.testing.assert_allclose(got[seen], model.evaluate(dirs)[seen], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(got[~seen], np.tile([1.0, 0.0, 1.0, 1.0], ((~seen).sum(), 1)))
+    # the kept colours of the vertices it skipped show nowhere in a render
+    culled = _render(tmp_path, "culled")
+    live.write_colours(obj, model.evaluate(dirs))
+    full = _render(tmp_path, "full")
+    assert (full[..., 3] > 0.3).sum() > 100
+    np.testing.assert_allclose(culled, full, atol=1e-6)
+
+
+def test_perspective_recolour_of_an_open_mesh_colours_every_vertex():
+    obj = _surface(subdivisions=2)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="DESELECT")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    obj.data.polygons[0].select = True
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.delete(type="ONLY_FACE")
+    bpy.ops.object.mode_set(mode="OBJECT")
+    v = len(obj.data.vertices)
+    model = _sh_model(v, recolour.CULL_MIN_COEFFICIENTS, seed=3)
+    live.attach_model(obj, model)
+    assert live.set_model(obj, model.name)
+    cam = _camera(location=(0.5, -3.5, 0.8), rotation=(1.35, 0.0, 0.05))
+    eye = np.array(cam.matrix_world.translation)
+    assert live.facing_vertices(obj, eye) is None
+    live.recolour_camera(obj, cam)
+    dirs = recolour.normalize(eye - _world_positions(obj))
+    np.testing.assert_allclose(live.read_colours(obj), model.evaluate(dirs), rtol=1e-5, atol=1e-5)
+
+
+def test_recolourers_zero_what_is_not_seen_and_key_their_cache_on_it():
+    from pvrt.addon.element_colours import mix_matrix
+    from pvrt.addon.interp import InterpModel
+    from pvrt.addon.directions import fibonacci_sphere
+    rng = np.random.default_rng(6)
+    v = 50
+    dirs = recolour.normalize(rng.standard_normal((v, 3)))
+    seen = rng.random(v) < 0.5
+    models = [_sh_model(v, 400, seed=4), _sh_model(v, 16, seed=4),
+              InterpModel(rng.random((v, 64, 4), dtype=np.float32), fibonacci_sphere(64))]
+    for model in models:
+        r = recolour.Recolourer(model)
+        got = r.colours(dirs, seen)
+        np.testing.assert_allclose(got[seen], model.evaluate(dirs)[seen], rtol=1e-4, atol=1e-4)
+        assert np.all(got[~seen] == 0.0)
+        assert r.culls == (model.kind == "interp" or model.coeffs.shape[2] >= 400)
+        np.testing.assert_allclose(r.colours(dirs), model.evaluate(dirs), rtol=1e-4, atol=1e-4)
+    mixing = recolour.MixingRecolourer(models[0], [[0.2, 0.4, 0.6], [1.0, 0.5, 0.0], [0, 0, 1]])
+    part = mixing.colours(dirs, seen)
+    whole = mixing.colours(dirs)
+    np.testing.assert_allclose(whole, models[0].evaluate(dirs) @ mix_matrix(
+        mixing.colours_now), rtol=1e-4, atol=1e-4)
+    assert np.all(part[~seen] == 0.0) and np.abs(whole[~seen]).max() > 0
+
+
 def test_per_vertex_paths_run_in_blocks_on_threads(monkeypatch):
     import threading
     from pvrt.addon.pca import PCAModel
@@ -161,9 +289,9 @@ def test_per_vertex_paths_run_in_blocks_on_threads(monkeypatch):
     pca = PCAModel(rng.standard_normal((v, 3)), rng.integers(0, 4, v),
                    rng.standard_normal((4, 4, K)), rng.standard_normal((4, 3, 4, K)))
     threads = []
-    rows = recolour.sh_basis_rows
-    monkeypatch.setattr(recolour, "sh_basis_rows",
-                        lambda d, L: threads.append(threading.current_thread().name) or rows(d, L))
+    bands = recolour._sh_bands                       # the basis of both per-vertex paths
+    monkeypatch.setattr(recolour, "_sh_bands", lambda d, L, out=None: threads.append(
+        threading.current_thread().name) or bands(d, L, out))
     for model in (shm, pca):
         threads.clear()
         got = recolour.Recolourer(model).colours(dirs)
