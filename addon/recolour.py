@@ -21,8 +21,9 @@ less time:
 - Interpolated, one direction: the containing triangle and weights are found once; each
   vertex is a weighted sum of three stored samples.
 - PCA, per-vertex directions: per-vertex SH coefficients are rebuilt from the clusters once
-  (cached, ``V*C*K`` floats, laid out (C, K, V)), then dotted with the basis one band at a
-  time (:func:`sh_dot_rows`, no (K, V) basis in memory).
+  (cached up to ``PCA_CACHE_LIMIT`` bytes, ``V*C*K`` floats laid out (C, K, V) with the
+  vertices in cluster order, one matrix product a cluster), then dotted with the basis one
+  band at a time (:func:`sh_dot_rows`, no (K, V) basis in memory).
 - Both per-vertex paths run one block of vertices per core on a thread pool
   (:func:`vertex_blocks`; numpy releases the GIL): on Neghip's 16,650 vertices and 2 cores,
   ``pca256x16sh900`` takes 26-30 ms against 47-53 ms in one thread, SH 400 13 against 37 ms.
@@ -49,6 +50,10 @@ from . import sh
 
 #: Largest transposed coefficient copy (bytes) the SH fast path keeps for one direction.
 TRANSPOSED_COPY_LIMIT = 512 * 2 ** 20
+#: Largest cache of rebuilt coefficients (bytes) the clustered PCA's per-vertex path keeps:
+#: the refined Neghip mesh's ``pca256x60sh1600`` (70,165 vertices) needs 1.8 GB, and
+#: without it each perspective recolour calls ``model.evaluate`` (README, 2026-12-18).
+PCA_CACHE_LIMIT = 2 * 2 ** 30
 
 
 def normalize(v: np.ndarray) -> np.ndarray:
@@ -293,6 +298,10 @@ CULL_MIN_COEFFICIENTS = 400
 #: (they stay in cache for their dot with the basis).
 GATHER_BYTES = 2 ** 20
 
+#: Bytes of rebuilt coefficients the clustered PCA's cache (:meth:`Recolourer._pca_cache`)
+#: computes in one matrix product (the product's temporary).
+CACHE_PRODUCT_BYTES = 16 * 2 ** 20
+
 #: Fewest vertices in a block of the per-vertex (perspective) paths, which run one block per
 #: core (numpy releases the GIL in its loops): below it numpy's per-call cost (the basis
 #: recurrence makes about 500 calls at SH 900) outweighs a block's work.
@@ -420,34 +429,49 @@ class Recolourer:
         return out
 
     # --------------------------------------------------------------- per-vertex directions
-    def _pca_per_vertex(self, d: np.ndarray) -> np.ndarray | None:
-        """Per-vertex SH coefficients rebuilt once from the clusters, laid out (C, K, V) so
-        that each vertex block (:func:`vertex_blocks`) meets its basis rows (K, n) without
-        transposing either (None above ``TRANSPOSED_COPY_LIMIT`` bytes).
+    def _pca_cache(self) -> np.ndarray | None:
+        """Per-vertex SH coefficients rebuilt once from the clusters, (C, K, V) float32 with
+        the vertices in cluster order (``_order``), so that each cluster is one matrix
+        product into its own columns and each vertex block (:func:`vertex_blocks`) meets its
+        basis rows (K, n) without transposing either; None above ``PCA_CACHE_LIMIT`` bytes.
 
-        Every vertex: gathering the seen vertices' columns of this layout reads as many
-        cache lines as all of them, and the vertex-major layout of :meth:`_sh_per_vertex` needs
-        the basis transposed, which costs more than the product (SH 1,600 on Neghip: 7.9
-        against 20 recolours a second)."""
+        Every vertex, seen or not: gathering the seen vertices' columns of this layout reads
+        as many cache lines as all of them (README: in cluster order 84 % of the 16-vertex
+        runs hold a seen vertex on Neghip), and the vertex-major layout of
+        :meth:`_sh_per_vertex` needs the basis transposed, which costs more than the product
+        (SH 1,600 on Neghip: 7.9 against 20 recolours a second)."""
         if self._pca_coeffs is None:
             m = self.model
-            v, c, k = len(m.weights), m.means.shape[1], m.means.shape[2]
-            if v * c * k * 4 > TRANSPOSED_COPY_LIMIT:
+            q_count, n_weights, c, k = m.bases.shape
+            v = self.n_vertices
+            if v * c * k * 4 > PCA_CACHE_LIMIT:
                 return None
-            x = np.empty((c, k, v), np.float32)
-            for q in range(len(m.means)):
-                idx = m.members[q]
-                if len(idx):
-                    x[:, :, idx] = (m.means[q] + np.einsum(
-                        "nm,mck->nck", m.weights[idx], m.bases[q])).transpose(1, 2, 0)
-            self._pca_coeffs = x
+            x = np.empty((c * k, v), np.float32)
+            step = max(1, CACHE_PRODUCT_BYTES // (c * k * 4))
+            for q in range(q_count):
+                basis_t = m.bases[q].reshape(n_weights, c * k).T
+                for a in range(self._bounds[q], self._bounds[q + 1], step):
+                    b = min(a + step, self._bounds[q + 1])
+                    x[:, a:b] = basis_t @ self._weights_sorted[a:b].T
+                    x[:, a:b] += m.means[q].reshape(c * k, 1)
+            self._pca_coeffs = x.reshape(c, k, v)
+        return self._pca_coeffs
+
+    def _pca_per_vertex(self, d: np.ndarray) -> np.ndarray | None:
+        """Colours (V, C) towards ``d`` (V, 3) from :meth:`_pca_cache` (None without it)."""
+        x = self._pca_cache()
+        if x is None:
+            return None
+        d_sorted = d[self._order]
         out = np.empty((self.channels, self.n_vertices), np.float32)
 
         def block(_, s):
-            sh_dot_rows(self._pca_coeffs[:, :, s], d[s], self.order, out=out[:, s])
+            sh_dot_rows(x[:, :, s], d_sorted[s], self.order, out=out[:, s])
 
         map_blocks(block, vertex_blocks(self.n_vertices))
-        return np.ascontiguousarray(out.T)
+        colours = np.empty((self.n_vertices, self.channels), np.float32)
+        colours[self._order] = out.T
+        return colours
 
     def _sh_per_vertex(self, d: np.ndarray, seen) -> np.ndarray:
         """Colours (V, C) towards ``d`` (V, 3), only for the ``seen`` vertices (all without

@@ -124,10 +124,14 @@ def test_view_matrix_directions():
     np.testing.assert_allclose(d[1], np.array([-1.0, 0, 5]) / np.sqrt(26))
 
 
-@pytest.mark.parametrize("copy_limit", [recolour.TRANSPOSED_COPY_LIMIT, 0])
-def test_fast_paths_match_model_evaluate(monkeypatch, copy_limit):
-    # copy_limit 0: the paths for models too large for a transposed or rebuilt copy
-    monkeypatch.setattr(recolour, "TRANSPOSED_COPY_LIMIT", copy_limit)
+@pytest.mark.parametrize("case", ["default", "small steps", "too large"])
+def test_fast_paths_match_model_evaluate(monkeypatch, case):
+    if case == "small steps":       # gathers and cache products a few vertices at a time
+        monkeypatch.setattr(recolour, "GATHER_BYTES", 1024)
+        monkeypatch.setattr(recolour, "CACHE_PRODUCT_BYTES", 16 * 1024)
+    if case == "too large":         # models too large for a transposed or rebuilt copy
+        monkeypatch.setattr(recolour, "TRANSPOSED_COPY_LIMIT", 0)
+        monkeypatch.setattr(recolour, "PCA_CACHE_LIMIT", 0)
     from pvrt.addon.interp import InterpModel
     from pvrt.addon.pca import PCAModel
     from pvrt.addon.directions import fibonacci_sphere
