@@ -65,13 +65,13 @@ BACKOFF = 1.5
 _models: dict[int, dict[str, object]] = {}       # obj.session_uid -> {name: model}
 _recolourers: dict[tuple[int, str], recolour.Recolourer] = {}
 _positions: dict[int, tuple[tuple, np.ndarray]] = {}  # uid -> (matrix key, (V, 3))
-_triangles: dict[int, tuple] = {}   # uid -> (mesh counts, triangles, closed, positions, planes)
+_triangles: dict[int, tuple] = {}   # uid -> (topology, triangles, closed, positions, planes)
 _watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0}
 _stats: dict[int, dict] = {}                      # uid -> {"times": deque, "ms": float}
 _blas = {}                                        # "libs": threadpoolctl's BLAS controllers
 _editable: dict[int, dict[str, element_colours.EditableModel]] = {}   # uid -> {name: model}
 _mixed: dict[tuple[int, str], tuple] = {}         # (uid, name) -> colours its model was mixed with
-_last_dirs: dict[int, np.ndarray] = {}            # uid -> directions of the last recolour
+_last_dirs: dict[int, tuple] = {}                 # uid -> (dirs, seen) of the last recolour
 _valid_colours: dict[int, tuple] = {}             # uid -> ramp colours last matching its bake
 
 
@@ -284,6 +284,8 @@ def recolourer(obj, name: str | None = None):
     key = (_uid(obj), name)
     if key not in _recolourers:
         load(obj, name)
+        for other in [k for k in _recolourers if k[0] == key[0]]:
+            del _recolourers[other]     # one per object: a PCA's cache may hold GBs
         editable = editable_model(obj, name)
         _recolourers[key] = recolour.Recolourer(get_model(obj, name)) if editable is None \
             else recolour.MixingRecolourer(editable.model, display_colours(obj, editable))
@@ -391,13 +393,16 @@ def _one_thread(libs):
 def _triangle_planes(obj):
     """``(triangles, (normals, corners))`` of ``obj``'s mesh in world space; the planes are
     None when the mesh is not closed (:data:`recolour.MAX_OPEN_EDGE_SHARE`). The triangles
-    and whether they close are kept while the mesh's counts stay, the planes while
-    :func:`world_positions` does."""
+    and whether they close are kept while the mesh and its faces' corners stay (a flip or
+    an edge rotation changes them), the planes while :func:`world_positions` does."""
     pos = world_positions(obj)
     mesh = obj.data
-    counts = (len(mesh.vertices), len(mesh.polygons), len(mesh.loops))
+    corners = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("vertex_index", corners)
+    topology = (mesh.session_uid, len(mesh.vertices), len(mesh.polygons), corners)
     cached = _triangles.get(_uid(obj))
-    if cached is not None and cached[0] == counts:
+    if cached is not None and cached[0][:3] == topology[:3] and \
+            np.array_equal(cached[0][3], corners):
         if cached[3] is pos:                             # positions unchanged since
             return cached[1], cached[4]
         tri, closed = cached[1], cached[2]
@@ -409,7 +414,7 @@ def _triangle_planes(obj):
         closed = recolour.open_edge_share(tri) <= recolour.MAX_OPEN_EDGE_SHARE
     mirrored = np.linalg.det(np.array(obj.matrix_world)[:3, :3]) < 0
     planes = recolour.triangle_planes(tri, pos, mirrored) if closed else None
-    _triangles[_uid(obj)] = (counts, tri, closed, pos, planes)
+    _triangles[_uid(obj)] = (topology, tri, closed, pos, planes)
     return tri, planes
 
 
@@ -437,7 +442,7 @@ def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
     if seen is not None:
         colour_attribute(obj.data)                  # made right first, to read it back
         shown = read_colours(obj)
-        shown[seen] = colours[seen]
+        shown[seen] = recolour.rgba(colours[seen])
         colours = shown
     write_colours(obj, colours, update)
     _last_dirs[_uid(obj)] = (dirs, seen)
@@ -447,9 +452,13 @@ def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
 
 def recolour_eye(obj, eye, name: str | None = None) -> np.ndarray:
     """Recolour ``obj`` for a perspective view from ``eye`` (world space): per-vertex
-    directions, only the vertices that face it where that saves work."""
-    dirs = recolour.normalize(np.asarray(eye, np.float64)[None, :] - world_positions(obj))
-    seen = facing_vertices(obj, eye) if recolourer(obj, name).culls else None
+    directions, only the vertices that face it where that saves work and the eye is outside
+    the surface's bounds (from inside, back faces show)."""
+    eye = np.asarray(eye, np.float64)
+    pos = world_positions(obj)
+    dirs = recolour.normalize(eye[None, :] - pos)
+    outside = bool(np.any(eye < pos.min(0)) or np.any(eye > pos.max(0)))
+    seen = facing_vertices(obj, eye) if outside and recolourer(obj, name).culls else None
     return recolour_direction(obj, dirs, name, seen=seen)
 
 

@@ -232,6 +232,61 @@ def test_perspective_recolour_skips_the_vertices_no_front_face_has(tmp_path):
     np.testing.assert_allclose(culled, full, atol=1e-6)
 
 
+def test_perspective_culling_follows_flipped_faces_an_eye_inside_and_rgb_models():
+    obj = _surface(subdivisions=2)
+    v = len(obj.data.vertices)
+    magenta = np.tile([1.0, 0.0, 1.0, 1.0], (v, 1)).astype(np.float32)
+    rgb = SHModel(_sh_model(v, recolour.CULL_MIN_COEFFICIENTS, seed=5).coeffs[:, :3])
+    live.attach_model(obj, rgb)
+    assert live.set_model(obj, rgb.name) and live.recolourer(obj).culls
+    cam = _camera(location=(0.5, -3.5, 0.8), rotation=(1.35, 0.0, 0.05))
+    eye = np.array(cam.matrix_world.translation)
+
+    def recoloured():
+        live.write_colours(obj, magenta)
+        live.recolour_camera(obj, cam)
+        return live.read_colours(obj), recolour.normalize(eye - _world_positions(obj))
+
+    got, dirs = recoloured()                      # three channels merged into RGBA
+    seen = _front_vertices(obj, eye)
+    assert 0.3 * v < seen.sum() < 0.8 * v
+    np.testing.assert_allclose(got[seen], recolour.rgba(rgb.evaluate(dirs)[seen]), atol=1e-5)
+    assert np.all(got[~seen] == magenta[~seen])
+    bpy.ops.object.mode_set(mode="EDIT")          # same counts, the other winding
+    bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.mesh.flip_normals()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    got, dirs = recoloured()
+    flipped = _front_vertices(obj, eye)
+    assert not np.array_equal(flipped, seen)
+    np.testing.assert_allclose(got[flipped], recolour.rgba(rgb.evaluate(dirs)[flipped]),
+                               atol=1e-5)
+    assert np.all(got[~flipped] == magenta[~flipped])
+    bpy.ops.object.mode_set(mode="EDIT")          # outward again: from inside none faces
+    bpy.ops.mesh.flip_normals()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    cam.location = np.array(obj.location) + 0.05  # inside: every vertex may show
+    bpy.context.view_layer.update()
+    eye = np.array(cam.matrix_world.translation)
+    got, dirs = recoloured()
+    np.testing.assert_allclose(got, recolour.rgba(rgb.evaluate(dirs)), atol=1e-5)
+
+
+def test_masked_per_vertex_gathers_split_over_blocks_and_steps(monkeypatch):
+    monkeypatch.setattr(recolour, "MIN_BLOCK_VERTICES", 64)
+    monkeypatch.setattr(recolour.os, "cpu_count", lambda: 3)
+    monkeypatch.setattr(recolour, "GATHER_BYTES", 4096)     # 7 vertices a gather at K = 36
+    rng = np.random.default_rng(8)
+    v = 600
+    model = _sh_model(v, 36, seed=8)
+    dirs = recolour.normalize(rng.standard_normal((v, 3)))
+    seen = rng.random(v) < 0.5
+    assert len(recolour.vertex_blocks(int(seen.sum()))) == 3
+    got = recolour.Recolourer(model).colours(dirs, seen)
+    np.testing.assert_allclose(got[seen], model.evaluate(dirs)[seen], rtol=1e-4, atol=1e-4)
+    assert np.all(got[~seen] == 0.0)
+
+
 def test_perspective_recolour_of_an_open_mesh_colours_every_vertex():
     obj = _surface(subdivisions=2)
     bpy.ops.object.mode_set(mode="EDIT")
