@@ -390,6 +390,19 @@ def _one_thread(libs):
             lib.set_num_threads(n)
 
 
+def _corner_vertices(mesh) -> np.ndarray:
+    """(loops,) int32: the vertex of each face corner, from the mesh's own ``.corner_vert``
+    attribute where it has one (0.02 ms on Neghip's 99,900 corners, against 6.6 ms through
+    ``mesh.loops``)."""
+    out = np.empty(len(mesh.loops), np.int32)
+    attr = mesh.attributes.get(".corner_vert")
+    if attr is not None and attr.domain == "CORNER" and attr.data_type == "INT":
+        attr.data.foreach_get("value", out)
+    else:
+        mesh.loops.foreach_get("vertex_index", out)
+    return out
+
+
 def _triangle_planes(obj):
     """``(triangles, (normals, corners))`` of ``obj``'s mesh in world space; the planes are
     None when the mesh is not closed (:data:`recolour.MAX_OPEN_EDGE_SHARE`). The triangles
@@ -397,8 +410,7 @@ def _triangle_planes(obj):
     an edge rotation changes them), the planes while :func:`world_positions` does."""
     pos = world_positions(obj)
     mesh = obj.data
-    corners = np.empty(len(mesh.loops), np.int32)
-    mesh.loops.foreach_get("vertex_index", corners)
+    corners = _corner_vertices(mesh)
     topology = (mesh.session_uid, len(mesh.vertices), len(mesh.polygons), corners)
     cached = _triangles.get(_uid(obj))
     if cached is not None and cached[0][:3] == topology[:3] and \

@@ -258,6 +258,8 @@ def test_perspective_culling_follows_flipped_faces_an_eye_inside_and_rgb_models(
     bpy.ops.object.mode_set(mode="OBJECT")
     got, dirs = recoloured()
     flipped = _front_vertices(obj, eye)
+    np.testing.assert_array_equal(live._corner_vertices(obj.data),
+                                  [loop.vertex_index for loop in obj.data.loops])
     assert not np.array_equal(flipped, seen)
     np.testing.assert_allclose(got[flipped], recolour.rgba(rgb.evaluate(dirs)[flipped]),
                                atol=1e-5)
