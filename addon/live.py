@@ -404,10 +404,11 @@ def _corner_vertices(mesh) -> np.ndarray:
 
 
 def _triangle_planes(obj):
-    """``(triangles, (normals, corners))`` of ``obj``'s mesh in world space; the planes are
-    None when the mesh is not closed (:data:`recolour.MAX_OPEN_EDGE_SHARE`). The triangles
-    and whether they close are kept while the mesh and its faces' corners stay (a flip or
-    an edge rotation changes them), the planes while :func:`world_positions` does."""
+    """``(triangles, (normals, corners, bounds))`` of ``obj``'s mesh in world space, with
+    ``bounds`` the (2, 3) corners of its vertices' box; the planes are None when the mesh is
+    not closed (:data:`recolour.MAX_OPEN_EDGE_SHARE`). The triangles and whether they close
+    are kept while the mesh and its faces' corners stay (a flip or an edge rotation changes
+    them), the planes while :func:`world_positions` does."""
     pos = world_positions(obj)
     mesh = obj.data
     corners = _corner_vertices(mesh)
@@ -425,19 +426,22 @@ def _triangle_planes(obj):
         tri = tri.reshape(-1, 3)
         closed = recolour.open_edge_share(tri) <= recolour.MAX_OPEN_EDGE_SHARE
     mirrored = np.linalg.det(np.array(obj.matrix_world)[:3, :3]) < 0
-    planes = recolour.triangle_planes(tri, pos, mirrored) if closed else None
+    planes = (*recolour.triangle_planes(tri, pos, mirrored), np.stack([pos.min(0), pos.max(0)])
+              ) if closed else None
     _triangles[_uid(obj)] = (topology, tri, closed, pos, planes)
     return tri, planes
 
 
 def facing_vertices(obj, eye) -> np.ndarray | None:
     """(V,) bool: the vertices of ``obj``'s triangles that face ``eye`` (world space), the
-    only ones a perspective view of its closed surface shows (:func:`recolour.facing_vertices`);
-    None (every vertex) when the mesh is not closed."""
+    only ones a perspective view of its closed surface from outside shows
+    (:func:`recolour.facing_vertices`); None (every vertex) when the mesh is not closed or
+    ``eye`` is inside its bounds (from inside, back faces show)."""
     tri, planes = _triangle_planes(obj)
-    if planes is None:
+    eye = np.asarray(eye, np.float64)
+    if planes is None or np.all((planes[2][0] <= eye) & (eye <= planes[2][1])):
         return None
-    return recolour.facing_vertices(tri, *planes, eye, len(obj.data.vertices))
+    return recolour.facing_vertices(tri, planes[0], planes[1], eye, len(obj.data.vertices))
 
 
 def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
@@ -464,13 +468,10 @@ def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
 
 def recolour_eye(obj, eye, name: str | None = None) -> np.ndarray:
     """Recolour ``obj`` for a perspective view from ``eye`` (world space): per-vertex
-    directions, only the vertices that face it where that saves work and the eye is outside
-    the surface's bounds (from inside, back faces show)."""
-    eye = np.asarray(eye, np.float64)
-    pos = world_positions(obj)
-    dirs = recolour.normalize(eye[None, :] - pos)
-    outside = bool(np.any(eye < pos.min(0)) or np.any(eye > pos.max(0)))
-    seen = facing_vertices(obj, eye) if outside and recolourer(obj, name).culls else None
+    directions, only the vertices that face it (:func:`facing_vertices`) where that saves
+    work."""
+    dirs = recolour.normalize(np.asarray(eye, np.float64)[None, :] - world_positions(obj))
+    seen = facing_vertices(obj, eye) if recolourer(obj, name).culls else None
     return recolour_direction(obj, dirs, name, seen=seen)
 
 
