@@ -475,7 +475,7 @@ class Recolourer:
 
     def _sh_per_vertex(self, d: np.ndarray, seen) -> np.ndarray:
         """Colours (V, C) towards ``d`` (V, 3), only for the ``seen`` vertices (all without
-        it; the others are zero).
+        it; the others unset, :meth:`_spread`).
 
         One block of vertices per core (:func:`vertex_blocks`): its basis (n, K), then a
         row-wise dot with the coefficients; seen ones are gathered ``GATHER_BYTES`` at a
@@ -504,7 +504,7 @@ class Recolourer:
 
     def _interp_per_vertex(self, d: np.ndarray, seen) -> np.ndarray:
         """Colours (V, C) towards ``d`` (V, 3) of the ``seen`` vertices (all without it; the
-        others are zero): each located on the direction grid, its three samples blended."""
+        others unset, :meth:`_spread`): each located on the direction grid, its three samples blended."""
         m = self.model
         ids = np.arange(self.n_vertices) if seen is None else np.flatnonzero(seen)
         tri, w = m.grid.locate(d[ids])
@@ -513,10 +513,11 @@ class Recolourer:
         return self._spread(done, None if seen is None else ids)
 
     def _spread(self, done: np.ndarray, ids) -> np.ndarray:
-        """(V, C): the rows ``done`` of vertices ``ids`` (every vertex if None), zero elsewhere."""
+        """(V, C): the rows ``done`` of vertices ``ids`` (every vertex if None); the other rows
+        are left unset, for :meth:`colours` zeroes every row outside ``seen`` once."""
         if ids is None:
             return done
-        out = np.zeros((self.n_vertices, self.channels), np.float32)
+        out = np.empty((self.n_vertices, self.channels), np.float32)
         out[ids] = done
         return out
 
@@ -535,7 +536,7 @@ class Recolourer:
                 raise ValueError(f"seen must be ({self.n_vertices},), got {seen.shape}")
         out = self._colours(d, seen)       # a new array each call, whichever the path
         if seen is not None:
-            out[~seen] = 0.0                # where the path computed them anyway
+            out[~seen] = 0.0                # unset, or computed anyway by the path
         return out
 
     def _colours(self, d: np.ndarray, seen) -> np.ndarray:
