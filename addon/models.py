@@ -78,14 +78,18 @@ def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarr
 #: ``SHARED_MEAN_BITS`` bits a number on average, whatever the per-vertex bits: each band
 #: group (:func:`shared_groups`) of each row (one channel of a cluster's mean or of one
 #: basis vector) has its own bits, 0 to ``SHARED_MAX_BITS``, scale and offset
-#: (:func:`quantize_shared`). Smaller shared arrays (directions) stay float32. On the
-#: Neghip bake, 8 bits in band groups cost 0.01 dB at pca260x16sh900 where 8 bits per whole
-#: row cost 0.5 dB: a row's low bands are tens of times its high ones. Against 8 bits in
-#: every group, 5 allocated cost pca64x32sh400 0.065 dB and pca256x16sh900 0.11 dB for 37%
-#: fewer table bytes (286 -> 213 B and 1,187 -> 858 B a vertex), which buy more clusters:
-#: at 300 B 30.72 -> 32.05 dB, at 1.2 KB 35.51 -> 37.04 dB (README, 2026-12-18).
+#: (:func:`quantize_shared`), in the table's principal channels with clipped levels
+#: (:func:`principal_rotation`, ``CLIP_FRACTIONS``). Smaller shared arrays (directions)
+#: stay float32. On the Neghip bake, 8 bits in band groups cost 0.01 dB at pca260x16sh900
+#: where 8 bits per whole row cost 0.5 dB: a row's low bands are tens of times its high
+#: ones. Fewer bits buy more clusters within a budget; on the 16,650-vertex Neghip mesh
+#: (README, 2026-12-18 evening), the best clustered PCA within 300 B / 1.2 KB gave with
+#: 5 bits 32.05 / 37.04 dB (RGBA rows, whole ranges; 32.09 at 300 B in principal channels
+#: with clipped levels), and in principal channels with clipped levels with 3 bits
+#: 33.23 / 37.66 (``pca80x29sh900``, ``pca256x23sh1600``), with 2.5 bits 33.35 / 37.54,
+#: with 2 bits 33.23 at 300 B.
 SHARED_QUANTISED_NDIM = 3
-SHARED_MEAN_BITS = 5
+SHARED_MEAN_BITS = 3
 SHARED_MAX_BITS = 8
 
 
@@ -114,18 +118,37 @@ def _group_sizes(k: int) -> np.ndarray:
     return np.diff(shared_groups(k))
 
 
+#: Fractions of a band group's range (about its middle) that :func:`_quantize_groups` tries
+#: for its levels; the one of least squared error is kept. A few large numbers stretch a
+#: group's range: at 3 bits its step then leaves most numbers in one or two levels. On the
+#: Neghip bake's ``pca256x23sh1600`` tables in 3 bits this raised held-out PSNR from 37.50 to
+#: 37.64 dB (README, 2026-12-18).
+CLIP_FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4)
+
+
 def _quantize_groups(group: np.ndarray, bits: np.ndarray):
     """Each row of ``group`` (rows, n) in its own ``bits`` (rows,) bits: integers, scale and
-    offset per row, and the squared error per row. A row at 0 bits is its mean."""
-    lo = group.min(axis=1)
-    span = group.max(axis=1) - lo
+    offset per row, and the squared error per row. A row's levels span the one of
+    ``CLIP_FRACTIONS`` of its range (about its middle) that quantises it with the least
+    squared error, numbers outside it clipped; a row at 0 bits is its mean."""
     levels = (1 << bits.astype(np.int64)) - 1
-    scale = np.where((span > 0) & (levels > 0), span / np.maximum(levels, 1), 1.0)
-    q = np.clip(np.rint((group - lo[:, None]) / scale[:, None]), 0, levels[:, None])
-    offset = np.where(levels > 0, lo, group.mean(axis=1))
-    scale = np.where(levels > 0, scale, 0.0)
-    back = q * scale[:, None] + offset[:, None]
-    return q.astype(np.uint8), scale, offset, ((back - group) ** 2).sum(axis=1)
+    low, high = group.min(axis=1), group.max(axis=1)
+    best = None
+    for fraction in CLIP_FRACTIONS:
+        span = (high - low) * fraction
+        lo = 0.5 * (low + high - span)
+        scale = np.where((span > 0) & (levels > 0), span / np.maximum(levels, 1), 1.0)
+        q = np.clip(np.rint((group - lo[:, None]) / scale[:, None]), 0, levels[:, None])
+        offset = np.where(levels > 0, lo, group.mean(axis=1))
+        scale = np.where(levels > 0, scale, 0.0)
+        error = ((q * scale[:, None] + offset[:, None] - group) ** 2).sum(axis=1)
+        if best is None:
+            best = [q, scale, offset, error]
+            continue
+        better = error < best[3]
+        for kept, new in zip(best, (q, scale, offset, error)):
+            kept[better] = new[better]
+    return best[0].astype(np.uint8), best[1], best[2], best[3]
 
 
 def allocate_bits(errors: np.ndarray, sizes: np.ndarray, mean_bits: float) -> np.ndarray:
@@ -181,7 +204,8 @@ def _streams(bits: np.ndarray, sizes: np.ndarray):
 
 
 def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
-                    mean_bits: float = SHARED_MEAN_BITS) -> dict[str, np.ndarray]:
+                    mean_bits: float | None = None,
+                    channel_axis: int | None = None) -> dict[str, np.ndarray]:
     """A shared table in ``mean_bits`` bits a number on average, bits allocated where the
     model needs them.
 
@@ -189,17 +213,33 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     uniformly in its own bits (0 to ``SHARED_MAX_BITS``; at 0 bits it is its mean), chosen
     by :func:`allocate_bits` to minimise the squared error weighted by the row's
     ``row_weights`` (how much of the reconstruction the row carries, e.g. the summed squared
-    weights of a CPCA basis vector; equal weights when None).
+    weights of a CPCA basis vector; equal weights when None). ``mean_bits`` None:
+    ``SHARED_MEAN_BITS``.
+
+    ``channel_axis``: the axis of ``a`` (not the first or the last) that holds the colour
+    channels. The table is then quantised in its principal channels
+    (:func:`principal_rotation`): most of a radiance table's energy is in one of them
+    (luminance), so the bits go there and the other channels' rows cost few.
 
     Returns
     -------
     ``{"": packed, "_bits", "_scale", "_offset", "_shape"}``: the bit streams (uint8, 1-D),
     the bits, scale and offset of each row's group (rows, groups; uint8, float32, float32)
-    and ``a``'s shape (int64); :func:`dequantize_shared` inverts it.
+    and ``a``'s shape (int64); with ``channel_axis`` also ``"_rotation"``, (C, C) float32
+    (:func:`principal_rotation`), and ``"_axis"``, the axis (int64). :func:`dequantize_shared`
+    inverts it.
     """
     a = np.asarray(a)
+    mean_bits = SHARED_MEAN_BITS if mean_bits is None else mean_bits
+    weights = np.ones(len(_rows(a))) if row_weights is None else np.asarray(row_weights, float)
+    rotation = None
+    if channel_axis is not None:
+        if not 0 < channel_axis % a.ndim < a.ndim - 1:
+            raise ValueError(f"channel_axis must be neither the first nor the last axis of a "
+                             f"{a.ndim}-D table, got {channel_axis}")
+        rotation, weights = principal_rotation(a, weights, channel_axis)
+        a = _mix_axis(a, rotation.T, channel_axis)
     rows = _rows(a)
-    weights = np.ones(len(rows)) if row_weights is None else np.asarray(row_weights, float)
     groups = _group_slices(rows.shape[1])
     blocks = list(_blocks(rows))                 # float64 temporaries a block at a time
     errors = np.empty((len(rows), len(groups), SHARED_MAX_BITS + 1))
@@ -221,8 +261,46 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
             q[g][part], scale[part, g], offset[part, g], _ = _quantize_groups(
                 block[:, group], bits[part, g])
     packed = [_pack(q[g][rows_b].reshape(-1), b) for b, g, rows_b in _streams(bits, sizes)]
-    return {"": np.concatenate(packed) if packed else np.zeros(0, np.uint8), "_bits": bits,
-            "_scale": scale, "_offset": offset, "_shape": np.array(a.shape, np.int64)}
+    out = {"": np.concatenate(packed) if packed else np.zeros(0, np.uint8), "_bits": bits,
+           "_scale": scale, "_offset": offset, "_shape": np.array(a.shape, np.int64)}
+    if rotation is not None:
+        out.update(_rotation=rotation, _axis=np.array(channel_axis % a.ndim, np.int64))
+    return out
+
+
+def principal_rotation(a: np.ndarray, row_weights: np.ndarray, channel_axis: int):
+    """The principal channels of table ``a`` along ``channel_axis``, and its rows' weights
+    in them.
+
+    Parameters
+    ----------
+    a : (..., K) float array, rows as :func:`_rows`; row_weights : (rows,) float
+
+    Returns
+    -------
+    rotation : (C, C) float32, rows the principal channels (of the row-weighted second
+        moment over every other axis), strongest first; the table in them is
+        ``_mix_axis(a, rotation.T, channel_axis)``, and back ``_mix_axis(.., rotation, ..)``
+    weights : (rows,) float64, each row of the rotated table weighted by the mean weight
+        of the rows it mixes (equal for a CPCA table, whose channels share their weights)
+    """
+    c = a.shape[channel_axis]
+    w = np.moveaxis(np.asarray(row_weights, np.float64).reshape(a.shape[:-1]),
+                    channel_axis, -1)                                  # (..., C)
+    vector_weight = w.mean(axis=-1)                                    # (...)
+    x = np.moveaxis(a, channel_axis, -2)                              # (..., C, K)
+    moment = np.zeros((c, c))
+    for part in _blocks(x):
+        block = np.array(x[part], np.float64).reshape(-1, c, a.shape[-1])   # a copy
+        block *= np.sqrt(vector_weight[part].reshape(-1, 1, 1))
+        flat = block.transpose(1, 0, 2).reshape(c, -1)
+        moment += flat @ flat.T
+    ev, vec = np.linalg.eigh(moment)
+    rotation = vec[:, np.argsort(ev)[::-1]].T
+    rotation *= np.sign(rotation[np.arange(c), np.abs(rotation).argmax(axis=1)])[:, None]
+    weights = np.moveaxis(np.broadcast_to(vector_weight[..., None], w.shape), -1,
+                          channel_axis)
+    return rotation.astype(np.float32), weights.reshape(-1)
 
 
 def dequantize_shared(arrays: dict[str, np.ndarray]) -> np.ndarray:
@@ -239,8 +317,10 @@ def dequantize_shared(arrays: dict[str, np.ndarray]) -> np.ndarray:
         q[g][rows_b] = _unpack(stream[at:at + length], b, n).reshape(len(rows_b), sizes[g])
         at += length
     out = np.concatenate([q[g] * scale[:, g:g + 1] + offset[:, g:g + 1]
-                          for g in range(len(groups))], axis=1)
-    return out.reshape(shape)
+                          for g in range(len(groups))], axis=1).reshape(shape)
+    if "_rotation" in arrays:        # stored in its principal channels
+        out = _mix_axis(out, arrays["_rotation"], int(arrays["_axis"]))
+    return out
 
 
 def _dequantize_shared_8bit(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -330,8 +410,8 @@ class Model:
         fields = {f: np.asarray(arrays[f]) for f in cls.per_vertex + cls.indices + cls.shared}
         packed = {}
         for f in cls.per_vertex + cls.shared:
-            suffixes = ("", "_scale", "_offset") + (("_bits", "_shape") if f + "_bits" in arrays
-                                                    else ())
+            suffixes = ("", "_scale", "_offset") + tuple(
+                s for s in ("_bits", "_shape", "_rotation", "_axis") if f + s in arrays)
             if f + "_scale" in arrays:
                 packed[f] = {suffix: np.asarray(arrays[f + suffix]) for suffix in suffixes}
         for f, parts in packed.items():
@@ -374,7 +454,8 @@ class Model:
         with the same tables (the tables are never changed in place)."""
         kept = self.__dict__.setdefault("_shared_kept", {})
         if field not in kept:
-            kept[field] = quantize_shared(getattr(self, field), self.shared_row_weights(field))
+            kept[field] = quantize_shared(getattr(self, field), self.shared_row_weights(field),
+                                          channel_axis=self.channel_axes.get(field))
         return kept[field]
 
     def shared_row_weights(self, field: str) -> np.ndarray | None:

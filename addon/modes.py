@@ -191,8 +191,10 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
         k = (_pca_order(m) + 1) ** 2
         rows = clusters * (weights + 1) * channels      # models.quantize_shared's rows
         groups = len(models.shared_groups(k)) - 1
-        # SHARED_MEAN_BITS a number, and per band group its bits, float32 scale and offset
-        shared = rows * (k * models.SHARED_MEAN_BITS / 8 + groups * 9)
+        # SHARED_MEAN_BITS a number, and per band group its bits, float32 scale and offset;
+        # each of the two tables' principal channels (float32) and their axis (int64)
+        shared = rows * (k * models.SHARED_MEAN_BITS / 8 + groups * 9) \
+            + 2 * (channels * channels * 4 + 8)
         return weights * each + 2 + shared / max(n_vertices, 1)     # + the uint16 label
     cols = n_directions * channels
     return cols * each + n_directions * 3 * 8 / max(n_vertices, 1)
@@ -358,7 +360,8 @@ def _release(cache: dict, later: list[str]) -> None:
 #: (70k vertices) ``pca256x32sh1600`` gave 38.45 dB at 1,031 B against 36.42 dB for the best
 #: over SH 900 at 1,139 B, on the 16,650-vertex mesh ``pca80x32sh1600`` 34.9 dB at 1,188 B
 #: against 35.5; with 5-bit tables there ``pca256x14sh1600`` 37.04 dB at 1,169 B against
-#: 35.96 for ``pca256x25sh900``.
+#: 35.96 for ``pca256x25sh900``, with 3-bit tables in their principal channels
+#: ``pca256x23sh1600`` 37.66 dB at 1,187 B against 35.98 for ``pca256x39sh900``.
 BUDGET_SH_ORDERS = tuple(range(1, 31))
 BUDGET_PCA_WEIGHTS = (8, 12, 16, 24, 32, 48, 64, 80, 96, 128, 160, 192, 256, 320)
 BUDGET_PCA_BASES = (400, 900, 1600)

@@ -108,7 +108,12 @@ def test_bytes_round_trip_and_quantisation():
                               for f in ("means", "bases")])
     assert numbers.sum() <= models.SHARED_MEAN_BITS * rows * 49
     shared_q = sum(a.nbytes for k, a in stored.items() if k.startswith(("means", "bases")))
-    assert shared_q <= rows * (49 * models.SHARED_MEAN_BITS / 8 + groups * 9) + 8 * 7 + 2 * 24
+    for f in ("means", "bases"):                    # quantised in their principal channels
+        rotation = stored[f + "_rotation"]
+        np.testing.assert_allclose(rotation @ rotation.T, np.eye(4), atol=1e-5)
+        assert int(stored[f + "_axis"]) == model.channel_axes[f]
+    assert shared_q <= (rows * (49 * models.SHARED_MEAN_BITS / 8 + groups * 9) + 8 * 7 + 2 * 24
+                        + 2 * (4 * 4 * 4 + 8))
     assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared_q / 50 + 4 * 8 / 50)
     assert q.bytes_per_vertex() == pytest.approx(modes.bytes_per_vertex("pca4x2sh49", 8, 50),
                                                  abs=(8 * 7 + 2 * 24) / 50)  # shapes, padding
@@ -117,7 +122,7 @@ def test_bytes_round_trip_and_quantisation():
     assert again.to_arrays()["bases"].dtype == np.uint8
     np.testing.assert_allclose(again.evaluate_set(HELD), q.evaluate_set(HELD), atol=1e-6)
     ref = model.evaluate_set(HELD)
-    assert metrics.psnr(q.evaluate_set(HELD), ref) > 45     # 5 bits on average: about 51 dB
+    assert metrics.psnr(q.evaluate_set(HELD), ref) > 45     # 3 bits on average: about 48 dB
     np.testing.assert_array_equal(q.labels, model.labels)
     with pytest.raises(ValueError, match="clusters"):
         pca.fit_pca(None, None, None, 4, 70000, sh_model=models.SHModel(np.zeros((5, 1, 4))))
@@ -288,6 +293,52 @@ def test_weighted_rows_get_more_bits_and_less_error_than_uniform_bits():
         return (weights[:, None] * ((models.dequantize_shared(p) - a).reshape(16, 49)) ** 2).sum()
 
     assert weighted_error(parts) < 0.5 * min(uniform, weighted_error(unweighted))
+
+
+def test_a_table_of_correlated_channels_is_quantised_in_its_principal_ones():
+    """Channels that are one colour times a shared value plus a little noise (a radiance
+    table's R, G, B and alpha): in its principal channels the bits go to the one that holds
+    the energy, for less error at the same mean bits."""
+    rng = np.random.default_rng(11)
+    colour = np.array([1.0, 0.8, 0.5, 0.9])
+    a = (rng.normal(size=(3, 4, 1, 49)) * colour[:, None]
+         + 0.01 * rng.normal(size=(3, 4, 4, 49))).astype(np.float32)
+    weights = np.repeat(rng.uniform(1, 10, size=12), 4)      # channels share their row's
+    rotated = models.quantize_shared(a, weights, mean_bits=3, channel_axis=2)
+    plain = models.quantize_shared(a, weights, mean_bits=3)
+    rotation = rotated["_rotation"]
+    np.testing.assert_allclose(rotation @ rotation.T, np.eye(4), atol=1e-5)
+    assert abs(rotation[0] @ colour) / np.linalg.norm(colour) > 0.999
+    assert int(rotated["_axis"]) == 2 and tuple(rotated["_shape"]) == a.shape
+
+    def weighted_error(p):
+        back = models.dequantize_shared(p)
+        assert back.shape == a.shape and back.dtype == np.float32
+        return (weights[:, None] * ((back - a).reshape(48, 49)) ** 2).sum()
+
+    sizes = np.array([4, 12, 33])
+    assert (rotated["_bits"] * sizes).sum() <= 3 * 48 * 49
+    assert weighted_error(rotated) < 0.5 * weighted_error(plain)
+    for axis in (0, 3, -1):                      # blocks run along the first axis
+        with pytest.raises(ValueError, match="channel_axis"):
+            models.quantize_shared(a, weights, mean_bits=3, channel_axis=axis)
+
+
+def test_a_few_large_numbers_do_not_stretch_a_group_s_levels():
+    """A group of 200 numbers with one far out: at 3 bits, levels over its whole range would
+    leave most numbers in one or two of them; a narrower range (the far one clipped) errs
+    less, and the range is kept whole where that errs least."""
+    rng = np.random.default_rng(5)
+    group = np.concatenate([rng.normal(size=200), [40.0]])[None, :]
+    q, scale, offset, error = models._quantize_groups(group, np.array([3]))
+    lo, span = group.min(), np.ptp(group)
+    whole = np.rint((group - lo) / (span / 7)) * (span / 7) + lo
+    assert error[0] < 0.5 * ((whole - group) ** 2).sum()
+    np.testing.assert_allclose(((q * scale[:, None] + offset[:, None] - group) ** 2).sum(),
+                               error[0])
+    assert q.max() <= 7 and 0 < scale[0] < span / 7
+    even = np.linspace(-1, 1, 8)[None, :]          # 8 levels fit 8 even numbers exactly
+    assert models._quantize_groups(even, np.array([3]))[3][0] < 1e-20
 
 
 def test_a_model_saved_with_8bit_tables_still_loads():
