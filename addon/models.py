@@ -126,16 +126,30 @@ def _group_sizes(k: int) -> np.ndarray:
 CLIP_FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4)
 
 
-def _quantize_groups(group: np.ndarray, bits: np.ndarray):
-    """Each row of ``group`` (rows, n) in its own ``bits`` (rows,) bits: integers, scale and
-    offset per row, and the squared error per row. A row's levels span the one of
-    ``CLIP_FRACTIONS`` of its range (about its middle) that quantises it with the least
-    squared error, numbers outside it clipped; a row at 0 bits is its mean."""
+def _quantize_groups(group: np.ndarray, bits: np.ndarray, choice: np.ndarray | None = None):
+    """Each row of ``group`` (rows, n) in its own ``bits`` (rows,) bits.
+
+    A row's levels span one of ``CLIP_FRACTIONS`` of its range (about its middle), numbers
+    outside it clipped: the fraction ``choice`` (rows,) indexes, or with ``choice`` None the
+    one that quantises the row with the least squared error. A row at 0 bits is its mean.
+
+    Returns
+    -------
+    q (rows, n) uint8, scale and offset (rows,), the squared error (rows,) and the index of
+    each row's fraction (rows,).
+    """
     levels = (1 << bits.astype(np.int64)) - 1
     low, high = group.min(axis=1), group.max(axis=1)
+    fractions = np.asarray(CLIP_FRACTIONS)
+    if choice is not None:
+        tries = [np.asarray(choice, np.int64)]
+    elif levels.any():
+        tries = [np.full(len(group), i) for i in range(len(fractions))]
+    else:
+        tries = [np.zeros(len(group), np.int64)]      # every fraction gives the mean
     best = None
-    for fraction in CLIP_FRACTIONS:
-        span = (high - low) * fraction
+    for index in tries:
+        span = (high - low) * fractions[index]
         lo = 0.5 * (low + high - span)
         scale = np.where((span > 0) & (levels > 0), span / np.maximum(levels, 1), 1.0)
         q = np.clip(np.rint((group - lo[:, None]) / scale[:, None]), 0, levels[:, None])
@@ -143,12 +157,12 @@ def _quantize_groups(group: np.ndarray, bits: np.ndarray):
         scale = np.where(levels > 0, scale, 0.0)
         error = ((q * scale[:, None] + offset[:, None] - group) ** 2).sum(axis=1)
         if best is None:
-            best = [q, scale, offset, error]
+            best = [q, scale, offset, error, index]
             continue
         better = error < best[3]
-        for kept, new in zip(best, (q, scale, offset, error)):
+        for kept, new in zip(best, (q, scale, offset, error, index)):
             kept[better] = new[better]
-    return best[0].astype(np.uint8), best[1], best[2], best[3]
+    return best[0].astype(np.uint8), best[1], best[2], best[3], best[4]
 
 
 def allocate_bits(errors: np.ndarray, sizes: np.ndarray, mean_bits: float) -> np.ndarray:
@@ -243,12 +257,13 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     groups = _group_slices(rows.shape[1])
     blocks = list(_blocks(rows))                 # float64 temporaries a block at a time
     errors = np.empty((len(rows), len(groups), SHARED_MAX_BITS + 1))
+    choice = np.empty(errors.shape, np.int64)    # each row, group and bits' clip fraction
     for part in blocks:
         block = rows[part].astype(np.float64)
         for b in range(SHARED_MAX_BITS + 1):
             for g, group in enumerate(groups):
-                errors[part, g, b] = _quantize_groups(block[:, group],
-                                                      np.full(len(block), b))[3]
+                _, _, _, errors[part, g, b], choice[part, g, b] = _quantize_groups(
+                    block[:, group], np.full(len(block), b))
     sizes = _group_sizes(rows.shape[1])
     bits = allocate_bits((errors * weights[:, None, None]).reshape(-1, SHARED_MAX_BITS + 1),
                          np.tile(sizes, len(rows)), mean_bits).reshape(len(rows), len(groups))
@@ -257,9 +272,10 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     q = [np.empty((len(rows), n), np.uint8) for n in sizes]
     for part in blocks:
         block = rows[part].astype(np.float64)
+        index = np.arange(len(rows))[part]
         for g, group in enumerate(groups):
-            q[g][part], scale[part, g], offset[part, g], _ = _quantize_groups(
-                block[:, group], bits[part, g])
+            q[g][part], scale[part, g], offset[part, g], _, _ = _quantize_groups(
+                block[:, group], bits[part, g], choice[index, g, bits[part, g]])
     packed = [_pack(q[g][rows_b].reshape(-1), b) for b, g, rows_b in _streams(bits, sizes)]
     out = {"": np.concatenate(packed) if packed else np.zeros(0, np.uint8), "_bits": bits,
            "_scale": scale, "_offset": offset, "_shape": np.array(a.shape, np.int64)}

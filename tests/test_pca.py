@@ -330,7 +330,11 @@ def test_a_few_large_numbers_do_not_stretch_a_group_s_levels():
     less, and the range is kept whole where that errs least."""
     rng = np.random.default_rng(5)
     group = np.concatenate([rng.normal(size=200), [40.0]])[None, :]
-    q, scale, offset, error = models._quantize_groups(group, np.array([3]))
+    q, scale, offset, error, choice = models._quantize_groups(group, np.array([3]))
+    assert models.CLIP_FRACTIONS[choice[0]] < 1
+    again = models._quantize_groups(group, np.array([3]), choice)   # the fraction reused
+    for kept, new in zip((q, scale, offset, error, choice), again):
+        np.testing.assert_array_equal(kept, new)
     lo, span = group.min(), np.ptp(group)
     whole = np.rint((group - lo) / (span / 7)) * (span / 7) + lo
     assert error[0] < 0.5 * ((whole - group) ** 2).sum()
