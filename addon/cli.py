@@ -396,7 +396,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interpolated", action="store_true", help="also the interpolated mode")
     p.add_argument("--bytes", help="per-vertex byte budgets, e.g. 300,1200: for each, the most "
                                    "accurate mode of any family within it (held-out PSNR "
-                                   "and bytes as stored, in 8 or 16 bits, shared tables "
+                                   "and bytes as stored, in 8 or 16 bits or a clustered "
+                                   "PCA's weights entropy-coded in 6, shared tables "
                                    "amortised)")
     p.add_argument("--modes", help="mode specs instead of the three options above, e.g. "
                                    "sh49,pca48x16,interp")

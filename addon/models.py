@@ -17,6 +17,8 @@ vertex:
 
 from __future__ import annotations
 
+import lzma
+
 import numpy as np
 
 from . import sh
@@ -75,22 +77,28 @@ def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarr
 
 #: Shared arrays of at least this many dimensions (a CPCA model's per-cluster means and
 #: bases, ``(..., C, K)`` with K SH coefficients last) are stored in a quantised model in
-#: ``SHARED_MEAN_BITS`` bits a number on average, whatever the per-vertex bits: each band
-#: group (:func:`shared_groups`) of each row (one channel of a cluster's mean or of one
-#: basis vector) has its own bits, 0 to ``SHARED_MAX_BITS``, scale and offset
-#: (:func:`quantize_shared`), in the table's principal channels with clipped levels
-#: (:func:`principal_rotation`, ``CLIP_FRACTIONS``). Smaller shared arrays (directions)
-#: stay float32. On the Neghip bake, 8 bits in band groups cost 0.01 dB at pca260x16sh900
-#: where 8 bits per whole row cost 0.5 dB: a row's low bands are tens of times its high
-#: ones. Fewer bits buy more clusters within a budget; on the 16,650-vertex Neghip mesh
-#: (README, 2026-12-18 evening), the best clustered PCA within 300 B / 1.2 KB gave with
-#: 5 bits 32.05 / 37.04 dB (RGBA rows, whole ranges; 32.09 at 300 B in principal channels
-#: with clipped levels), and in principal channels with clipped levels with 3 bits
-#: 33.23 / 37.66 (``pca80x29sh900``, ``pca256x23sh1600``), with 2.5 bits 33.35 / 37.54,
-#: with 2 bits 33.23 at 300 B.
+#: ``SHARED_MEAN_BITS`` bits a number on average, whatever the per-vertex bits, entropy
+#: coded (:func:`quantize_shared`) in the table's principal channels
+#: (:func:`principal_rotation`). Smaller shared arrays (directions) stay float32. On the
+#: 16,650-vertex Neghip mesh's ``pca256x23sh1600`` tables (README, 2026-12-19) this gave
+#: 37.86 dB held-out against 37.66 with the fixed-rate bits per band group it replaces
+#: (kept below to load models saved with them), in fewer bytes: 1 step a row for their
+#: bits, scale and offset per band group.
 SHARED_QUANTISED_NDIM = 3
 SHARED_MEAN_BITS = 3
 SHARED_MAX_BITS = 8
+
+#: A table number ``x`` of a row with step ``s`` is stored as the integer
+#: ``sign(x) floor(|x| / s + SHARED_ROUNDING)``: below 0.5 the zero cell widens (a dead
+#: zone), which costs fewer bits than it adds error. On the Neghip tables above at equal
+#: entropy: 0.5 gave 37.82 dB, 0.4 37.86, 0.33 37.85.
+SHARED_ROUNDING = 0.4
+
+#: The bits a number of the entropy-coded per-vertex storage (:meth:`Model.quantized`)
+#: that a byte budget tries. On the Neghip bake's ``pca256x23sh1600`` the weights coded in
+#: 6 bits a weight on average (195 B a vertex) erred as the 8-bit ones (256 B): 37.98 against
+#: 37.97 dB; in 5 bits (163 B) 37.87 dB, in 4 bits (131 B) 37.49 dB.
+CODED_BITS = 6
 
 
 def shared_groups(k: int) -> np.ndarray:
@@ -118,88 +126,6 @@ def _group_sizes(k: int) -> np.ndarray:
     return np.diff(shared_groups(k))
 
 
-#: Fractions of a band group's range (about its middle) that :func:`_quantize_groups` tries
-#: for its levels; the one of least squared error is kept. A few large numbers stretch a
-#: group's range: at 3 bits its step then leaves most numbers in one or two levels. On the
-#: Neghip bake's ``pca256x23sh1600`` tables in 3 bits this raised held-out PSNR from 37.50 to
-#: 37.64 dB (README, 2026-12-18).
-CLIP_FRACTIONS = (1.0, 0.85, 0.7, 0.55, 0.4)
-
-
-def _quantize_groups(group: np.ndarray, bits: np.ndarray, choice: np.ndarray | None = None):
-    """Each row of ``group`` (rows, n) in its own ``bits`` (rows,) bits.
-
-    A row's levels span one of ``CLIP_FRACTIONS`` of its range (about its middle), numbers
-    outside it clipped: the fraction ``choice`` (rows,) indexes, or with ``choice`` None the
-    one that quantises the row with the least squared error. A row at 0 bits is its mean.
-
-    Returns
-    -------
-    q (rows, n) uint8, scale and offset (rows,), the squared error (rows,) and the index of
-    each row's fraction (rows,).
-    """
-    levels = (1 << bits.astype(np.int64)) - 1
-    low, high = group.min(axis=1), group.max(axis=1)
-    fractions = np.asarray(CLIP_FRACTIONS)
-    if choice is not None:
-        tries = [np.asarray(choice, np.int64)]
-    elif levels.any():
-        tries = [np.full(len(group), i) for i in range(len(fractions))]
-    else:
-        tries = [np.zeros(len(group), np.int64)]      # every fraction gives the mean
-    best = None
-    for index in tries:
-        span = (high - low) * fractions[index]
-        lo = 0.5 * (low + high - span)
-        scale = np.where((span > 0) & (levels > 0), span / np.maximum(levels, 1), 1.0)
-        q = np.clip(np.rint((group - lo[:, None]) / scale[:, None]), 0, levels[:, None])
-        offset = np.where(levels > 0, lo, group.mean(axis=1))
-        scale = np.where(levels > 0, scale, 0.0)
-        error = ((q * scale[:, None] + offset[:, None] - group) ** 2).sum(axis=1)
-        if best is None:
-            best = [q, scale, offset, error, index]
-            continue
-        better = error < best[3]
-        for kept, new in zip(best, (q, scale, offset, error, index)):
-            kept[better] = new[better]
-    return best[0].astype(np.uint8), best[1], best[2], best[3], best[4]
-
-
-def allocate_bits(errors: np.ndarray, sizes: np.ndarray, mean_bits: float) -> np.ndarray:
-    """Bits for each item that minimise the summed error within a mean bits a number.
-
-    Parameters
-    ----------
-    errors : (items, B + 1) float, item ``i``'s weighted squared error at ``b`` bits (b = 0..B)
-    sizes : (items,) int, numbers in item ``i``
-    mean_bits : at most this many bits a number on average over all items
-
-    Returns
-    -------
-    (items,) uint8: for a Lagrange multiplier ``lam``, each item's ``b`` minimising
-    ``errors[i, b] + lam * sizes[i] * b``, with the smallest ``lam`` (bisected in log scale)
-    whose mean is within ``mean_bits``.
-    """
-    b = np.arange(errors.shape[1])
-    total = sizes.sum()
-
-    def choose(log_lam):
-        return np.argmin(errors + np.exp2(log_lam) * sizes[:, None] * b, axis=1)
-
-    lo, hi = -300.0, 300.0        # hi: every item at 0 bits, within any mean
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if (choose(mid) * sizes).sum() > mean_bits * total:
-            lo = mid
-        else:
-            hi = mid
-    return choose(hi).astype(np.uint8)
-
-
-def _pack(values: np.ndarray, bits: int) -> np.ndarray:
-    """``values`` (n,) of at most ``bits`` bits each as a little-endian bit stream (uint8)."""
-    planes = (values[:, None].astype(np.uint8) >> np.arange(bits, dtype=np.uint8)) & 1
-    return np.packbits(planes.reshape(-1), bitorder="little")
 
 
 def _unpack(stream: np.ndarray, bits: int, n: int) -> np.ndarray:
@@ -220,15 +146,17 @@ def _streams(bits: np.ndarray, sizes: np.ndarray):
 def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
                     mean_bits: float | None = None,
                     channel_axis: int | None = None) -> dict[str, np.ndarray]:
-    """A shared table in ``mean_bits`` bits a number on average, bits allocated where the
-    model needs them.
+    """A shared table in at most ``mean_bits`` bits a number, entropy coded, with the least
+    error the steps below allow.
 
-    Each band group (:func:`shared_groups`) of each row of :func:`_rows` is quantised
-    uniformly in its own bits (0 to ``SHARED_MAX_BITS``; at 0 bits it is its mean), chosen
-    by :func:`allocate_bits` to minimise the squared error weighted by the row's
-    ``row_weights`` (how much of the reconstruction the row carries, e.g. the summed squared
-    weights of a CPCA basis vector; equal weights when None). ``mean_bits`` None:
-    ``SHARED_MEAN_BITS``.
+    Every row ``r`` of :func:`_rows` is quantised uniformly with step ``c / sqrt(w_r)``
+    (``SHARED_ROUNDING``), ``w_r`` its ``row_weights`` (how much of the reconstruction
+    the row carries, e.g. the summed squared weights of a CPCA basis vector; equal weights
+    when None): equal steps in the weighted error, what minimises it for a given entropy.
+    The integers are LZMA-coded (:func:`_code`); ``c`` is about the smallest whose coded
+    stream fits ``mean_bits`` a number (None: ``SHARED_MEAN_BITS``), found on the integers'
+    entropy and the coder's measured bytes against it (a table of zeros may take the
+    coder's few bytes more). Rows of weight 0 are stored as zeros.
 
     ``channel_axis``: the axis of ``a`` (not the first or the last) that holds the colour
     channels. The table is then quantised in its principal channels
@@ -237,11 +165,12 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
 
     Returns
     -------
-    ``{"": packed, "_bits", "_scale", "_offset", "_shape"}``: the bit streams (uint8, 1-D),
-    the bits, scale and offset of each row's group (rows, groups; uint8, float32, float32)
-    and ``a``'s shape (int64); with ``channel_axis`` also ``"_rotation"``, (C, C) float32
-    (:func:`principal_rotation`), and ``"_axis"``, the axis (int64). :func:`dequantize_shared`
-    inverts it.
+    ``{"": coded, "_step", "_planes", "_shape"}``: the coded stream (uint8, 1-D), each
+    row's step (rows,) float32 (0 for a row of zeros; (1,) when every row's is the same,
+    as with equal weights), the byte planes of the integers
+    (int64) and ``a``'s shape (int64); with ``channel_axis`` also ``"_rotation"``, (C, C)
+    float32 (:func:`principal_rotation`), and ``"_axis"``, the axis (int64).
+    :func:`dequantize_shared` inverts it.
     """
     a = np.asarray(a)
     mean_bits = SHARED_MEAN_BITS if mean_bits is None else mean_bits
@@ -254,34 +183,122 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
         rotation, weights = principal_rotation(a, weights, channel_axis)
         a = _mix_axis(a, rotation.T, channel_axis)
     rows = _rows(a)
-    groups = _group_slices(rows.shape[1])
-    blocks = list(_blocks(rows))                 # float64 temporaries a block at a time
-    errors = np.empty((len(rows), len(groups), SHARED_MAX_BITS + 1))
-    choice = np.empty(errors.shape, np.int64)    # each row, group and bits' clip fraction
-    for part in blocks:
-        block = rows[part].astype(np.float64)
-        for b in range(SHARED_MAX_BITS + 1):
-            for g, group in enumerate(groups):
-                _, _, _, errors[part, g, b], choice[part, g, b] = _quantize_groups(
-                    block[:, group], np.full(len(block), b))
-    sizes = _group_sizes(rows.shape[1])
-    bits = allocate_bits((errors * weights[:, None, None]).reshape(-1, SHARED_MAX_BITS + 1),
-                         np.tile(sizes, len(rows)), mean_bits).reshape(len(rows), len(groups))
-    scale = np.empty(bits.shape, np.float32)
-    offset = np.empty(bits.shape, np.float32)
-    q = [np.empty((len(rows), n), np.uint8) for n in sizes]
-    for part in blocks:
-        block = rows[part].astype(np.float64)
-        index = np.arange(len(rows))[part]
-        for g, group in enumerate(groups):
-            q[g][part], scale[part, g], offset[part, g], _, _ = _quantize_groups(
-                block[:, group], bits[part, g], choice[index, g, bits[part, g]])
-    packed = [_pack(q[g][rows_b].reshape(-1), b) for b, g, rows_b in _streams(bits, sizes)]
-    out = {"": np.concatenate(packed) if packed else np.zeros(0, np.uint8), "_bits": bits,
-           "_scale": scale, "_offset": offset, "_shape": np.array(a.shape, np.int64)}
+    budget = mean_bits * rows.size / 8
+    root = np.sqrt(np.maximum(weights, 0.0))
+    sample = _sample_rows(*rows.shape)
+    start = _log_rms(rows, root) + 2.0 - mean_bits
+    ratio, best, log_c = 1.0, None, start
+    for _ in range(CODING_ROUNDS):     # the coder's bytes against the entropy, measured
+        log_c = _bisect_log_step(lambda lc: ratio * _entropy_bytes(rows, root, lc, sample)
+                                 > (1 - CODING_MARGIN) * budget, start)
+        step, z = _table_integers(rows, root, log_c)
+        coded, planes = _code(z)
+        if coded.size <= budget and (best is None or coded.size > best[1].size):
+            best = step, coded, planes
+        if (1 - 5 * CODING_MARGIN) * budget <= coded.size <= budget:
+            break
+        ratio *= coded.size / max(budget, 1.0)
+    while best is None:                # the rare table the coder does worse on: coarser
+        log_c += 1.0 / 32
+        step, z = _table_integers(rows, root, log_c)
+        coded, planes = _code(z)
+        if coded.size <= budget or not z.any():
+            best = step, coded, planes
+    step, coded, planes = best
+    if len(step) and np.all(step == step[0]):
+        step = step[:1]              # equal weights: one step for every row
+    out = {"": coded, "_step": step, "_planes": np.array(planes, np.int64),
+           "_shape": np.array(a.shape, np.int64)}
     if rotation is not None:
         out.update(_rotation=rotation, _axis=np.array(channel_axis % a.ndim, np.int64))
     return out
+
+
+def _log_rms(rows: np.ndarray, root: np.ndarray) -> float:
+    """log2 of the weighted numbers' root mean square, where the step search starts."""
+    ms = float(np.mean([np.mean(np.square(rows[p] * root[p, None], dtype=np.float64))
+                        for p in _blocks(rows)]))
+    return 0.5 * np.log2(ms) if ms > 0 else 0.0
+
+
+def _bisect_log_step(too_big, start: float, width: float = 16.0, rounds: int = 20) -> float:
+    """The smallest log2 step scale within ``width`` of ``start`` (to 2^-19 of ``width``)
+    for which ``too_big`` is False (``too_big`` falls as the step grows). ``start``: about
+    the step of a Gaussian's uniform quantiser at the mean bits."""
+    lo, hi = start - width, start + width
+    for _ in range(rounds):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if too_big(mid) else (lo, mid)
+    return hi
+
+
+def _table_integers(rows: np.ndarray, root: np.ndarray, log_c: float):
+    """(step (rows,) float32, zigzag integers (rows, K) int64) of :func:`quantize_shared`."""
+    step = np.where(root > 0, np.exp2(log_c) / np.where(root > 0, root, 1.0), 0.0)
+    step = step.astype(np.float32)
+    inverse = np.where(step > 0, 1.0 / np.where(step > 0, step, 1.0), 0.0).astype(np.float32)
+    z = np.empty(rows.shape, np.int64)
+    for p in _blocks(rows):
+        x = np.asarray(rows[p], np.float32)
+        mag = np.floor(np.abs(x) * inverse[p, None] + np.float32(SHARED_ROUNDING))
+        z[p] = 2 * mag.astype(np.int64) - ((x < 0) & (mag > 0))
+    return step, z
+
+
+#: Numbers (whole rows, evenly spaced) whose entropy :func:`quantize_shared`'s step search
+#: estimates a table's from.
+ENTROPY_SAMPLE_VALUES = 1 << 22
+
+
+def _sample_rows(n_rows: int, k: int) -> np.ndarray:
+    """At most about ``ENTROPY_SAMPLE_VALUES / k`` of ``n_rows`` rows, seeded and sorted (not
+    a stride: one would keep a single channel of a table's interleaved channels)."""
+    count = min(n_rows, max(1, ENTROPY_SAMPLE_VALUES // max(k, 1)))
+    return np.sort(np.random.default_rng(0).choice(n_rows, count, replace=False))
+
+
+def _entropy_bytes(rows: np.ndarray, root: np.ndarray, log_c: float,
+                   sample: np.ndarray) -> float:
+    """Order-0 entropy in bytes of :func:`_table_integers` at ``log_c``, a histogram per band
+    group (:func:`shared_groups`), estimated from the rows ``sample``."""
+    _, z = _table_integers(rows[sample], root[sample], log_c)
+    bits = 0.0
+    for g in _group_slices(rows.shape[1]):
+        values = z[:, g].ravel()
+        if values.max(initial=0) < 1 << 20:
+            counts = np.bincount(values)
+            counts = counts[counts > 0]
+        else:                        # a fine step: a histogram would not fit
+            counts = np.unique(values, return_counts=True)[1]
+        bits -= float((counts * np.log2(counts / counts.sum())).sum())
+    return bits / 8 * len(rows) / max(len(z), 1)
+
+
+#: Rounds of :func:`quantize_shared`'s step search on the coder's measured bytes, and the
+#: share of the budget they leave for the coder's bytes to vary from the measured ratio
+#: (on the Neghip bases a second round aimed at the whole budget came 0.03 % over it).
+CODING_ROUNDS = 3
+CODING_MARGIN = 0.002
+
+#: The shared tables' coder: raw LZMA2 (no container: a small table's header would cost more
+#: than its numbers), optimal parsing with a short match search, no literal or position
+#: context (each saves a little at every size here, most on small tables, whose contexts
+#: the coder would have to learn): on Laplacian integers
+#: within 1 % of preset 6's bytes at 8 times its speed (12 against 1.5 MB/s here). On the
+#: Neghip bases preset 6 took 5 % under their entropy per band group, bz2 1 % over it, zlib
+#: 10 % over.
+LZMA_FILTERS = ({"id": lzma.FILTER_LZMA2, "preset": 6, "mf": lzma.MF_HC3, "nice_len": 8,
+                 "depth": 4, "dict_size": 1 << 22, "lc": 0, "lp": 0, "pb": 0},)
+
+
+def _code(z: np.ndarray) -> tuple[np.ndarray, int]:
+    """(coded stream (n,) uint8, byte planes) of the zigzag integers ``z`` (rows, K): their
+    bytes, least significant plane first, each plane row-major."""
+    planes = max(1, -(-int(z.max(initial=0)).bit_length() // 8))
+    data = b"".join(np.ascontiguousarray((z >> (8 * p)).astype(np.uint8)).tobytes()
+                    for p in range(planes))
+    coded = lzma.compress(data, format=lzma.FORMAT_RAW, filters=LZMA_FILTERS)
+    return np.frombuffer(coded, np.uint8), planes
 
 
 def principal_rotation(a: np.ndarray, row_weights: np.ndarray, channel_axis: int):
@@ -320,9 +337,35 @@ def principal_rotation(a: np.ndarray, row_weights: np.ndarray, channel_axis: int
 
 
 def dequantize_shared(arrays: dict[str, np.ndarray]) -> np.ndarray:
-    """Inverse of :func:`quantize_shared` (its dict) as float32."""
-    bits, scale, offset = arrays["_bits"], arrays["_scale"], arrays["_offset"]
+    """Inverse of :func:`quantize_shared` (its dict) as float32; also the fixed-rate tables
+    of models saved before it (``"_bits"``, ``"_scale"``, ``"_offset"``)."""
     shape = tuple(int(n) for n in arrays["_shape"])
+    out = (_decode_entropy_coded if "_step" in arrays else _decode_fixed_rate)(arrays, shape)
+    out = out.reshape(shape)
+    if "_rotation" in arrays:        # stored in its principal channels
+        out = _mix_axis(out, arrays["_rotation"], int(arrays["_axis"]))
+    return out
+
+
+def _decode_entropy_coded(arrays: dict, shape: tuple) -> np.ndarray:
+    rows = int(np.prod(shape[:-1]))
+    step = np.broadcast_to(np.asarray(arrays["_step"], np.float32), (rows,))
+    planes = int(arrays["_planes"])
+    data = np.frombuffer(lzma.decompress(np.asarray(arrays[""], np.uint8).tobytes(),
+                                         format=lzma.FORMAT_RAW, filters=LZMA_FILTERS), np.uint8)
+    data = data.reshape(planes, rows, shape[-1])
+    out = np.empty(data.shape[1:], np.float32)
+    for p in _blocks(out):
+        z = np.zeros(out[p].shape, np.int64)
+        for b in range(planes):
+            z |= data[b, p].astype(np.int64) << (8 * b)
+        mag = ((z + 1) >> 1).astype(np.float32)
+        out[p] = np.where(z & 1, -mag, mag) * step[p, None]
+    return out
+
+
+def _decode_fixed_rate(arrays: dict, shape: tuple) -> np.ndarray:
+    bits, scale, offset = arrays["_bits"], arrays["_scale"], arrays["_offset"]
     groups = _group_slices(shape[-1])
     sizes = _group_sizes(shape[-1])
     q = [np.zeros((len(bits), n), np.float32) for n in sizes]
@@ -332,11 +375,8 @@ def dequantize_shared(arrays: dict[str, np.ndarray]) -> np.ndarray:
         length = (n * b + 7) // 8
         q[g][rows_b] = _unpack(stream[at:at + length], b, n).reshape(len(rows_b), sizes[g])
         at += length
-    out = np.concatenate([q[g] * scale[:, g:g + 1] + offset[:, g:g + 1]
-                          for g in range(len(groups))], axis=1).reshape(shape)
-    if "_rotation" in arrays:        # stored in its principal channels
-        out = _mix_axis(out, arrays["_rotation"], int(arrays["_axis"]))
-    return out
+    return np.concatenate([q[g] * scale[:, g:g + 1] + offset[:, g:g + 1]
+                           for g in range(len(groups))], axis=1)
 
 
 def _dequantize_shared_8bit(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -367,8 +407,14 @@ class Model:
     per_vertex: tuple[str, ...] = ()
     indices: tuple[str, ...] = ()
     shared: tuple[str, ...] = ()
-    #: Bits of a quantised model's per-vertex arrays (None: float32).
+    #: Bits of a quantised model's per-vertex arrays (None: float32); below 8 (``CODED_BITS``)
+    #: entropy coded within that many a number on average (:attr:`codes_per_vertex`).
     bits: int | None = None
+    #: Whether :meth:`quantized` may entropy-code the per-vertex arrays (bits below 8):
+    #: with one step for every number, as :func:`quantize_shared` codes a table of equal
+    #: weights. That is what minimises the error for their entropy when every number
+    #: weighs alike in the radiance (weights of an orthonormal basis).
+    codes_per_vertex = False
     #: Quantised per-vertex arrays, ``{field: (q, scale, offset)}``; empty unless quantised.
     _packed: dict = {}
     #: ``{field: axis}`` of every array that holds the colour channels (:meth:`mix_channels`).
@@ -426,12 +472,13 @@ class Model:
         fields = {f: np.asarray(arrays[f]) for f in cls.per_vertex + cls.indices + cls.shared}
         packed = {}
         for f in cls.per_vertex + cls.shared:
-            suffixes = ("", "_scale", "_offset") + tuple(
-                s for s in ("_bits", "_shape", "_rotation", "_axis") if f + s in arrays)
-            if f + "_scale" in arrays:
+            suffixes = ("",) + tuple(
+                s for s in ("_scale", "_offset", "_bits", "_step", "_planes", "_shape",
+                            "_rotation", "_axis", "_coded_bits") if f + s in arrays)
+            if f + "_scale" in arrays or f + "_step" in arrays:
                 packed[f] = {suffix: np.asarray(arrays[f + suffix]) for suffix in suffixes}
         for f, parts in packed.items():
-            if "_bits" in parts:
+            if "_bits" in parts or "_step" in parts:
                 fields[f] = dequantize_shared(parts)
             else:
                 fields[f] = (_dequantize_shared_8bit if f in cls.shared else dequantize)(
@@ -439,7 +486,9 @@ class Model:
         model = cls(**fields)
         if packed:
             model._packed = packed
-            model.bits = 8 * packed[cls.per_vertex[0]][""].itemsize
+            first = packed[cls.per_vertex[0]]
+            model.bits = (int(first["_coded_bits"]) if "_coded_bits" in first
+                          else 8 * first[""].itemsize)
         return model
 
     def quantized(self, bits: int = 16) -> "Model":
@@ -456,7 +505,15 @@ class Model:
         """What ``self.quantized(bits).to_arrays()`` returns, without the dequantised copy
         (for saving: an interpolated model of 70k vertices is 4.5 GB in float32)."""
         arrays = {f: getattr(self, f) for f in self.per_vertex + self.indices + self.shared}
+        if bits < 8 and not self.codes_per_vertex:
+            raise ValueError(f"a {self.kind!r} model stores its per-vertex numbers in 8 or 16 "
+                             f"bits, not {bits}")
         for f in self.per_vertex:
+            if bits < 8:
+                arrays.update({f + suffix: part for suffix, part in
+                               quantize_shared(arrays[f], None, mean_bits=bits).items()})
+                arrays[f + "_coded_bits"] = np.array(bits, np.int64)
+                continue
             q, scale, offset = quantize(arrays[f], bits)
             arrays.update({f: q, f + "_scale": scale, f + "_offset": offset})
         for f in self.shared:
@@ -488,11 +545,15 @@ class Model:
         divided by the number of vertices; integer storage adds its
         per-column float32 scale and offset, amortised the same way.
         """
-        if dtype is None:
+        coded = dtype is None and self.bits is not None and self.bits < 8
+        if dtype is None and not coded:
             dtype = {None: np.float32, 16: np.uint16, 8: np.uint8}[self.bits]
         v = self.n_vertices
         total = 0.0
         for f in self.per_vertex:
+            if coded:               # the coded stream with its step, planes and shape
+                total += sum(part.nbytes for part in self._packed[f].values()) / v
+                continue
             a = getattr(self, f)
             size, extra = _itemsize_and_extra(dtype, a[0].size, v)
             total += a[0].size * size + extra

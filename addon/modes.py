@@ -190,11 +190,10 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
         weights, clusters = int(m.group(3)), int(m.group(4) or DEFAULT_CLUSTERS)
         k = (_pca_order(m) + 1) ** 2
         rows = clusters * (weights + 1) * channels      # models.quantize_shared's rows
-        groups = len(models.shared_groups(k)) - 1
-        # SHARED_MEAN_BITS a number, and per band group its bits, float32 scale and offset;
-        # each of the two tables' principal channels (float32) and their axis (int64)
-        shared = rows * (k * models.SHARED_MEAN_BITS / 8 + groups * 9) \
-            + 2 * (channels * channels * 4 + 8)
+        # at most SHARED_MEAN_BITS a number and a float32 step a row; each of the two tables'
+        # principal channels (float32), axis, byte planes and shape (int64: 3 + 4 numbers)
+        shared = rows * (k * models.SHARED_MEAN_BITS / 8 + 4) \
+            + 2 * (channels * channels * 4 + 8 + 8) + 7 * 8
         return weights * each + 2 + shared / max(n_vertices, 1)     # + the uint16 label
     cols = n_directions * channels
     return cols * each + n_directions * 3 * 8 / max(n_vertices, 1)
@@ -252,7 +251,7 @@ def measure(model, bake) -> dict:
            "alpha_rmse": metrics.alpha_rmse(pred, truth, held[1])}
     del pred
     distributions = {}
-    for bits in (16, 8):
+    for bits in (16, 8) + ((models.CODED_BITS,) if stored.codes_per_vertex else ()):
         q = stored.quantized(bits)
         row[f"bytes_per_vertex_{bits}bit"] = q.bytes_per_vertex()
         if hasattr(q, "bytes_each"):
@@ -382,11 +381,14 @@ SPARSE_BASE_SHARE = 0.5
 
 def candidate_bits(spec: str) -> int:
     """The bits a budget candidate's per-vertex numbers are expected to be stored in, to
-    choose what to fit (:func:`stored_bits` decides from the fit): 8 for SH, SH per channel
-    and clustered PCA, 16 for the sparse and interpolated modes, as their 8-bit losses on the
-    Neghip bake (``MAX_8BIT_LOSS_DB``) had it. A candidate kept at 16 bits may then miss its
-    budget."""
-    return 16 if spec == "interp" or split_sparse(spec) else 8
+    choose what to fit (:func:`stored_bits` decides from the fit): 8 for SH and SH per
+    channel, 16 for the sparse and interpolated modes, as their 8-bit losses on the Neghip
+    bake (``MAX_8BIT_LOSS_DB``) had it, and for clustered PCA ``models.CODED_BITS`` (its
+    weights entropy coded, which a budget may choose beside 8 and 16 bits:
+    :func:`fit_within_bytes`). A candidate kept in more bits may then miss its budget."""
+    if spec == "interp" or split_sparse(spec):
+        return 16
+    return models.CODED_BITS if spec.startswith("pca") else 8
 
 
 def sparse_candidates(budget: float, n_directions: int, n_vertices: int,
@@ -504,7 +506,8 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     specs.sort(key=lambda s: max(sh_orders_needed([s]), default=-1))
     fitted = fit_all(specs, bake, progress=progress, cache=cache) if specs else []
     variants = [(i, bits) for i, (_, r) in enumerate(fitted)
-                for bits in dict.fromkeys((r["stored_bits"], 8))]
+                for bits in dict.fromkeys((r["stored_bits"], 8, models.CODED_BITS))
+                if f"psnr_{bits}bit" in r]
 
     def size(v):
         return fitted[v[0]][1][f"bytes_per_vertex_{v[1]}bit"]

@@ -157,6 +157,7 @@ class PCAModel(Model):
     indices = ("labels",)
     shared = ("means", "bases")
     channel_axes = {"means": 1, "bases": 2}
+    codes_per_vertex = True          # weights of each cluster's orthonormal basis
 
     def __init__(self, weights, labels, means, bases):
         self.weights = np.ascontiguousarray(weights, dtype=np.float32)

@@ -3,7 +3,7 @@ import re
 import numpy as np
 import pytest
 
-from pvrt.addon import bake_cache, directions, modes, sh
+from pvrt.addon import bake_cache, directions, models, modes, sh
 
 
 def _synthetic_bake(n_vertices=120, n_dirs=300, n_held=40, order=3, seed=0):
@@ -181,17 +181,20 @@ def test_budget_candidates_are_within_it_and_of_every_family():
         for s in pcas:                    # as many clusters as the budget holds
             m, q, base = map(int, re.match(r"pca(\d+)x(\d+)sh(\d+)", s).groups())
             assert q >= modes.MIN_BUDGET_CLUSTERS and q * m < v
-            assert modes.bytes_per_vertex(f"pca{m}x{q + 1}sh{base}", d, v, bits=8) > budget \
+            assert modes.bytes_per_vertex(f"pca{m}x{q + 1}sh{base}", d, v,
+                                          bits=modes.candidate_bits(s)) > budget \
                 or (q + 1) * m >= v
         # from SPARSE_MIN_BUDGET one sparse mode, its base within half the budget
         sparse_specs = [s for s in specs if "+r" in s]
         assert len(sparse_specs) == (budget >= modes.SPARSE_MIN_BUDGET)
         for s in sparse_specs:
             base, n = modes.split_sparse(s)
-            assert modes.bytes_per_vertex(base, d, v, bits=8) <= modes.SPARSE_BASE_SHARE * budget
+            assert modes.bytes_per_vertex(base, d, v, bits=modes.candidate_bits(base)) \
+                <= modes.SPARSE_BASE_SHARE * budget
             assert modes.bytes_per_vertex(f"{base}+r{n + 1}", d, v) > budget   # the most
         assert ("interp" in specs) == (modes.bytes_per_vertex("interp", d, v) <= budget)
-    assert modes.candidates_within(10, d, v) == []
+    assert modes.candidate_bits("pca48x16") == models.CODED_BITS < 8
+    assert modes.candidates_within(5, d, v) == []
     # PCA over SH 1,600 where 70k vertices amortise its tables, and only where the
     # directions determine it (a vertex faces about half of them)
     assert any(s.endswith("sh1600") for s in modes.candidates_within(1200, 4000, 70_000))

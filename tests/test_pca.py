@@ -96,33 +96,34 @@ def test_bytes_round_trip_and_quantisation():
     shared = 2 * (1 + 4) * 4 * 49 * 4 / 50
     assert model.bytes_per_vertex() == pytest.approx(4 * 4 + 2 + shared)
     q = model.quantized(16)
-    # means and bases as bit streams of SHARED_MEAN_BITS a number on average, with bits, a
-    # float32 scale and offset per row (2 clusters x (1 + 4) vectors x 4 channels) and band
-    # group (coefficients 0-3, 4-15, 16-48), and the tables' shapes
+    # means and bases as entropy-coded streams within SHARED_MEAN_BITS a number, with a
+    # float32 step per row (2 clusters x (1 + 4) vectors x 4 channels), and the tables' shapes
     stored = q.to_arrays()
-    rows, groups = 2 * (1 + 4) * 4, 3
+    rows = 2 * (1 + 4) * 4
     for f, n_rows in (("means", 2 * 4), ("bases", 2 * 4 * 4)):
-        assert stored[f + "_bits"].shape == stored[f + "_scale"].shape == (n_rows, groups)
+        # one step a row, or one for all where the rows weigh alike (the means: 25 vertices
+        # in each cluster)
+        assert stored[f + "_step"].shape == ((1,) if f == "means" else (n_rows,))
+        assert stored[f + "_step"].dtype == np.float32
         assert stored[f].dtype == np.uint8 and stored[f].ndim == 1
-    numbers = np.concatenate([(stored[f + "_bits"] * [4, 12, 33]).reshape(-1)
-                              for f in ("means", "bases")])
-    assert numbers.sum() <= models.SHARED_MEAN_BITS * rows * 49
+        assert stored[f].size <= models.SHARED_MEAN_BITS * n_rows * 49 / 8
     shared_q = sum(a.nbytes for k, a in stored.items() if k.startswith(("means", "bases")))
     for f in ("means", "bases"):                    # quantised in their principal channels
         rotation = stored[f + "_rotation"]
         np.testing.assert_allclose(rotation @ rotation.T, np.eye(4), atol=1e-5)
         assert int(stored[f + "_axis"]) == model.channel_axes[f]
-    assert shared_q <= (rows * (49 * models.SHARED_MEAN_BITS / 8 + groups * 9) + 8 * 7 + 2 * 24
+    assert shared_q <= (rows * (49 * models.SHARED_MEAN_BITS / 8 + 4) + 2 * (8 + 8 * 4)
                         + 2 * (4 * 4 * 4 + 8))
     assert q.bytes_per_vertex() == pytest.approx(4 * 2 + 2 + shared_q / 50 + 4 * 8 / 50)
-    assert q.bytes_per_vertex() == pytest.approx(modes.bytes_per_vertex("pca4x2sh49", 8, 50),
-                                                 abs=(8 * 7 + 2 * 24) / 50)  # shapes, padding
+    assert q.bytes_per_vertex() <= modes.bytes_per_vertex("pca4x2sh49", 8, 50)
     assert q.bases.dtype == np.float32  # evaluated dequantised
     again = modes.load_model(q.to_arrays())
     assert again.to_arrays()["bases"].dtype == np.uint8
     np.testing.assert_allclose(again.evaluate_set(HELD), q.evaluate_set(HELD), atol=1e-6)
     ref = model.evaluate_set(HELD)
-    assert metrics.psnr(q.evaluate_set(HELD), ref) > 45     # 3 bits on average: about 48 dB
+    # at most 3 bits a number, where a table of 392 numbers (the means) pays the coder's
+    # learning of their distribution: about 36 dB
+    assert metrics.psnr(q.evaluate_set(HELD), ref) > 33
     np.testing.assert_array_equal(q.labels, model.labels)
     with pytest.raises(ValueError, match="clusters"):
         pca.fit_pca(None, None, None, 4, 70000, sh_model=models.SHModel(np.zeros((5, 1, 4))))
@@ -227,72 +228,92 @@ def test_em_rounds_in_vertex_blocks_fit_as_in_one(monkeypatch):
                                complete(x, x_hat)[10:33], rtol=1e-5, atol=1e-6)
 
 
-def test_shared_rows_keep_their_high_bands_within_half_a_step():
+def test_every_table_number_comes_back_within_its_row_s_step():
     """A basis row whose first coefficients are 1,000 times its last (the low bands of a
-    radiance basis against its high ones) keeps its high bands to their own step."""
+    radiance basis against its high ones), a constant row and a row of weight 0: every number
+    comes back within ``1 - SHARED_ROUNDING`` of its row's step, the high bands to the same
+    step as the low ones (not to 1e3 / 255 of one scale), the unweighted row as zeros."""
     rng = np.random.default_rng(3)
     a = rng.normal(size=(2, 3, 4, 49)) * np.where(np.arange(49) < 4, 1e3, 1.0)
-    a[1, 2, 0] = 7.0                      # a constant row comes back exact, in 0 bits
-    parts = models.quantize_shared(a, mean_bits=8)
-    assert parts[""].dtype == np.uint8 and parts["_bits"].shape == (24, 3)
-    row = np.ravel_multi_index((1, 2, 0), (2, 3, 4))
-    np.testing.assert_array_equal(parts["_bits"][row], 0)
-    # (a group of 4 may come out closer in 7 bits than in 8: the least error is chosen)
-    assert np.all(np.delete(parts["_bits"], row, axis=0) >= 7)
+    a[1, 2, 0] = 7.0
+    weights = np.ones(24)
+    weights[5] = 0.0
+    parts = models.quantize_shared(a, weights, mean_bits=8)
+    assert parts[""].dtype == np.uint8 and parts["_step"].shape == (24,)
+    assert parts[""].size <= 8 * a.size / 8
     back = models.dequantize_shared(parts)
-    levels = (2.0 ** parts["_bits"].reshape(2, 3, 4, 3)) - 1
-    for g, (lo, hi) in enumerate(zip([0, 4, 16], [4, 16, 49])):
-        group = a[..., lo:hi]
-        step = (group.max(-1) - group.min(-1)) / np.maximum(levels[..., g], 1)
-        slack = 1e-4 * np.abs(group).max()            # float32 rounding
-        assert np.all(np.abs(back[..., lo:hi] - group).max(-1) <= step / 2 + slack)
-    assert np.all(np.abs(back[..., 4:] - a[..., 4:]) < 0.05)   # not the 1e3 / 255 of one scale
-    np.testing.assert_allclose(back[1, 2, 0], 7.0)
+    assert back.shape == a.shape and back.dtype == np.float32
+    step = parts["_step"].reshape(2, 3, 4, 1)
+    error = np.abs(back - a)
+    slack = 1e-4 * np.abs(a).max(axis=-1, keepdims=True) * 1e-2      # float32 rounding
+    kept = np.ones(24, bool)
+    kept[5] = False
+    assert np.all((error <= (1 - models.SHARED_ROUNDING) * step + slack).reshape(24, 49)[kept])
+    np.testing.assert_array_equal(back.reshape(24, 49)[5], 0.0)
+    assert parts["_step"][5] == 0
+    assert parts["_step"][kept].max() < 1.0        # one 8-bit scale over a row: 6e3 / 255
+    np.testing.assert_allclose(back[1, 2, 0], 7.0, atol=(1 - models.SHARED_ROUNDING)
+                               * parts["_step"][np.ravel_multi_index((1, 2, 0), (2, 3, 4))])
     np.testing.assert_array_equal(models.shared_groups(49), [0, 4, 16, 49])
     np.testing.assert_array_equal(models.shared_groups(900), [0, 4, 16, 64, 256, 900])
     np.testing.assert_array_equal(models.shared_groups(1), [0, 1])
 
 
+def test_hard_tables_round_trip():
+    """All zeros (no bytes but the coder's), one bright number among zeros, and numbers of
+    ten orders of magnitude, each within the budget and back within its step."""
+    zeros = np.zeros((4, 2, 49), np.float32)
+    parts = models.quantize_shared(zeros)
+    np.testing.assert_array_equal(models.dequantize_shared(parts), zeros)
+    assert parts[""].size <= 3 * zeros.size / 8
+    spot = zeros.copy()
+    spot[2, 1, 7] = 1e4
+    parts = models.quantize_shared(spot, mean_bits=3)
+    back = models.dequantize_shared(parts)
+    assert parts[""].size <= 3 * spot.size / 8
+    assert abs(back[2, 1, 7] - 1e4) <= (1 - models.SHARED_ROUNDING) * parts["_step"].max()
+    assert np.abs(back).sum() - abs(back[2, 1, 7]) == 0
+    wide = np.random.default_rng(2).normal(size=(6, 2, 49)) * 10.0 ** np.arange(-5, 5)[:, None, None][:6]
+    parts = models.quantize_shared(wide, mean_bits=4)
+    assert parts[""].size <= 4 * wide.size / 8
+    assert parts["_step"].shape == (1,)                  # equal weights: one step
+    step = parts["_step"][0]
+    assert np.all(np.abs(models.dequantize_shared(parts) - wide) <= 0.6 * step * (1 + 1e-5))
+
+
+def _pack(values: np.ndarray, bits: int) -> np.ndarray:
+    """``values`` (n,) of at most ``bits`` bits each as a little-endian bit stream (uint8): how
+    models saved with fixed-rate tables stored them."""
+    planes = (values[:, None].astype(np.uint8) >> np.arange(bits, dtype=np.uint8)) & 1
+    return np.packbits(planes.reshape(-1), bitorder="little")
+
+
 @pytest.mark.parametrize("bits", range(1, 9))
 def test_bit_streams_round_trip(bits):
     values = np.random.default_rng(bits).integers(0, 1 << bits, size=37).astype(np.uint8)
-    stream = models._pack(values, bits)
+    stream = _pack(values, bits)
     assert stream.nbytes == (37 * bits + 7) // 8
     np.testing.assert_array_equal(models._unpack(stream, bits, 37), values)
 
 
-def test_bits_go_where_the_error_weighs_and_stay_within_their_mean():
-    # two items of 10 numbers: the first's error weighs 4**6 times the second's
-    b = np.arange(9)
-    errors = np.stack([4.0 ** (6 - b), 4.0 ** -b])
-    bits = models.allocate_bits(errors, np.array([10, 10]), mean_bits=4)
-    assert bits.sum() * 10 <= 4 * 20
-    assert bits[0] - bits[1] >= 5, bits          # ~log4 of the weight apart, within the mean
-    np.testing.assert_array_equal(models.allocate_bits(errors, np.array([10, 10]), 0), [0, 0])
-    np.testing.assert_array_equal(models.allocate_bits(errors, np.array([10, 10]), 8), [8, 8])
-
-
-def test_weighted_rows_get_more_bits_and_less_error_than_uniform_bits():
+def test_weighted_rows_get_finer_steps_and_less_error_than_equal_weights():
     """A table whose first rows carry 1,000 times the weight (a cluster's mean and leading
-    basis vectors against its last): weighting by it lowers the weighted error against
-    every group in the same bits, at the same mean bits."""
+    basis vectors against its last): weighting by it gives them steps about sqrt(1000)
+    finer and lowers the weighted error against equal weights, in the same mean bits."""
     rng = np.random.default_rng(8)
     a = rng.normal(size=(8, 2, 49)).astype(np.float32)
     weights = np.repeat(np.where(np.arange(8) < 2, 1000.0, 1.0), 2)
     parts = models.quantize_shared(a, weights, mean_bits=5)
-    sizes = np.array([4, 12, 33])
-    mean = (parts["_bits"] * sizes).sum() / (16 * 49)
-    assert mean <= 5
-    assert parts["_bits"][:4].min() > parts["_bits"][4:].max()
-    rows = a.reshape(16, 49).astype(np.float64)
-    uniform = sum((weights * models._quantize_groups(rows[:, lo:hi], np.full(16, 5))[3]).sum()
-                  for lo, hi in ((0, 4), (4, 16), (16, 49)))       # every group in 5 bits
     unweighted = models.quantize_shared(a, None, mean_bits=5)
+    for p in (parts, unweighted):
+        assert p[""].size <= 5 * a.size / 8
+    np.testing.assert_allclose(parts["_step"][4:] / parts["_step"][:4].max(), np.sqrt(1000),
+                               rtol=1e-3)
 
     def weighted_error(p):
         return (weights[:, None] * ((models.dequantize_shared(p) - a).reshape(16, 49)) ** 2).sum()
 
-    assert weighted_error(parts) < 0.5 * min(uniform, weighted_error(unweighted))
+    assert weighted_error(parts) < 0.5 * weighted_error(unweighted)
 
 
 def test_a_table_of_correlated_channels_is_quantised_in_its_principal_ones():
@@ -316,33 +337,37 @@ def test_a_table_of_correlated_channels_is_quantised_in_its_principal_ones():
         assert back.shape == a.shape and back.dtype == np.float32
         return (weights[:, None] * ((back - a).reshape(48, 49)) ** 2).sum()
 
-    sizes = np.array([4, 12, 33])
-    assert (rotated["_bits"] * sizes).sum() <= 3 * 48 * 49
+    assert rotated[""].size <= 3 * 48 * 49 / 8
     assert weighted_error(rotated) < 0.5 * weighted_error(plain)
     for axis in (0, 3, -1):                      # blocks run along the first axis
         with pytest.raises(ValueError, match="channel_axis"):
             models.quantize_shared(a, weights, mean_bits=3, channel_axis=axis)
 
 
-def test_a_few_large_numbers_do_not_stretch_a_group_s_levels():
-    """A group of 200 numbers with one far out: at 3 bits, levels over its whole range would
-    leave most numbers in one or two of them; a narrower range (the far one clipped) errs
-    less, and the range is kept whole where that errs least."""
-    rng = np.random.default_rng(5)
-    group = np.concatenate([rng.normal(size=200), [40.0]])[None, :]
-    q, scale, offset, error, choice = models._quantize_groups(group, np.array([3]))
-    assert models.CLIP_FRACTIONS[choice[0]] < 1
-    again = models._quantize_groups(group, np.array([3]), choice)   # the fraction reused
-    for kept, new in zip((q, scale, offset, error, choice), again):
-        np.testing.assert_array_equal(kept, new)
-    lo, span = group.min(), np.ptp(group)
-    whole = np.rint((group - lo) / (span / 7)) * (span / 7) + lo
-    assert error[0] < 0.5 * ((whole - group) ** 2).sum()
-    np.testing.assert_allclose(((q * scale[:, None] + offset[:, None] - group) ** 2).sum(),
-                               error[0])
-    assert q.max() <= 7 and 0 < scale[0] < span / 7
-    even = np.linspace(-1, 1, 8)[None, :]          # 8 levels fit 8 even numbers exactly
-    assert models._quantize_groups(even, np.array([3]))[3][0] < 1e-20
+def test_a_model_saved_with_fixed_rate_tables_still_loads():
+    """Models saved with each band group of each row in its own bits, scale and offset
+    (before the tables were entropy coded) load to their dequantised tables."""
+    values = low_rank_sharp(50, DIRS, seed=4)
+    model = pca.fit_pca(values, np.ones(values.shape[:2], bool), DIRS, 4, 2, L=6)
+    arrays = model.quantized_arrays(8)
+    for f in ("means", "bases"):
+        rows = getattr(model, f).reshape(-1, 49)
+        bits = np.tile(np.array([8, 6, 5], np.uint8), (len(rows), 1))
+        scale, offset = np.empty(bits.shape, np.float32), np.empty(bits.shape, np.float32)
+        streams = {}
+        for g, (lo, hi) in enumerate([(0, 4), (4, 16), (16, 49)]):
+            low, span = rows[:, lo:hi].min(1), np.ptp(rows[:, lo:hi], axis=1)
+            scale[:, g] = np.where(span > 0, span / (2 ** bits[0, g] - 1), 1)
+            offset[:, g] = low
+            streams[g] = np.rint((rows[:, lo:hi] - low[:, None]) / scale[:, g:g + 1])
+        packed = [_pack(streams[g].reshape(-1), int(bits[0, g])) for g in (2, 1, 0)]  # bits 5, 6, 8
+        for suffix in ("_step", "_planes", "_rotation", "_axis"):
+            del arrays[f + suffix]
+        arrays.update({f: np.concatenate(packed), f + "_bits": bits, f + "_scale": scale,
+                       f + "_offset": offset})
+    old = modes.load_model(arrays)
+    assert old.bases.shape == model.bases.shape and old.bases.dtype == np.float32
+    assert metrics.psnr(old.evaluate_set(HELD), model.evaluate_set(HELD)) > 45
 
 
 def test_a_model_saved_with_8bit_tables_still_loads():
@@ -360,10 +385,36 @@ def test_a_model_saved_with_8bit_tables_still_loads():
             scale[:, g] = np.where(span > 0, span / 255, 1)
             offset[:, g] = low
             q[:, lo:hi] = np.rint((rows[:, lo:hi] - low[:, None]) / scale[:, g:g + 1])
-        for suffix in ("_bits", "_shape"):
+        for suffix in ("_step", "_planes", "_shape", "_rotation", "_axis"):
             del arrays[f + suffix]
         arrays.update({f: q.reshape(getattr(model, f).shape), f + "_scale": scale,
                        f + "_offset": offset})
     old = modes.load_model(arrays)
     assert old.to_arrays()["bases"].shape == model.bases.shape
     assert metrics.psnr(old.evaluate_set(HELD), model.evaluate_set(HELD)) > 60
+
+
+def test_weights_coded_in_fewer_bits_round_trip_within_their_mean():
+    """Clustered PCA weights entropy coded in ``CODED_BITS`` bits a weight on average: one
+    step for all, the stream within the mean, the bytes counted, saved and loaded alike;
+    other modes refuse bits below 8."""
+    values = low_rank_sharp(400, DIRS, seed=4)
+    model = pca.fit_pca(values, np.ones(values.shape[:2], bool), DIRS, 8, 2, L=6)
+    bits = models.CODED_BITS
+    q = model.quantized(bits)
+    assert q.bits == bits
+    stored = q.to_arrays()
+    assert stored["weights"].dtype == np.uint8 and stored["weights_step"].shape == (1,)
+    assert stored["weights"].size <= bits * model.weights.size / 8
+    tables = model.quantized(8).bytes_per_vertex() - 8 - 8 * 8 / 400
+    assert q.bytes_per_vertex() == pytest.approx(
+        tables + sum(a.nbytes for k, a in stored.items() if k.startswith("weights")) / 400)
+    assert q.bytes_per_vertex() < model.quantized(8).bytes_per_vertex()
+    step = float(stored["weights_step"][0])
+    assert np.abs(q.weights - model.weights).max() <= (1 - models.SHARED_ROUNDING) * step * 1.001
+    again = modes.load_model(stored)
+    assert again.bits == bits and again.bytes_per_vertex() == pytest.approx(q.bytes_per_vertex())
+    np.testing.assert_allclose(again.evaluate_set(HELD), q.evaluate_set(HELD), atol=1e-6)
+    assert metrics.psnr(q.evaluate_set(HELD), model.evaluate_set(HELD)) > 30
+    with pytest.raises(ValueError, match="8 or 16"):
+        models.SHModel(np.zeros((3, 4, 9), np.float32)).quantized(bits)
