@@ -155,8 +155,8 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     when None): equal steps in the weighted error, what minimises it for a given entropy.
     The integers are LZMA-coded (:func:`_code`); ``c`` is about the smallest whose coded
     stream fits ``mean_bits`` a number (None: ``SHARED_MEAN_BITS``), found on the integers'
-    entropy and the coder's measured bytes against it (a table of zeros may take the
-    coder's few bytes more). Rows of weight 0 are stored as zeros.
+    entropy, then on the coder's bytes (a table of zeros may take the coder's few bytes
+    more). Rows of weight 0 are stored as zeros.
 
     ``channel_axis``: the axis of ``a`` (not the first or the last) that holds the colour
     channels. The table is then quantised in its principal channels
@@ -187,17 +187,18 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     root = np.sqrt(np.maximum(weights, 0.0))
     sample = _sample_rows(*rows.shape)
     start = _log_rms(rows, root) + 2.0 - mean_bits
-    ratio, best, log_c = 1.0, None, start
-    for _ in range(CODING_ROUNDS):     # the coder's bytes against the entropy, measured
-        log_c = _bisect_log_step(lambda lc: ratio * _entropy_bytes(rows, root, lc, sample)
-                                 > (1 - CODING_MARGIN) * budget, start)
+    aim = (1 - CODING_MARGIN) * budget
+    log_c = _bisect_log_step(lambda lc: _entropy_bytes(rows, root, lc, sample) > aim, start)
+    best, tried = None, []
+    for _ in range(CODING_ROUNDS):
         step, z = _table_integers(rows, root, log_c)
         coded, planes = _code(z)
         if coded.size <= budget and (best is None or coded.size > best[1].size):
             best = step, coded, planes
-        if (1 - 5 * CODING_MARGIN) * budget <= coded.size <= budget:
+        if (1 - 5 * CODING_MARGIN) * budget <= coded.size <= budget or not z.any():
             break
-        ratio *= coded.size / max(budget, 1.0)
+        tried.append((log_c, np.log(max(coded.size, 1))))
+        log_c = _next_log_step(tried, np.log(aim))
     while best is None:                # the rare table the coder does worse on: coarser
         log_c += 1.0 / 32
         step, z = _table_integers(rows, root, log_c)
@@ -212,6 +213,18 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     if rotation is not None:
         out.update(_rotation=rotation, _axis=np.array(channel_axis % a.ndim, np.int64))
     return out
+
+
+def _next_log_step(tried: list, log_aim: float) -> float:
+    """The log2 step scale whose coded bytes should be ``exp(log_aim)``: from the last two
+    ``(log_c, log bytes)`` tried, by the secant; from one, at a bit a number less per
+    doubling of the step (the slope of a uniform quantiser's entropy)."""
+    (c1, b1), slope = tried[-1], None
+    if len(tried) > 1 and tried[-2][0] != c1 and tried[-2][1] != b1:
+        slope = (b1 - tried[-2][1]) / (c1 - tried[-2][0])
+    if slope is None or slope >= 0:
+        slope = -1.0 / 3.0         # -1 bit of about 3 a number per doubling
+    return c1 + float(np.clip((log_aim - b1) / slope, -4.0, 4.0))   # at most 16 times
 
 
 def _log_rms(rows: np.ndarray, root: np.ndarray) -> float:
@@ -233,9 +246,13 @@ def _bisect_log_step(too_big, start: float, width: float = 16.0, rounds: int = 2
 
 
 def _table_integers(rows: np.ndarray, root: np.ndarray, log_c: float):
-    """(step (rows,) float32, zigzag integers (rows, K) int64) of :func:`quantize_shared`."""
+    """(step (rows,) float32, zigzag integers (rows, K) int64) of :func:`quantize_shared`.
+
+    A step is at least ``2^-20`` of its row's largest number: finer ones only code float32
+    rounding (and would overflow the integers)."""
     step = np.where(root > 0, np.exp2(log_c) / np.where(root > 0, root, 1.0), 0.0)
-    step = step.astype(np.float32)
+    largest = np.abs(rows).max(axis=1, initial=0.0)
+    step = np.where(step > 0, np.maximum(step, largest * 2.0 ** -20), 0.0).astype(np.float32)
     inverse = np.where(step > 0, 1.0 / np.where(step > 0, step, 1.0), 0.0).astype(np.float32)
     z = np.empty(rows.shape, np.int64)
     for p in _blocks(rows):
@@ -274,10 +291,11 @@ def _entropy_bytes(rows: np.ndarray, root: np.ndarray, log_c: float,
     return bits / 8 * len(rows) / max(len(z), 1)
 
 
-#: Rounds of :func:`quantize_shared`'s step search on the coder's measured bytes, and the
-#: share of the budget they leave for the coder's bytes to vary from the measured ratio
-#: (on the Neghip bases a second round aimed at the whole budget came 0.03 % over it).
-CODING_ROUNDS = 3
+#: Most codings of :func:`quantize_shared`'s step search (the first at the entropy's
+#: estimate, then by the secant on the coder's bytes), and the share of the budget it aims
+#: under (on the Neghip bases a coding aimed at the whole budget came 0.03 % over it); it
+#: stops within 5 margins under the budget.
+CODING_ROUNDS = 5
 CODING_MARGIN = 0.002
 
 #: The shared tables' coder: raw LZMA2 (no container: a small table's header would cost more
