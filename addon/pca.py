@@ -99,13 +99,21 @@ def _refill_empty(labels: np.ndarray, dist: np.ndarray, k: int) -> np.ndarray:
     return labels
 
 
+#: Largest ``min(N, F) / (m + 10)`` for which :func:`principal_components` is exact. The
+#: Gram matrix costs about ``min(N, F)^2 max(N, F)``, the range finder about six products of
+#: ``N F (m + 10)``. On a 1,476-vertex cluster of the Neghip bake at SH 1,600 and 256
+#: components (ratio 5.5) the exact one took 3.7 against 8.5 s and left 0.192 of the
+#: cluster's norm unexplained against the range finder's 0.195 (README, 2026-12-19).
+GRAM_MAX_RATIO = 6
+
+
 def principal_components(x: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
     """Top ``m`` right singular vectors of a centred matrix.
 
     Exact (the eigenvectors of the smaller Gram matrix, ``x x^T`` or ``x^T x``: several times
-    cheaper than an SVD) when ``m`` is not much smaller than ``x``, else a randomised range
-    finder (Halko et al. 2011, ten extra columns, two power iterations). Rows beyond
-    ``min(N, F)`` (or beyond the rank) are zero.
+    cheaper than an SVD) when ``min(N, F)`` is at most ``GRAM_MAX_RATIO`` times ``m + 10``,
+    else a randomised range finder (Halko et al. 2011, ten extra columns, two power
+    iterations). Rows beyond ``min(N, F)`` (or beyond the rank) are zero.
 
     Parameters
     ----------
@@ -117,7 +125,7 @@ def principal_components(x: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
     (m, F) float64 with orthonormal non-zero rows
     """
     p = m + 10
-    if min(x.shape) <= 2 * p:
+    if min(x.shape) <= GRAM_MAX_RATIO * p:
         vt = _gram_components(x, m)
     else:
         y = x @ np.random.default_rng(seed).normal(size=(x.shape[1], p))

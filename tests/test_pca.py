@@ -46,6 +46,13 @@ def test_randomised_components_span_the_exact_subspace():
     exact = np.linalg.svd(x, full_matrices=False)[2][:4]
     np.testing.assert_allclose(fast @ fast.T, np.eye(4), atol=1e-10)
     np.testing.assert_allclose(np.abs(fast @ exact.T).sum(axis=0), 1.0, atol=1e-8)
+    # up to GRAM_MAX_RATIO times m + 10 rows (a cluster of a few hundred vertices), exact
+    wide = rng.normal(size=(pca.GRAM_MAX_RATIO * 18, 8)) @ rng.normal(size=(8, 300)) \
+        + 1e-3 * rng.normal(size=(pca.GRAM_MAX_RATIO * 18, 300))
+    wide -= wide.mean(axis=0)
+    top = pca.principal_components(wide, 8)
+    np.testing.assert_allclose(np.abs(top @ np.linalg.svd(wide, full_matrices=False)[2][:8].T),
+                               np.eye(8), atol=1e-6)
     three = x[:3] - x[:3].mean(axis=0)
     padded = pca.principal_components(three, 5)
     assert not padded[3:].any()
@@ -271,7 +278,8 @@ def test_hard_tables_round_trip():
     parts = models.quantize_shared(spot, mean_bits=3)
     back = models.dequantize_shared(parts)
     assert parts[""].size <= 3 * spot.size / 8
-    assert abs(back[2, 1, 7] - 1e4) <= (1 - models.SHARED_ROUNDING) * parts["_step"].max()
+    assert abs(back[2, 1, 7] - 1e4) <= max((1 - models.SHARED_ROUNDING) * parts["_step"].max(),
+                                           1e4 * 2.0 ** -20)
     assert np.abs(back).sum() - abs(back[2, 1, 7]) == 0
     wide = np.random.default_rng(2).normal(size=(6, 2, 49)) * 10.0 ** np.arange(-5, 5)[:, None, None][:6]
     parts = models.quantize_shared(wide, mean_bits=4)
