@@ -80,10 +80,11 @@ def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarr
 #: ``SHARED_MEAN_BITS`` bits a number on average, whatever the per-vertex bits, entropy
 #: coded (:func:`quantize_shared`) in the table's principal channels
 #: (:func:`principal_rotation`). Smaller shared arrays (directions) stay float32. On the
-#: 16,650-vertex Neghip mesh's ``pca256x23sh1600`` tables (README, 2026-12-19) this gave
-#: 37.86 dB held-out against 37.66 with the fixed-rate bits per band group it replaces
-#: (kept below to load models saved with them), in fewer bytes: 1 step a row for their
-#: bits, scale and offset per band group.
+#: 16,650-vertex Neghip mesh's ``pca256x23sh1600`` (README, 2026-12-19) tables coded in
+#: 3.25 bits a number gave 37.86 dB held-out in 1,148 B a vertex, against 37.66 dB in
+#: 1,187 B with the fixed-rate 3 bits per band group they replace, whose bits, scale and
+#: offset per band group cost 77 B a vertex beside their numbers (a step a row: 6 B). Those
+#: tables still load (:func:`_decode_fixed_rate`).
 SHARED_QUANTISED_NDIM = 3
 SHARED_MEAN_BITS = 3
 SHARED_MAX_BITS = 8
@@ -124,8 +125,6 @@ def _group_slices(k: int) -> list[slice]:
 def _group_sizes(k: int) -> np.ndarray:
     """Coefficients in each band group of a shared row of ``k`` coefficients."""
     return np.diff(shared_groups(k))
-
-
 
 
 def _unpack(stream: np.ndarray, bits: int, n: int) -> np.ndarray:
@@ -262,7 +261,7 @@ def _table_integers(rows: np.ndarray, root: np.ndarray, log_c: float):
     return step, z
 
 
-#: Numbers (whole rows, evenly spaced) whose entropy :func:`quantize_shared`'s step search
+#: Numbers (whole rows, a seeded sample) whose entropy :func:`quantize_shared`'s step search
 #: estimates a table's from.
 ENTROPY_SAMPLE_VALUES = 1 << 22
 
@@ -305,6 +304,7 @@ CODING_MARGIN = 0.002
 #: within 1 % of preset 6's bytes at 8 times its speed (12 against 1.5 MB/s here). On the
 #: Neghip bases preset 6 took 5 % under their entropy per band group, bz2 1 % over it, zlib
 #: 10 % over.
+#: Saved models decode with it: a change needs a new key beside ``"_step"``.
 LZMA_FILTERS = ({"id": lzma.FILTER_LZMA2, "preset": 6, "mf": lzma.MF_HC3, "nice_len": 8,
                  "depth": 4, "dict_size": 1 << 22, "lc": 0, "lp": 0, "pb": 0},)
 
