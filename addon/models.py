@@ -184,25 +184,28 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     rows = _rows(a)
     budget = mean_bits * rows.size / 8
     root = np.sqrt(np.maximum(weights, 0.0))
+    # finer steps than 2^-20 of a row's largest number only code float32 rounding (and
+    # would overflow the integers)
+    least = np.abs(rows).max(axis=1, initial=0.0) * 2.0 ** -20
     sample = _sample_rows(*rows.shape)
+    sampled = rows[sample], root[sample], least[sample]
     start = _log_rms(rows, root) + 2.0 - mean_bits
     aim = (1 - CODING_MARGIN) * budget
-    log_c = _bisect_log_step(lambda lc: _entropy_bytes(rows, root, lc, sample) > aim, start)
+    log_c = _bisect_log_step(
+        lambda lc: _entropy_bytes(_table_integers(*sampled, lc)[1], len(rows)) > aim, start)
     best, tried = None, []
     for _ in range(CODING_ROUNDS):
-        step, z = _table_integers(rows, root, log_c)
-        coded, planes = _code(z)
+        step, coded, planes, empty = _code_at(rows, root, least, log_c)
         if coded.size <= budget and (best is None or coded.size > best[1].size):
             best = step, coded, planes
-        if (1 - 5 * CODING_MARGIN) * budget <= coded.size <= budget or not z.any():
+        if (1 - 5 * CODING_MARGIN) * budget <= coded.size <= budget or empty:
             break
         tried.append((log_c, np.log(max(coded.size, 1))))
         log_c = _next_log_step(tried, np.log(aim))
     while best is None:                # the rare table the coder does worse on: coarser
         log_c += 1.0 / 32
-        step, z = _table_integers(rows, root, log_c)
-        coded, planes = _code(z)
-        if coded.size <= budget or not z.any():
+        step, coded, planes, empty = _code_at(rows, root, least, log_c)
+        if coded.size <= budget or empty:
             best = step, coded, planes
     step, coded, planes = best
     if len(step) and np.all(step == step[0]):
@@ -244,14 +247,11 @@ def _bisect_log_step(too_big, start: float, width: float = 16.0, rounds: int = 2
     return hi
 
 
-def _table_integers(rows: np.ndarray, root: np.ndarray, log_c: float):
-    """(step (rows,) float32, zigzag integers (rows, K) int64) of :func:`quantize_shared`.
-
-    A step is at least ``2^-20`` of its row's largest number: finer ones only code float32
-    rounding (and would overflow the integers)."""
+def _table_integers(rows: np.ndarray, root: np.ndarray, least: np.ndarray, log_c: float):
+    """(step (rows,) float32, zigzag integers (rows, K) int64) of :func:`quantize_shared`:
+    steps ``2^log_c / root``, each at least its ``least`` (0 where ``root`` is)."""
     step = np.where(root > 0, np.exp2(log_c) / np.where(root > 0, root, 1.0), 0.0)
-    largest = np.abs(rows).max(axis=1, initial=0.0)
-    step = np.where(step > 0, np.maximum(step, largest * 2.0 ** -20), 0.0).astype(np.float32)
+    step = np.where(step > 0, np.maximum(step, least), 0.0).astype(np.float32)
     inverse = np.where(step > 0, 1.0 / np.where(step > 0, step, 1.0), 0.0).astype(np.float32)
     z = np.empty(rows.shape, np.int64)
     for p in _blocks(rows):
@@ -259,6 +259,14 @@ def _table_integers(rows: np.ndarray, root: np.ndarray, log_c: float):
         mag = np.floor(np.abs(x) * inverse[p, None] + np.float32(SHARED_ROUNDING))
         z[p] = 2 * mag.astype(np.int64) - ((x < 0) & (mag > 0))
     return step, z
+
+
+def _code_at(rows, root, least, log_c: float):
+    """(step, coded stream, byte planes, whether every integer is 0) of the table at
+    ``log_c`` (:func:`_table_integers`, :func:`_code`)."""
+    step, z = _table_integers(rows, root, least, log_c)
+    coded, planes = _code(z)
+    return step, coded, planes, not z.any()
 
 
 #: Numbers (whole rows, a seeded sample) whose entropy :func:`quantize_shared`'s step search
@@ -273,21 +281,16 @@ def _sample_rows(n_rows: int, k: int) -> np.ndarray:
     return np.sort(np.random.default_rng(0).choice(n_rows, count, replace=False))
 
 
-def _entropy_bytes(rows: np.ndarray, root: np.ndarray, log_c: float,
-                   sample: np.ndarray) -> float:
-    """Order-0 entropy in bytes of :func:`_table_integers` at ``log_c``, a histogram per band
-    group (:func:`shared_groups`), estimated from the rows ``sample``."""
-    _, z = _table_integers(rows[sample], root[sample], log_c)
+def _entropy_bytes(z: np.ndarray, n_rows: int) -> float:
+    """Order-0 entropy in bytes of a table of ``n_rows`` rows estimated from the zigzag
+    integers ``z`` of some of them, a histogram per band group (:func:`shared_groups`);
+    the integers stay below 2^22 (the steps' least)."""
     bits = 0.0
-    for g in _group_slices(rows.shape[1]):
-        values = z[:, g].ravel()
-        if values.max(initial=0) < 1 << 20:
-            counts = np.bincount(values)
-            counts = counts[counts > 0]
-        else:                        # a fine step: a histogram would not fit
-            counts = np.unique(values, return_counts=True)[1]
+    for g in _group_slices(z.shape[1]):
+        counts = np.bincount(z[:, g].ravel())
+        counts = counts[counts > 0]
         bits -= float((counts * np.log2(counts / counts.sum())).sum())
-    return bits / 8 * len(rows) / max(len(z), 1)
+    return bits / 8 * n_rows / max(len(z), 1)
 
 
 #: Most codings of :func:`quantize_shared`'s step search (the first at the entropy's
