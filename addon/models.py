@@ -17,6 +17,7 @@ vertex:
 
 from __future__ import annotations
 
+import copy
 import lzma
 
 import numpy as np
@@ -436,6 +437,9 @@ class Model:
     #: weights. That is what minimises the error for their entropy when every number
     #: weighs alike in the radiance (weights of an orthonormal basis).
     codes_per_vertex = False
+    #: Bits a number of the quantised shared tables on average (None: ``SHARED_MEAN_BITS``);
+    #: a byte budget raises it to fill the bytes the rest leaves (:meth:`with_table_bits`).
+    table_bits: float | None = None
     #: Quantised per-vertex arrays, ``{field: (q, scale, offset)}``; empty unless quantised.
     _packed: dict = {}
     #: ``{field: axis}`` of every array that holds the colour channels (:meth:`mix_channels`).
@@ -515,9 +519,9 @@ class Model:
     def quantized(self, bits: int = 16) -> "Model":
         """Copy whose per-vertex arrays are quantised to ``bits`` bits (evaluated dequantised).
 
-        Shared arrays of ``SHARED_QUANTISED_NDIM`` or more dimensions are stored in
-        ``SHARED_MEAN_BITS`` bits a number on average whatever ``bits`` is, allocated by
-        :meth:`shared_row_weights`. Quantising an already quantised model starts again from
+        Shared arrays of ``SHARED_QUANTISED_NDIM`` or more dimensions (:meth:`table_fields`)
+        are stored in :attr:`table_bits` bits a number on average whatever ``bits`` is,
+        allocated by :meth:`shared_row_weights`. Quantising an already quantised model starts again from
         its dequantised values.
         """
         return type(self).from_arrays(self.quantized_arrays(bits))
@@ -537,20 +541,33 @@ class Model:
                 continue
             q, scale, offset = quantize(arrays[f], bits)
             arrays.update({f: q, f + "_scale": scale, f + "_offset": offset})
-        for f in self.shared:
-            if arrays[f].ndim >= SHARED_QUANTISED_NDIM:
-                arrays.update({f + suffix: part for suffix, part in self._shared_q(f).items()})
+        for f in self.table_fields():
+            arrays.update({f + suffix: part for suffix, part in self._shared_q(f).items()})
         arrays["kind"] = np.array(self.kind)
         return arrays
 
+    def table_fields(self) -> list[str]:
+        """The shared arrays a quantised model entropy-codes (``SHARED_QUANTISED_NDIM``)."""
+        return [f for f in self.shared if getattr(self, f).ndim >= SHARED_QUANTISED_NDIM]
+
+    def with_table_bits(self, table_bits: float) -> "Model":
+        """The same model (its arrays shared, not copied) whose quantised tables take
+        ``table_bits`` bits a number on average (:attr:`table_bits`)."""
+        out = copy.copy(self)
+        out.table_bits = float(table_bits)
+        return out
+
     def _shared_q(self, field: str) -> dict[str, np.ndarray]:
-        """:func:`quantize_shared` of ``field``, kept: a model is measured at 16 and 8 bits
-        with the same tables (the tables are never changed in place)."""
+        """:func:`quantize_shared` of ``field`` at :attr:`table_bits`, kept: a model is
+        measured at 16 and 8 bits with the same tables (the tables are never changed in
+        place; :meth:`with_table_bits` copies share what is kept)."""
+        mean_bits = SHARED_MEAN_BITS if self.table_bits is None else self.table_bits
         kept = self.__dict__.setdefault("_shared_kept", {})
-        if field not in kept:
-            kept[field] = quantize_shared(getattr(self, field), self.shared_row_weights(field),
-                                          channel_axis=self.channel_axes.get(field))
-        return kept[field]
+        if (field, mean_bits) not in kept:
+            kept[field, mean_bits] = quantize_shared(
+                getattr(self, field), self.shared_row_weights(field), mean_bits,
+                channel_axis=self.channel_axes.get(field))
+        return kept[field, mean_bits]
 
     def shared_row_weights(self, field: str) -> np.ndarray | None:
         """How much of the reconstruction each row of shared table ``field`` carries

@@ -238,14 +238,9 @@ def measure(model, bake) -> dict:
     at the colours it was baked with; its bytes are those of its element channels.
     """
     held = _held(bake)
-    stored = model.model if isinstance(model, element_colours.EditableModel) else model
-
-    def rgba(m):
-        return m if bake.ramp is None else m.mix_channels(
-            element_colours.mix_matrix(bake.ramp.colours))
-
-    truth = held[0] if bake.ramp is None else element_colours.mix(held[0], bake.ramp.colours)
-    pred = rgba(stored).evaluate_set(held[2])
+    stored = _stored(model)
+    truth = _truth(held, bake)
+    pred = _rgba(stored, bake).evaluate_set(held[2])
     row = {"name": stored.name, "bytes_per_vertex": stored.bytes_per_vertex(np.float32),
            "psnr": metrics.psnr(pred, truth, held[1]),
            "alpha_rmse": metrics.alpha_rmse(pred, truth, held[1])}
@@ -256,7 +251,7 @@ def measure(model, bake) -> dict:
         row[f"bytes_per_vertex_{bits}bit"] = q.bytes_per_vertex()
         if hasattr(q, "bytes_each"):
             distributions[bits] = bytes_distribution(q)
-        row[f"psnr_{bits}bit"] = metrics.psnr(rgba(q).evaluate_set(held[2]), truth, held[1])
+        row[f"psnr_{bits}bit"] = _psnr(q, held, truth, bake)
         del q  # before the next copy: an interpolated model's is gigabytes
     bits = stored_bits(row)
     row.update(stored_bits=bits, bytes_per_vertex_stored=row[f"bytes_per_vertex_{bits}bit"],
@@ -266,6 +261,27 @@ def measure(model, bake) -> dict:
     if bake.ramp is not None:
         row["editable_colours"] = bake.ramp.n_elements
     return row
+
+
+def _stored(model) -> models.Model:
+    """The Model that stores ``model`` (an editable-colours model's element model)."""
+    return model.model if isinstance(model, element_colours.EditableModel) else model
+
+
+def _rgba(model: models.Model, bake) -> models.Model:
+    """``model`` in RGBA: an editable bake's element channels mixed at its ramp's colours."""
+    return model if bake.ramp is None else model.mix_channels(
+        element_colours.mix_matrix(bake.ramp.colours))
+
+
+def _truth(held: tuple, bake) -> np.ndarray:
+    """The held-out RGBA radiance (V, H, 4) of :func:`_held`'s ``held``."""
+    return held[0] if bake.ramp is None else element_colours.mix(held[0], bake.ramp.colours)
+
+
+def _psnr(model: models.Model, held: tuple, truth: np.ndarray, bake) -> float:
+    """Held-out PSNR over faced directions of a stored ``model`` (element channels or RGBA)."""
+    return metrics.psnr(_rgba(model, bake).evaluate_set(held[2]), truth, held[1])
 
 
 #: A mode is stored with 8-bit per-vertex numbers when that costs at most this much held-out
@@ -476,6 +492,21 @@ def candidates_within(budget: float, n_directions: int, n_vertices: int,
     return out
 
 
+#: A budget re-codes the tables of its best clustered PCA candidates (at most
+#: ``FILL_CANDIDATES``, within ``FILL_WITHIN_DB`` of its most accurate) in as many more bits
+#: a table number as the bytes they leave under the budget pay for (:func:`_filled`):
+#: candidates are sized at ``models.SHARED_MEAN_BITS`` and their weights' full bits, so
+#: the chosen one leaves some bytes unused. On the Neghip bake at 1.2 KB,
+#: ``pca320x20sh1600`` gave 37.96 dB at 1,170.8 B with 3-bit tables, 38.005 dB at 1,196.8 B
+#: with 3.09-bit ones (README, 2026-12-19).
+FILL_CANDIDATES = 2
+FILL_WITHIN_DB = 0.1
+#: A fill of fewer more bits a table number than this is not worth its re-coding.
+FILL_MIN_BITS = 0.005
+#: Tries at a fill's table bits, each less by what the last overran the budget.
+FILL_ROUNDS = 3
+
+
 def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[dict]]:
     """For each per-vertex byte budget, the most accurate mode within it.
 
@@ -483,16 +514,21 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     (held-out PSNR over faced directions, in the bits it is stored in: :func:`stored_bits`);
     a budget chooses the best whose measured stored bytes, shared tables amortised, are
     within it. A candidate stored in 16 bits whose 8-bit storage is within a budget its
-    16 bits are not is a candidate there in 8 bits (:func:`stored_as`), and a mode that two
-    budgets choose in different bits is kept in the fewer, within both.
+    16 bits are not is a candidate there in 8 bits (:func:`stored_as`), and a clustered PCA
+    among the best may have its tables re-coded in more bits to fill the budget
+    (``FILL_CANDIDATES``). A mode that two budgets choose in different storage is kept in
+    the smaller, within both.
 
     Returns
     -------
     fitted : ``[(model, row), ...]`` of the chosen modes (each once, in budget order; the
-        row's stored figures those of the bits chosen)
+        row's stored figures those of the storage chosen, with ``table_bits`` the tables'
+        bits a number when filled; its ``<bits>bit`` figures are those at
+        ``models.SHARED_MEAN_BITS``)
     chosen : one dict per budget: ``budget``, ``spec``, ``stored_bits``,
         ``bytes_per_vertex``, ``psnr_vertex`` (None when nothing fits it) and
-        ``candidates`` (spec, stored bits, bytes, PSNR of each candidate within it)
+        ``candidates`` (spec, stored bits, table bits, bytes, PSNR of each candidate within
+        it, in its best storage)
     """
     n_vertices, n_directions = bake.mask.shape
     channels = bake.values.shape[2]     # RGBA, or an editable bake's element channels
@@ -504,30 +540,40 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     # by base order, so that fit_all releases each base's SH fit and PCA preparation once
     # its last candidate is fitted
     specs.sort(key=lambda s: max(sh_orders_needed([s]), default=-1))
-    fitted = fit_all(specs, bake, progress=progress, cache=cache) if specs else []
-    variants = [(i, bits) for i, (_, r) in enumerate(fitted)
-                for bits in dict.fromkeys((r["stored_bits"], 8, models.CODED_BITS))
-                if f"psnr_{bits}bit" in r]
-
-    def size(v):
-        return fitted[v[0]][1][f"bytes_per_vertex_{v[1]}bit"]
-
-    def psnr(v):
-        return fitted[v[0]][1][f"psnr_{v[1]}bit"]
-
+    steps = len(specs) + FILL_CANDIDATES * len(budgets)
+    fitted = fit_all(specs, bake, cache=cache, progress=progress and (
+        lambda i, n, row: progress(i, steps, row))) if specs else []
+    # a variant: (candidate, per-vertex bits, table bits or None) -> (bytes, PSNR, seconds)
+    figures = {(i, bits, None): (r[f"bytes_per_vertex_{bits}bit"], r[f"psnr_{bits}bit"], 0.0)
+               for i, (_, r) in enumerate(fitted)
+               for bits in dict.fromkeys((r["stored_bits"], 8, models.CODED_BITS))
+               if f"psnr_{bits}bit" in r}
+    held = truth = None
     picks = []
     for budget in budgets:
-        within = [v for v in variants if size(v) <= budget]
-        best_of = {}                                   # each candidate's best bits within
-        for v in within:
-            if v[0] not in best_of or psnr(v) > psnr(best_of[v[0]]):
+        best_of = {}                                   # each candidate's best storage within
+        for v, (size, psnr, _) in figures.items():
+            if size <= budget and (v[0] not in best_of or psnr > figures[best_of[v[0]]][1]):
                 best_of[v[0]] = v
-        picks.append((budget, max(within, key=psnr, default=None), list(best_of.values())))
-    bits_of: dict = {}
+        for j, v in enumerate(_fill_contenders(best_of, figures, fitted)):
+            if held is None:
+                held = _held(bake)
+                truth = _truth(held, bake)
+            filled = _filled(fitted[v[0]][0], v[1], budget, figures[v][0], held, truth, bake)
+            if progress:
+                progress(len(specs) + len(picks) * FILL_CANDIDATES + j + 1, steps,
+                         {**fitted[v[0]][1], "psnr": filled[2] if filled else None})
+            if filled and filled[2] > figures[best_of[v[0]]][1]:
+                best_of[v[0]] = (v[0], v[1], filled[0])
+                figures[best_of[v[0]]] = filled[1:]
+        best = max(best_of.values(), key=lambda v: figures[v][1], default=None)
+        picks.append((budget, best, list(best_of.values())))
+    smallest: dict = {}                    # each chosen mode's smallest storage chosen
     for _, best, _ in picks:
-        if best:
-            bits_of[best[0]] = min(best[1], bits_of.get(best[0], 16))
-    keep = {i: (fitted[i][0], stored_as(*fitted[i], bits)) for i, bits in bits_of.items()}
+        if best and (best[0] not in smallest
+                     or figures[best][0] < figures[smallest[best[0]]][0]):
+            smallest[best[0]] = best
+    keep = {i: _stored_variant(*fitted[i], v, figures[v]) for i, v in smallest.items()}
     chosen = []
     for budget, best, within in picks:
         row = best and keep[best[0]][1]
@@ -536,10 +582,60 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
             "stored_bits": row and row["stored_bits"],
             "bytes_per_vertex": row and row["bytes_per_vertex_stored"],
             "psnr_vertex": row and row["psnr_stored"],
-            "candidates": [{"spec": fitted[i][1]["spec"], "stored_bits": bits,
-                            "bytes_per_vertex": size((i, bits)), "psnr_vertex": psnr((i, bits))}
-                           for i, bits in within]})
+            "candidates": [{"spec": fitted[v[0]][1]["spec"], "stored_bits": v[1],
+                            "table_bits": v[2], "bytes_per_vertex": figures[v][0],
+                            "psnr_vertex": figures[v][1]} for v in within]})
     return list(keep.values()), chosen
+
+
+def _fill_contenders(best_of: dict, figures: dict, fitted: list) -> list[tuple]:
+    """The variants at ``models.SHARED_MEAN_BITS`` tables of the candidates of ``best_of``
+    (candidate: its best variant within a budget) whose tables the budget re-codes
+    (``FILL_CANDIDATES``), best first."""
+    best = max((figures[v][1] for v in best_of.values()), default=None)
+    tabled = [v for v in best_of.values() if _stored(fitted[v[0]][0]).table_fields()
+              and figures[v][1] >= best - FILL_WITHIN_DB]
+    tabled.sort(key=lambda v: -figures[v][1])
+    return [(i, bits, None) for i, bits, _ in tabled[:FILL_CANDIDATES]]
+
+
+def _filled(model, bits: int, budget: float, size: float, held: tuple, truth: np.ndarray,
+            bake) -> tuple | None:
+    """``model`` in ``bits`` with its tables re-coded in as many more bits a number as the
+    bytes from ``size`` (its bytes a vertex, tables at ``models.SHARED_MEAN_BITS``) to
+    ``budget`` pay for: ``(table_bits, bytes_per_vertex, psnr, seconds)``, or None when that
+    is too few (``FILL_MIN_BITS``) or its bytes stay over the budget."""
+    started = time.perf_counter()
+    stored = _stored(model)
+    numbers = sum(getattr(stored, f).size for f in stored.table_fields())
+    spare = (budget - size) * stored.n_vertices               # bytes
+    for _ in range(FILL_ROUNDS):
+        table_bits = min(models.SHARED_MEAN_BITS + 8 * spare / numbers, models.SHARED_MAX_BITS)
+        if table_bits - models.SHARED_MEAN_BITS < FILL_MIN_BITS:
+            return None
+        q = stored.with_table_bits(table_bits).quantized(bits)
+        filled_size = q.bytes_per_vertex()
+        if filled_size <= budget:
+            return (table_bits, filled_size, _psnr(q, held, truth, bake),
+                    time.perf_counter() - started)
+        spare -= (filled_size - budget) * stored.n_vertices + 8       # (+ a plane's int64)
+    return None
+
+
+def _stored_variant(model, row: dict, variant: tuple, figures: tuple) -> tuple:
+    """``(model, row)`` as stored in ``variant`` (:func:`fit_within_bytes`): the model at its
+    table bits, the row's stored figures ``figures`` (bytes, PSNR, seconds of the fill)."""
+    _, bits, table_bits = variant
+    if table_bits is None:
+        return model, stored_as(model, row, bits)
+    if isinstance(model, element_colours.EditableModel):
+        model = element_colours.EditableModel(model.model.with_table_bits(table_bits),
+                                              model.ramp)
+    else:
+        model = model.with_table_bits(table_bits)
+    return model, dict(stored_as(model, row, bits), table_bits=round(table_bits, 4),
+                       bytes_per_vertex_stored=figures[0], psnr_stored=figures[1],
+                       fill_seconds=round(figures[2], 3))
 
 
 def stored_as(model, row: dict, bits: int) -> dict:
@@ -550,7 +646,7 @@ def stored_as(model, row: dict, bits: int) -> dict:
         return row
     out = dict(row, stored_bits=bits, bytes_per_vertex_stored=row[f"bytes_per_vertex_{bits}bit"],
                psnr_stored=row[f"psnr_{bits}bit"])
-    stored = model.model if isinstance(model, element_colours.EditableModel) else model
+    stored = _stored(model)
     quantized = stored.quantized(bits)
     if hasattr(quantized, "bytes_each"):
         out.update(bytes_distribution(quantized))

@@ -6,11 +6,15 @@ import pytest
 from pvrt.addon import bake_cache, directions, models, modes, sh
 
 
-def _synthetic_bake(n_vertices=120, n_dirs=300, n_held=40, order=3, seed=0):
+def _synthetic_bake(n_vertices=120, n_dirs=300, n_held=40, order=3, seed=0, rank=None):
+    """Radiance of SH ``order`` at random vertices (their coefficients of ``rank`` or full)."""
     rng = np.random.default_rng(seed)
     normals = rng.normal(size=(n_vertices, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    coeffs = rng.normal(size=(n_vertices, 4, (order + 1) ** 2)) * 0.1
+    shape = (n_vertices, 4, (order + 1) ** 2)
+    coeffs = rng.normal(size=shape) * 0.1 if rank is None else (
+        rng.normal(size=(n_vertices, rank)) @ rng.normal(size=(rank, shape[1] * shape[2]))
+        ).reshape(shape) * 0.1
     coeffs[:, :, 0] += 1.0
 
     def part(dirs):
@@ -118,6 +122,36 @@ def test_a_budget_takes_a_16_bit_mode_in_8_bits_where_only_those_fit(tmp_path, m
     fitted, chosen = modes.fit_within_bytes([budget, sh16["bytes_per_vertex_16bit"] + 1], bake)
     assert [c["spec"] for c in chosen] == ["sh16", "sh16"]
     assert [c["stored_bits"] for c in chosen] == [8, 8] and len(fitted) == 1
+
+
+def test_a_budget_fills_the_bytes_a_clustered_pca_leaves_with_table_bits(tmp_path,
+                                                                          monkeypatch):
+    bake = _synthetic_bake(n_vertices=400, order=6, rank=3)   # its tables' bits its error
+    (_, row), = modes.fit_all(["pca4x2sh49"], bake)
+    monkeypatch.setattr(modes, "candidates_within", lambda *a, **k: ["pca4x2sh49"])
+    budget = row["bytes_per_vertex_stored"] + 1.0
+    fitted, (chosen,) = modes.fit_within_bytes([budget], bake)
+    (_, stored), = fitted
+    bits = chosen["stored_bits"]
+    assert models.SHARED_MEAN_BITS < stored["table_bits"] < models.SHARED_MAX_BITS
+    assert row[f"bytes_per_vertex_{bits}bit"] < chosen["bytes_per_vertex"] <= budget
+    assert chosen["psnr_vertex"] > row[f"psnr_{bits}bit"] + 1
+    assert [c["table_bits"] for c in chosen["candidates"]] == [
+        pytest.approx(stored["table_bits"], abs=1e-4)]
+    # saved as chosen: its bytes on disk and its error
+    modes.save(tmp_path, fitted)
+    again = modes.load(tmp_path, "pca4x2sh49")
+    assert again.bytes_per_vertex() == pytest.approx(chosen["bytes_per_vertex"])
+    held = modes._held(bake)
+    assert modes._psnr(again, held, held[0], bake) == pytest.approx(chosen["psnr_vertex"])
+    # two budgets choosing it keep its smaller storage, within both
+    fitted, chosen = modes.fit_within_bytes([budget, budget + 1.0], bake)
+    assert len(fitted) == 1
+    assert chosen[0]["bytes_per_vertex"] == chosen[1]["bytes_per_vertex"] <= budget
+    # no bytes left: nothing re-coded
+    fitted, (chosen,) = modes.fit_within_bytes([row["bytes_per_vertex_6bit"]], bake)
+    assert "table_bits" not in fitted[0][1]
+    assert chosen["psnr_vertex"] == row["psnr_6bit"]
 
 
 def test_bake_without_heldout_is_refused():
