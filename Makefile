@@ -19,7 +19,7 @@ OUT ?= out
 export BENCH_OUT ?= bench-out
 
 .PHONY: demo test test-fast test-all extension bench bench-bake bench-fit bench-live bench-sparse bench-sizes \
-	bench-scale bench-colour-edit bench-estimate bench-clinical venv clean
+	bench-scale bench-colour-edit bench-estimate bench-clinical bench-image venv clean
 
 venv: $(STAMP)
 
@@ -73,6 +73,11 @@ bench-estimate: $(STAMP)
 
 bench-clinical: $(STAMP)
 	$(PY) benchmarks/bench_clinical.py
+
+# Image PSNR of the modes fitted to BLEND (e.g. by ./pvrt fit BLEND --bytes 300,1200).
+BLEND ?= bench-out/neghip/neghip.blend
+bench-image: $(STAMP)
+	$(PY) benchmarks/bench_image.py $(BLEND) --eevee
 
 # Every benchmark, each writing its JSON into bench-out/.
 bench: bench-bake bench-fit bench-live bench-sizes
