@@ -318,7 +318,8 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
 
     def complete(x, x_hat, rows=slice(None)):
         shape = np.shape(x)
-        r = (np.asarray(x, np.float32) - np.asarray(x_hat, np.float32)).reshape(-1, k)
+        x_hat = np.asarray(x_hat, np.float32)
+        r = (np.asarray(x, np.float32) - x_hat).reshape(-1, k)
         out = max(ridge, UNDERDETERMINED_RIDGE) * r  # vertices with no baked direction
         if not normals:
             for g, gram in _group_grams(basis, group_rows):
@@ -329,7 +330,7 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
             if len(members) and g in normals:
                 idx = (shape[1] * members[:, None] + np.arange(shape[1])).ravel()
                 out[idx] = r[idx] @ normals[g]
-        return np.asarray(x_hat, np.float32) + (out @ full_inv).reshape(shape)
+        return x_hat + (out @ full_inv).reshape(shape)
 
     return complete
 

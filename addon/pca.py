@@ -138,15 +138,26 @@ def principal_components(x: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
 
 
 def _gram_components(x: np.ndarray, m: int) -> np.ndarray:
-    """Leading right singular vectors of ``x`` (at most ``m``, the rank's only) by ``eigh``."""
+    """Leading right singular vectors of ``x`` (at most ``m``, the rank's only) by ``eigh``
+    of the smaller Gram matrix (all its eigenpairs: at 256 of 640 LAPACK's ``evd`` for all
+    took half the time of ``evr`` for the 256, here)."""
     small = x.shape[0] < x.shape[1]
     ev, vecs = np.linalg.eigh(x @ x.T if small else x.T @ x)
     top = np.argsort(ev)[::-1][:m]
     top = top[ev[top] > max(ev.max(initial=0.0), 0.0) * RANK_TOLERANCE]
     if not small:
         return vecs[:, top].T
-    q, r = np.linalg.qr((vecs[:, top].T @ x).T)  # re-orthonormalised: the Gram squares errors
-    return (q * np.sign(np.diag(r))).T
+    return _orthonormal_rows(vecs[:, top].T @ x)
+
+
+def _orthonormal_rows(y: np.ndarray) -> np.ndarray:
+    """The rows of ``y`` (m, F) orthonormalised in order (Gram-Schmidt's result, each row
+    keeping its sign) by Cholesky QR twice: the Gram squares errors, which the second pass
+    removes while the rows' condition is below about 1e8 (``RANK_TOLERANCE`` keeps it below
+    1e6). Matrix products only: half the time of LAPACK's QR at (256, 6,400) here."""
+    for _ in range(2):
+        y = np.linalg.inv(np.linalg.cholesky(y @ y.T)) @ y
+    return y
 
 
 class PCAModel(Model):
@@ -220,9 +231,13 @@ def cluster_pca(x: np.ndarray, labels: np.ndarray, n_clusters: int, m: int, seed
     -------
     means : (Q, F) float64; bases : (Q, m, F) float64, orthonormal rows (or zero)
     """
-    means = np.stack([x[labels == q].mean(axis=0) for q in range(n_clusters)])
-    bases = np.stack([principal_components(x[labels == q] - means[q], m, seed)
-                      for q in range(n_clusters)])
+    means = np.empty((n_clusters, x.shape[1]))
+    bases = np.empty((n_clusters, m, x.shape[1]))
+    for q in range(n_clusters):
+        rows = x[labels == q]                # a copy, centred in place
+        means[q] = rows.mean(axis=0)
+        rows -= means[q]
+        bases[q] = principal_components(rows, m, seed)
     return means, bases
 
 
@@ -282,12 +297,16 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
     rounds = em_rounds if complete is not None else 0
     target, last_step = (x.copy() if rounds else x), np.inf
+    x32 = x.astype(np.float32) if rounds else None    # what the completion takes, once
     for _ in range(rounds):
         step = np.empty(x.shape, np.float32)
-        for rows in _vertex_blocks(v, c * k):    # the E step in blocks: its temporaries are small
+        # the E step in float32, as the completion computes: half the time of float64
+        means32, bases32 = means.astype(np.float32), bases.astype(np.float32)
+        for rows in _vertex_blocks(v, c * k):    # in blocks: its temporaries are small
             t = target[rows]
-            recon = _reconstruct(t, labels[rows], means, bases).reshape(-1, c, k)
-            step[rows] = complete(x[rows].reshape(-1, c, k), recon, rows).reshape(-1, c * k) - t
+            recon = _reconstruct(t.astype(np.float32), labels[rows], means32,
+                                 bases32).reshape(-1, c, k)
+            step[rows] = complete(x32[rows].reshape(-1, c, k), recon, rows).reshape(-1, c * k) - t
         size = float(np.linalg.norm(step))
         if size > last_step:
             relaxation = 1.0      # diverging: plain EM (monotone where the directions
@@ -297,6 +316,7 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         last_step = size
         del step
         means, bases = cluster_pca(target, labels, n_clusters, n_components, seed)
+    del x32
     x = target
     for _ in range(refinements):
         err = reconstruction_errors(x, means, bases)
@@ -321,8 +341,8 @@ def _vertex_blocks(n: int, width: int):
 
 
 def _weights(x, labels, means, bases):
-    """Every row of ``x`` on its cluster's basis: (V, M) weights."""
-    out = np.zeros((len(x), bases.shape[1]))
+    """Every row of ``x`` on its cluster's basis: (V, M) weights, in ``x``'s dtype."""
+    out = np.zeros((len(x), bases.shape[1]), x.dtype)
     for q in range(len(means)):
         idx = np.flatnonzero(labels == q)
         out[idx] = (x[idx] - means[q]) @ bases[q].T

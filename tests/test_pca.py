@@ -53,6 +53,13 @@ def test_randomised_components_span_the_exact_subspace():
     top = pca.principal_components(wide, 8)
     np.testing.assert_allclose(np.abs(top @ np.linalg.svd(wide, full_matrices=False)[2][:8].T),
                                np.eye(8), atol=1e-6)
+    # a spectrum over ten orders of magnitude (in the Gram matrix): still orthonormal, exact
+    steep = (rng.normal(size=(60, 60)) * np.logspace(0, -5, 60)) @ rng.normal(size=(60, 400))
+    steep -= steep.mean(axis=0)
+    top = pca.principal_components(steep, 40)
+    np.testing.assert_allclose(top @ top.T, np.eye(40), atol=1e-12)
+    np.testing.assert_allclose(np.abs(top @ np.linalg.svd(steep, full_matrices=False)[2][:40].T),
+                               np.eye(40), atol=1e-6)
     three = x[:3] - x[:3].mean(axis=0)
     padded = pca.principal_components(three, 5)
     assert not padded[3:].any()
