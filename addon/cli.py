@@ -398,7 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "accurate mode of any family within it (held-out PSNR "
                                    "and bytes as stored, in 8 or 16 bits or a clustered "
                                    "PCA's weights entropy-coded in 6, shared tables "
-                                   "amortised)")
+                                   "amortised; the best clustered PCAs' tables take "
+                                   "the bytes they leave)")
     p.add_argument("--modes", help="mode specs instead of the three options above, e.g. "
                                    "sh49,pca48x16,interp")
     p.add_argument("--no-save", action="store_true",

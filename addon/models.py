@@ -521,8 +521,8 @@ class Model:
 
         Shared arrays of ``SHARED_QUANTISED_NDIM`` or more dimensions (:meth:`table_fields`)
         are stored in :attr:`table_bits` bits a number on average whatever ``bits`` is,
-        allocated by :meth:`shared_row_weights`. Quantising an already quantised model starts again from
-        its dequantised values.
+        allocated by :meth:`shared_row_weights`. Quantising an already quantised model
+        starts again from its dequantised values.
         """
         return type(self).from_arrays(self.quantized_arrays(bits))
 

@@ -384,8 +384,8 @@ BUDGET_PCA_BASES = (400, 900, 1600)
 #: its clusters' tables. On the 16,650-vertex Neghip mesh with 5-bit tables, at 300 B over
 #: SH 900: 48 weights (a share of 0.16) 31.82 dB, 64 (0.21) 31.99, 80 (0.27) 32.05, 96
 #: (0.32) 31.98; at 1.2 KB over SH 1,600: 192 (0.16) 36.77, 256 (0.22) 37.04, 320 (0.28)
-#: 37.04, 512 (0.43, 4 clusters) 36.45, 800 (0.67, one cluster) 35.26. Each base is tried at the ``BUDGET_PCA_PER_BASE`` weight counts whose shares are
-#: nearest it.
+#: 37.04, 512 (0.43, 4 clusters) 36.45, 800 (0.67, one cluster) 35.26. Each base is tried
+#: at the ``BUDGET_PCA_PER_BASE`` weight counts whose shares are nearest it.
 PCA_WEIGHT_SHARE = 0.25
 BUDGET_PCA_PER_BASE = 2
 MIN_BUDGET_CLUSTERS = 2
