@@ -200,6 +200,10 @@ class EditableModel:
         colours = self.ramp.colours if colours is None else colours
         return self.model.mix_channels(mix_matrix(colours))
 
+    def with_table_bits(self, table_bits: float) -> "EditableModel":
+        """The same with the element model's tables in ``table_bits`` (``Model.table_bits``)."""
+        return EditableModel(self.model.with_table_bits(table_bits), self.ramp)
+
     def to_arrays(self) -> dict:
         return {**self.model.to_arrays(), RAMP_KEY: np.array(self.ramp.to_json())}
 

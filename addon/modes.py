@@ -628,11 +628,7 @@ def _stored_variant(model, row: dict, variant: tuple, figures: tuple) -> tuple:
     _, bits, table_bits = variant
     if table_bits is None:
         return model, stored_as(model, row, bits)
-    if isinstance(model, element_colours.EditableModel):
-        model = element_colours.EditableModel(model.model.with_table_bits(table_bits),
-                                              model.ramp)
-    else:
-        model = model.with_table_bits(table_bits)
+    model = model.with_table_bits(table_bits)
     return model, dict(stored_as(model, row, bits), table_bits=round(table_bits, 4),
                        bytes_per_vertex_stored=figures[0], psnr_stored=figures[1],
                        fill_seconds=round(figures[2], 3))
@@ -647,9 +643,8 @@ def stored_as(model, row: dict, bits: int) -> dict:
     out = dict(row, stored_bits=bits, bytes_per_vertex_stored=row[f"bytes_per_vertex_{bits}bit"],
                psnr_stored=row[f"psnr_{bits}bit"])
     stored = _stored(model)
-    quantized = stored.quantized(bits)
-    if hasattr(quantized, "bytes_each"):
-        out.update(bytes_distribution(quantized))
+    if hasattr(stored, "bytes_each"):     # (quantising a clustered PCA again costs seconds)
+        out.update(bytes_distribution(stored.quantized(bits)))
     return out
 
 
