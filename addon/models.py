@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import copy
 import lzma
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -165,10 +167,10 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
 
     Returns
     -------
-    ``{"": coded, "_step", "_planes", "_shape"}``: the coded stream (uint8, 1-D), each
-    row's step (rows,) float32 (0 for a row of zeros; (1,) when every row's is the same,
-    as with equal weights), the byte planes of the integers
-    (int64) and ``a``'s shape (int64); with ``channel_axis`` also ``"_rotation"``, (C, C)
+    ``{"": coded, "_step", "_pieces", "_shape"}``: the coded stream (uint8, 1-D, :func:`_code`),
+    each row's step (rows,) float32 (0 for a row of zeros; (1,) when every row's is the same,
+    as with equal weights), the coded bytes of each piece of the stream (int64) and ``a``'s
+    shape (int64); with ``channel_axis`` also ``"_rotation"``, (C, C)
     float32 (:func:`principal_rotation`), and ``"_axis"``, the axis (int64).
     :func:`dequantize_shared` inverts it.
     """
@@ -195,24 +197,31 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     log_c = _bisect_log_step(
         lambda lc: _entropy_bytes(_table_integers(*sampled, lc)[1], len(rows)) > aim, start)
     best, tried = None, []
-    for _ in range(CODING_ROUNDS):
-        step, coded, planes, empty = _code_at(rows, root, least, log_c)
+    fits, over = np.inf, -np.inf           # the finest step that fits, the coarsest over
+    for _ in range(CODING_ROUNDS * (1 if rows.size > CHEAP_CODING_NUMBERS else 4)):
+        step, coded, pieces, empty = _code_at(rows, root, least, log_c)
         if coded.size <= budget and (best is None or coded.size > best[1].size):
-            best = step, coded, planes
+            best = step, coded, pieces
         if (1 - 5 * CODING_MARGIN) * budget <= coded.size <= budget or empty:
             break
+        if coded.size <= budget:
+            fits = min(fits, log_c)
+        else:
+            over = max(over, log_c)
         tried.append((log_c, np.log(max(coded.size, 1))))
         log_c = _next_log_step(tried, np.log(aim))
+        if np.isfinite(fits - over) and not over < log_c < fits:
+            # the secant left the bracket (a small table's bytes are the coder's jumps)
+            log_c = 0.5 * (fits + over)
     while best is None:                # the rare table the coder does worse on: coarser
         log_c += 1.0 / 32
-        step, coded, planes, empty = _code_at(rows, root, least, log_c)
+        step, coded, pieces, empty = _code_at(rows, root, least, log_c)
         if coded.size <= budget or empty:
-            best = step, coded, planes
-    step, coded, planes = best
+            best = step, coded, pieces
+    step, coded, pieces = best
     if len(step) and np.all(step == step[0]):
         step = step[:1]              # equal weights: one step for every row
-    out = {"": coded, "_step": step, "_planes": np.array(planes, np.int64),
-           "_shape": np.array(a.shape, np.int64)}
+    out = {"": coded, "_step": step, "_pieces": pieces, "_shape": np.array(a.shape, np.int64)}
     if rotation is not None:
         out.update(_rotation=rotation, _axis=np.array(channel_axis % a.ndim, np.int64))
     return out
@@ -263,11 +272,11 @@ def _table_integers(rows: np.ndarray, root: np.ndarray, least: np.ndarray, log_c
 
 
 def _code_at(rows, root, least, log_c: float):
-    """(step, coded stream, byte planes, whether every integer is 0) of the table at
+    """(step, coded stream, its pieces' bytes, whether every integer is 0) of the table at
     ``log_c`` (:func:`_table_integers`, :func:`_code`)."""
     step, z = _table_integers(rows, root, least, log_c)
-    coded, planes = _code(z)
-    return step, coded, planes, not z.any()
+    coded, pieces = _code(z)
+    return step, coded, pieces, not z.any()
 
 
 #: Numbers (whole rows, a seeded sample) whose entropy :func:`quantize_shared`'s step search
@@ -300,6 +309,10 @@ def _entropy_bytes(z: np.ndarray, n_rows: int) -> float:
 #: stops within 5 margins under the budget.
 CODING_ROUNDS = 5
 CODING_MARGIN = 0.002
+#: Tables of at most this many numbers code in a millisecond and may take four times
+#: ``CODING_ROUNDS``: the coder's bytes jump with the step on a small table (a 392-number
+#: table of means filled 25 of its 202 bytes after five rounds, 201 after more).
+CHEAP_CODING_NUMBERS = 1 << 16
 
 #: The shared tables' coder: raw LZMA2 (no container: a small table's header would cost more
 #: than its numbers), optimal parsing with a short match search, no literal or position
@@ -313,14 +326,45 @@ LZMA_FILTERS = ({"id": lzma.FILTER_LZMA2, "preset": 6, "mf": lzma.MF_HC3, "nice_
                  "depth": 4, "dict_size": 1 << 22, "lc": 0, "lp": 0, "pb": 0},)
 
 
-def _code(z: np.ndarray) -> tuple[np.ndarray, int]:
-    """(coded stream (n,) uint8, byte planes) of the zigzag integers ``z`` (rows, K): their
-    bytes, least significant plane first, each plane row-major."""
-    planes = max(1, -(-int(z.max(initial=0)).bit_length() // 8))
-    data = b"".join(np.ascontiguousarray((z >> (8 * p)).astype(np.uint8)).tobytes()
-                    for p in range(planes))
-    coded = lzma.compress(data, format=lzma.FORMAT_RAW, filters=LZMA_FILTERS)
-    return np.frombuffer(coded, np.uint8), planes
+#: A coded table's integers take a byte each; one of ``ESCAPE`` or more is stored as
+#: ``ESCAPE`` and its excess as a little-endian uint32 after the bytes. On the Neghip bases at
+#: 3 bits 3e-5 of the integers are that large; before, they made every number two bytes.
+ESCAPE = 255
+#: Bytes of a coded table's stream each coded on its own, on every core (the last piece
+#: shorter). Fixed, so that a table's bytes do not depend on the machine. On the Neghip bases
+#: (37.7 M numbers at 3 bits) eight pieces coded on 2 cores in 2.6 s against 6.6 s as one
+#: stream of two byte planes, 0.8 % smaller: each piece's coder adapts to its own rows.
+CODING_PIECE_BYTES = 1 << 22
+
+
+def _code(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(coded stream (n,) uint8, coded bytes of each piece (pieces,) int64) of the zigzag
+    integers ``z`` (rows, K): one byte a number (``ESCAPE`` for the larger ones), then the
+    larger ones' excess as little-endian uint32, cut into ``CODING_PIECE_BYTES`` pieces."""
+    over = z[z >= ESCAPE] - ESCAPE
+    raw = memoryview(np.minimum(z, ESCAPE).astype(np.uint8).tobytes()
+                     + over.astype("<u4").tobytes())
+    pieces = [raw[i:i + CODING_PIECE_BYTES]
+              for i in range(0, len(raw), CODING_PIECE_BYTES)] or [raw]
+    coded = _on_every_core(_compress, pieces)
+    return (np.frombuffer(b"".join(coded), np.uint8),
+            np.array([len(c) for c in coded], np.int64))
+
+
+def _compress(data) -> bytes:
+    return lzma.compress(data, format=lzma.FORMAT_RAW, filters=LZMA_FILTERS)
+
+
+def _decompress(data) -> bytes:
+    return lzma.decompress(data, format=lzma.FORMAT_RAW, filters=LZMA_FILTERS)
+
+
+def _on_every_core(fn, items: list) -> list:
+    """``[fn(item) for item in items]``, one thread a core (the coder releases the GIL)."""
+    if len(items) < 2:
+        return [fn(item) for item in items]
+    with ThreadPoolExecutor(max_workers=min(len(items), os.cpu_count() or 1)) as pool:
+        return list(pool.map(fn, items))
 
 
 def principal_rotation(a: np.ndarray, row_weights: np.ndarray, channel_axis: int):
@@ -372,18 +416,41 @@ def dequantize_shared(arrays: dict[str, np.ndarray]) -> np.ndarray:
 def _decode_entropy_coded(arrays: dict, shape: tuple) -> np.ndarray:
     rows = int(np.prod(shape[:-1]))
     step = np.broadcast_to(np.asarray(arrays["_step"], np.float32), (rows,))
-    planes = int(arrays["_planes"])
-    data = np.frombuffer(lzma.decompress(np.asarray(arrays[""], np.uint8).tobytes(),
-                                         format=lzma.FORMAT_RAW, filters=LZMA_FILTERS), np.uint8)
-    data = data.reshape(planes, rows, shape[-1])
-    out = np.empty(data.shape[1:], np.float32)
+    stream = np.asarray(arrays[""], np.uint8)
+    if "_planes" in arrays:               # saved before the pieces: one stream of byte planes
+        return _decode_planes(_decompress(stream.tobytes()), int(arrays["_planes"]),
+                              (rows, shape[-1]), step)
+    ends = np.cumsum(arrays["_pieces"])
+    raw = b"".join(_on_every_core(_decompress, [stream[a:b].tobytes() for a, b in
+                                                zip(np.concatenate([[0], ends[:-1]]), ends)]))
+    small = np.frombuffer(raw, np.uint8, count=rows * shape[-1]).reshape(rows, shape[-1])
+    over = np.frombuffer(raw, "<u4", offset=small.size)
+    out = np.empty(small.shape, np.float32)
+    at = 0
+    for p in _blocks(out):
+        z = small[p].astype(np.int64)
+        escaped = z == ESCAPE
+        n = int(np.count_nonzero(escaped))
+        z[escaped] += over[at:at + n]
+        at += n
+        out[p] = _from_zigzag(z) * step[p, None]
+    return out
+
+
+def _decode_planes(raw: bytes, planes: int, shape: tuple, step: np.ndarray) -> np.ndarray:
+    data = np.frombuffer(raw, np.uint8).reshape(planes, *shape)
+    out = np.empty(shape, np.float32)
     for p in _blocks(out):
         z = np.zeros(out[p].shape, np.int64)
         for b in range(planes):
             z |= data[b, p].astype(np.int64) << (8 * b)
-        mag = ((z + 1) >> 1).astype(np.float32)
-        out[p] = np.where(z & 1, -mag, mag) * step[p, None]
+        out[p] = _from_zigzag(z) * step[p, None]
     return out
+
+
+def _from_zigzag(z: np.ndarray) -> np.ndarray:
+    mag = ((z + 1) >> 1).astype(np.float32)
+    return np.where(z & 1, -mag, mag)
 
 
 def _decode_fixed_rate(arrays: dict, shape: tuple) -> np.ndarray:
@@ -492,18 +559,21 @@ class Model:
         return out
 
     @classmethod
-    def from_arrays(cls, arrays) -> "Model":
-        """Rebuild from :meth:`to_arrays` output (e.g. an ``np.load``-ed ``.npz``)."""
+    def from_arrays(cls, arrays, decoded: dict | None = None) -> "Model":
+        """Rebuild from :meth:`to_arrays` output (e.g. an ``np.load``-ed ``.npz``);
+        ``decoded``: ``{field: array}`` of packed fields already decoded from these arrays."""
         fields = {f: np.asarray(arrays[f]) for f in cls.per_vertex + cls.indices + cls.shared}
         packed = {}
         for f in cls.per_vertex + cls.shared:
             suffixes = ("",) + tuple(
-                s for s in ("_scale", "_offset", "_bits", "_step", "_planes", "_shape",
+                s for s in ("_scale", "_offset", "_bits", "_step", "_pieces", "_planes", "_shape",
                             "_rotation", "_axis", "_coded_bits") if f + s in arrays)
             if f + "_scale" in arrays or f + "_step" in arrays:
                 packed[f] = {suffix: np.asarray(arrays[f + suffix]) for suffix in suffixes}
         for f, parts in packed.items():
-            if "_bits" in parts or "_step" in parts:
+            if decoded and f in decoded:
+                fields[f] = decoded[f]
+            elif "_bits" in parts or "_step" in parts:
                 fields[f] = dequantize_shared(parts)
             else:
                 fields[f] = (_dequantize_shared_8bit if f in cls.shared else dequantize)(
@@ -516,15 +586,18 @@ class Model:
                           else 8 * first[""].itemsize)
         return model
 
-    def quantized(self, bits: int = 16) -> "Model":
+    def quantized(self, bits: int = 16, tables: "Model | None" = None) -> "Model":
         """Copy whose per-vertex arrays are quantised to ``bits`` bits (evaluated dequantised).
 
         Shared arrays of ``SHARED_QUANTISED_NDIM`` or more dimensions (:meth:`table_fields`)
         are stored in :attr:`table_bits` bits a number on average whatever ``bits`` is,
-        allocated by :meth:`shared_row_weights`. Quantising an already quantised model
-        starts again from its dequantised values.
+        allocated by :meth:`shared_row_weights`; ``tables``: a ``quantized`` copy of this
+        model at the same :attr:`table_bits`, whose decoded tables the new copy shares
+        (decoding the Neghip 1.2 KB mode's takes a second or two). Quantising an already
+        quantised model starts again from its dequantised values.
         """
-        return type(self).from_arrays(self.quantized_arrays(bits))
+        decoded = tables and {f: getattr(tables, f) for f in self.table_fields()}
+        return type(self).from_arrays(self.quantized_arrays(bits), decoded=decoded)
 
     def quantized_arrays(self, bits: int = 16) -> dict[str, np.ndarray]:
         """What ``self.quantized(bits).to_arrays()`` returns, without the dequantised copy
@@ -535,14 +608,13 @@ class Model:
                              f"bits, not {bits}")
         for f in self.per_vertex:
             if bits < 8:
-                arrays.update({f + suffix: part for suffix, part in
-                               quantize_shared(arrays[f], None, mean_bits=bits).items()})
+                arrays.update({f + suffix: part for suffix, part in self._coded(f, bits).items()})
                 arrays[f + "_coded_bits"] = np.array(bits, np.int64)
                 continue
             q, scale, offset = quantize(arrays[f], bits)
             arrays.update({f: q, f + "_scale": scale, f + "_offset": offset})
         for f in self.table_fields():
-            arrays.update({f + suffix: part for suffix, part in self._shared_q(f).items()})
+            arrays.update({f + suffix: part for suffix, part in self._coded(f).items()})
         arrays["kind"] = np.array(self.kind)
         return arrays
 
@@ -553,21 +625,28 @@ class Model:
     def with_table_bits(self, table_bits: float) -> "Model":
         """The same model (its arrays shared, not copied) whose quantised tables take
         ``table_bits`` bits a number on average (:attr:`table_bits`)."""
+        self.__dict__.setdefault("_kept", {})         # shared with the copy
         out = copy.copy(self)
         out.table_bits = float(table_bits)
         return out
 
-    def _shared_q(self, field: str) -> dict[str, np.ndarray]:
-        """:func:`quantize_shared` of ``field`` at :attr:`table_bits`, kept: a model is
-        measured at 16 and 8 bits with the same tables (the tables are never changed in
-        place; :meth:`with_table_bits` copies share what is kept)."""
-        mean_bits = SHARED_MEAN_BITS if self.table_bits is None else self.table_bits
-        kept = self.__dict__.setdefault("_shared_kept", {})
-        if (field, mean_bits) not in kept:
-            kept[field, mean_bits] = quantize_shared(
-                getattr(self, field), self.shared_row_weights(field), mean_bits,
-                channel_axis=self.channel_axes.get(field))
-        return kept[field, mean_bits]
+    def _coded(self, field: str, bits: int | None = None) -> dict[str, np.ndarray]:
+        """:func:`quantize_shared` of ``field``, kept: a table at :attr:`table_bits`
+        (``bits`` None), per-vertex numbers at ``bits`` bits a number. A model is measured at
+        16, 8 and ``CODED_BITS`` bits with the same tables, and a budget re-codes its tables
+        in more bits with the same weights (the arrays are never changed in place;
+        :meth:`with_table_bits` copies share what is kept)."""
+        if bits is None:
+            key = field, SHARED_MEAN_BITS if self.table_bits is None else self.table_bits
+        else:
+            key = field, "per vertex", bits
+        kept = self.__dict__.setdefault("_kept", {})
+        if key not in kept:
+            kept[key] = (quantize_shared(getattr(self, field), None, mean_bits=bits)
+                         if bits is not None else quantize_shared(
+                             getattr(self, field), self.shared_row_weights(field), key[1],
+                             channel_axis=self.channel_axes.get(field)))
+        return kept[key]
 
     def shared_row_weights(self, field: str) -> np.ndarray | None:
         """How much of the reconstruction each row of shared table ``field`` carries
@@ -589,7 +668,7 @@ class Model:
         v = self.n_vertices
         total = 0.0
         for f in self.per_vertex:
-            if coded:               # the coded stream with its step, planes and shape
+            if coded:               # the coded stream with its step, pieces and shape
                 total += sum(part.nbytes for part in self._packed[f].values()) / v
                 continue
             a = getattr(self, f)

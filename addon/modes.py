@@ -191,7 +191,8 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
         k = (_pca_order(m) + 1) ** 2
         rows = clusters * (weights + 1) * channels      # models.quantize_shared's rows
         # at most SHARED_MEAN_BITS a number and a float32 step a row; each of the two tables'
-        # principal channels (float32), axis, byte planes and shape (int64: 3 + 4 numbers)
+        # principal channels (float32), axis, a piece's length and shape (int64: 3 + 4
+        # numbers; a large table has a length every models.CODING_PIECE_BYTES)
         shared = rows * (k * models.SHARED_MEAN_BITS / 8 + 4) \
             + 2 * (channels * channels * 4 + 8 + 8) + 7 * 8
         return weights * each + 2 + shared / max(n_vertices, 1)     # + the uint16 label
@@ -246,8 +247,11 @@ def measure(model, bake) -> dict:
            "alpha_rmse": metrics.alpha_rmse(pred, truth, held[1])}
     del pred
     distributions = {}
+    tables = None                # a clustered PCA's tables, decoded once for every variant
     for bits in (16, 8) + ((models.CODED_BITS,) if stored.codes_per_vertex else ()):
-        q = stored.quantized(bits)
+        q = stored.quantized(bits, tables)
+        if tables is None and stored.table_fields():
+            tables = q
         row[f"bytes_per_vertex_{bits}bit"] = q.bytes_per_vertex()
         if hasattr(q, "bytes_each"):
             distributions[bits] = bytes_distribution(q)

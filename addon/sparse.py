@@ -204,7 +204,8 @@ class SparseResidualModel(Model):
         return out
 
     @classmethod
-    def from_arrays(cls, arrays) -> "SparseResidualModel":
+    def from_arrays(cls, arrays, decoded: dict | None = None) -> "SparseResidualModel":
+        """``Model.from_arrays``; ``decoded`` is not used (the base decodes its own tables)."""
         base_arrays = {k[len(BASE_PREFIX):]: v for k, v in arrays.items()
                        if k.startswith(BASE_PREFIX)}
         base = model_class(str(np.asarray(base_arrays["kind"]))).from_arrays(base_arrays)

@@ -303,6 +303,51 @@ def _pack(values: np.ndarray, bits: int) -> np.ndarray:
     return np.packbits(planes.reshape(-1), bitorder="little")
 
 
+def _zigzag_table(seed: int = 5) -> np.ndarray:
+    """Zigzag integers (rows, K) as a coded table holds them: mostly small, a few past one
+    byte, one near the steps' least (2^21)."""
+    rng = np.random.default_rng(seed)
+    z = rng.geometric(0.2, size=(60, 49)).astype(np.int64) - 1
+    z[rng.random(z.shape) < 0.01] += 300
+    z[3, 7], z[59, 48] = 255, (1 << 21) + 1
+    return z
+
+
+def test_coded_tables_round_trip_in_pieces_with_escapes(monkeypatch):
+    """Integers of a byte and more (``ESCAPE``) come back exactly, from a stream cut into
+    pieces coded apart (several, and one), and the stream's bytes do not depend on how
+    many cores coded it."""
+    z = _zigzag_table()
+    step = np.linspace(0.5, 2.0, len(z)).astype(np.float32)
+    magnitude = ((z + 1) >> 1).astype(np.float32)
+    expected = np.where(z & 1, -magnitude, magnitude) * step[:, None]
+    one_piece = models._code(z)
+    monkeypatch.setattr(models, "CODING_PIECE_BYTES", 512)
+    coded, pieces = models._code(z)
+    assert len(pieces) == -(-(z.size + 4 * np.count_nonzero(z >= models.ESCAPE)) // 512)
+    assert len(one_piece[1]) == 1 and pieces.sum() == coded.size
+    for stream, lengths in (one_piece, (coded, pieces)):
+        parts = {"": stream, "_step": step, "_pieces": lengths,
+                 "_shape": np.array(z.shape, np.int64)}
+        np.testing.assert_array_equal(models.dequantize_shared(parts), expected)
+    monkeypatch.setattr(models.os, "cpu_count", lambda: 1)
+    np.testing.assert_array_equal(models._code(z)[0], coded)
+
+
+def test_a_table_coded_as_byte_planes_still_loads():
+    """Tables saved before the pieces (one coded stream of the integers' byte planes, least
+    significant first, ``_planes`` their count) decode to the same numbers."""
+    z = _zigzag_table(6)
+    step = np.float32([0.25])
+    planes = 3
+    data = b"".join(((z >> (8 * p)) & 255).astype(np.uint8).tobytes() for p in range(planes))
+    old = {"": np.frombuffer(models._compress(data), np.uint8), "_step": step,
+           "_planes": np.array(planes, np.int64), "_shape": np.array(z.shape, np.int64)}
+    coded, pieces = models._code(z)
+    new = {"": coded, "_step": step, "_pieces": pieces, "_shape": np.array(z.shape, np.int64)}
+    np.testing.assert_array_equal(models.dequantize_shared(old), models.dequantize_shared(new))
+
+
 @pytest.mark.parametrize("bits", range(1, 9))
 def test_bit_streams_round_trip(bits):
     values = np.random.default_rng(bits).integers(0, 1 << bits, size=37).astype(np.uint8)
@@ -376,7 +421,7 @@ def test_a_model_saved_with_fixed_rate_tables_still_loads():
             offset[:, g] = low
             streams[g] = np.rint((rows[:, lo:hi] - low[:, None]) / scale[:, g:g + 1])
         packed = [_pack(streams[g].reshape(-1), int(bits[0, g])) for g in (2, 1, 0)]  # bits 5, 6, 8
-        for suffix in ("_step", "_planes", "_rotation", "_axis"):
+        for suffix in ("_step", "_pieces", "_rotation", "_axis"):
             del arrays[f + suffix]
         arrays.update({f: np.concatenate(packed), f + "_bits": bits, f + "_scale": scale,
                        f + "_offset": offset})
@@ -400,7 +445,7 @@ def test_a_model_saved_with_8bit_tables_still_loads():
             scale[:, g] = np.where(span > 0, span / 255, 1)
             offset[:, g] = low
             q[:, lo:hi] = np.rint((rows[:, lo:hi] - low[:, None]) / scale[:, g:g + 1])
-        for suffix in ("_step", "_planes", "_shape", "_rotation", "_axis"):
+        for suffix in ("_step", "_pieces", "_shape", "_rotation", "_axis"):
             del arrays[f + suffix]
         arrays.update({f: q.reshape(getattr(model, f).shape), f + "_scale": scale,
                        f + "_offset": offset})
@@ -433,3 +478,20 @@ def test_weights_coded_in_fewer_bits_round_trip_within_their_mean():
     assert metrics.psnr(q.evaluate_set(HELD), model.evaluate_set(HELD)) > 30
     with pytest.raises(ValueError, match="8 or 16"):
         models.SHModel(np.zeros((3, 4, 9), np.float32)).quantized(bits)
+
+
+def test_variants_of_a_model_share_its_codings_and_decoded_tables():
+    """The weights coded once for every table bits (a budget's fill re-codes the tables
+    only), and a variant given another's decoded tables evaluates as if it decoded them."""
+    values = low_rank_sharp(400, DIRS, seed=4)
+    model = pca.fit_pca(values, np.ones(values.shape[:2], bool), DIRS, 8, 2, L=6)
+    bits = models.CODED_BITS
+    first, filled = model.quantized_arrays(bits), model.with_table_bits(4.5).quantized_arrays(bits)
+    assert filled["weights"] is first["weights"]
+    assert filled["bases"].size > first["bases"].size
+    q16 = model.quantized(16)
+    for b in (8, bits):
+        shared = model.quantized(b, q16)
+        assert shared.bases is q16.bases and shared.means is q16.means
+        np.testing.assert_array_equal(shared.evaluate_set(HELD),
+                                      model.quantized(b).evaluate_set(HELD))
