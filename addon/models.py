@@ -341,9 +341,10 @@ def _code(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(coded stream (n,) uint8, coded bytes of each piece (pieces,) int64) of the zigzag
     integers ``z`` (rows, K): one byte a number (``ESCAPE`` for the larger ones), then the
     larger ones' excess as little-endian uint32, cut into ``CODING_PIECE_BYTES`` pieces."""
-    over = z[z >= ESCAPE] - ESCAPE
-    raw = memoryview(np.minimum(z, ESCAPE).astype(np.uint8).tobytes()
-                     + over.astype("<u4").tobytes())
+    large = z >= ESCAPE
+    small = z.astype(np.uint8)
+    small[large] = ESCAPE
+    raw = memoryview(small.tobytes() + (z[large] - ESCAPE).astype("<u4").tobytes())
     pieces = [raw[i:i + CODING_PIECE_BYTES]
               for i in range(0, len(raw), CODING_PIECE_BYTES)] or [raw]
     coded = _on_every_core(_compress, pieces)

@@ -495,3 +495,17 @@ def test_variants_of_a_model_share_its_codings_and_decoded_tables():
         assert shared.bases is q16.bases and shared.means is q16.means
         np.testing.assert_array_equal(shared.evaluate_set(HELD),
                                       model.quantized(b).evaluate_set(HELD))
+
+
+def test_evaluate_set_is_evaluate_at_each_direction(monkeypatch):
+    """The tables' product over several directions at a time (in blocks of
+    ``SET_DIRECTIONS``, the last shorter) equals one direction at a time, an empty cluster
+    included."""
+    values = low_rank_sharp(120, DIRS, seed=7)
+    model = pca.fit_pca(values, np.ones(values.shape[:2], bool), DIRS, 5, 3, L=6)
+    model = pca.PCAModel(model.weights, np.minimum(model.labels, 1), model.means, model.bases)
+    assert len(model.members[2]) == 0
+    monkeypatch.setattr(pca, "SET_DIRECTIONS", 3)
+    dirs = HELD[:7]
+    one_at_a_time = np.stack([model.evaluate(d) for d in dirs], axis=1)
+    np.testing.assert_allclose(model.evaluate_set(dirs), one_at_a_time, rtol=1e-5, atol=1e-6)
