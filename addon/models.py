@@ -332,8 +332,8 @@ LZMA_FILTERS = ({"id": lzma.FILTER_LZMA2, "preset": 6, "mf": lzma.MF_HC3, "nice_
 ESCAPE = 255
 #: Bytes of a coded table's stream each coded on its own, on every core (the last piece
 #: shorter). Fixed, so that a table's bytes do not depend on the machine. On the Neghip bases
-#: (37.7 M numbers at 3 bits) eight pieces coded on 2 cores in 2.6 s against 6.6 s as one
-#: stream of two byte planes, 0.8 % smaller: each piece's coder adapts to its own rows.
+#: (37.7 M numbers at 3 bits) ten pieces coded on 2 cores in 4.7-4.9 s against 7.3-9.1 s as
+#: one stream of two byte planes, 0.7 % smaller: each piece's coder adapts to its own rows.
 CODING_PIECE_BYTES = 1 << 22
 
 
