@@ -421,9 +421,8 @@ def _decode_entropy_coded(arrays: dict, shape: tuple) -> np.ndarray:
     if "_planes" in arrays:               # saved before the pieces: one stream of byte planes
         return _decode_planes(_decompress(stream.tobytes()), int(arrays["_planes"]),
                               (rows, shape[-1]), step)
-    ends = np.cumsum(arrays["_pieces"])
-    raw = b"".join(_on_every_core(_decompress, [stream[a:b].tobytes() for a, b in
-                                                zip(np.concatenate([[0], ends[:-1]]), ends)]))
+    pieces = np.split(stream, np.cumsum(arrays["_pieces"])[:-1])
+    raw = b"".join(_on_every_core(_decompress, [piece.tobytes() for piece in pieces]))
     small = np.frombuffer(raw, np.uint8, count=rows * shape[-1]).reshape(rows, shape[-1])
     over = np.frombuffer(raw, "<u4", offset=small.size)
     out = np.empty(small.shape, np.float32)

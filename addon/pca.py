@@ -206,13 +206,10 @@ class PCAModel(Model):
     def evaluate(self, dirs: np.ndarray) -> np.ndarray:
         """Radiance towards ``dirs`` (3,) or (V, 3); returns (V, C) float32."""
         d = check_dirs(dirs, self.n_vertices)
+        if d.ndim == 1:
+            return self.evaluate_set(d[None])[:, 0]
         basis = sh.sh_basis(d, self.order).astype(np.float32)
         out = np.empty((self.n_vertices, self.means.shape[1]), dtype=np.float32)
-        if d.ndim == 1:
-            means, bases = self.means @ basis, self.bases @ basis
-            for q, idx in enumerate(self.members):
-                out[idx] = means[q] + self.weights[idx] @ bases[q]
-            return out
         for q, idx in enumerate(self.members):
             b = basis[idx]
             bases = np.einsum("nk,mck->nmc", b, self.bases[q], optimize=True)

@@ -509,3 +509,12 @@ def test_evaluate_set_is_evaluate_at_each_direction(monkeypatch):
     dirs = HELD[:7]
     one_at_a_time = np.stack([model.evaluate(d) for d in dirs], axis=1)
     np.testing.assert_allclose(model.evaluate_set(dirs), one_at_a_time, rtol=1e-5, atol=1e-6)
+
+
+def test_evaluate_set_is_the_per_vertex_path_at_one_shared_direction():
+    """One direction for every vertex through the per-vertex path (its own products, not
+    the tables') gives what the direction set does."""
+    values = low_rank_sharp(120, DIRS, seed=8)
+    model = pca.fit_pca(values, np.ones(values.shape[:2], bool), DIRS, 5, 3, L=6)
+    per_vertex = np.stack([model.evaluate(np.tile(d, (120, 1))) for d in HELD[:5]], axis=1)
+    np.testing.assert_allclose(model.evaluate_set(HELD[:5]), per_vertex, rtol=1e-5, atol=1e-6)
