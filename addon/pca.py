@@ -36,8 +36,20 @@ REFINEMENTS = 0
 #: rounds about what plain EM reached in 8, and 2.2 diverged, so a round whose step outgrows
 #: the one before falls back to plain EM for the rest.
 EM_RELAXATION = 1.5
-#: Eigenvalues of a Gram matrix below this fraction of the largest count as zero (rank).
-RANK_TOLERANCE = 1e-12
+#: Precision of :func:`fit_pca`'s cluster PCAs (the model keeps float32 tables). On the
+#: Neghip bake's 1.2 KB mode, ``pca256x26sh1600`` (7 cluster PCAs of 26 clusters), float32
+#: fitted in 71.6 and 84.1 s against 91.0 s in float64, its held-out PSNR the same to 5e-7 dB.
+COMPONENT_DTYPE = np.float32
+#: Eigenvalues of a Gram matrix below this fraction of the largest count as zero (rank),
+#: by the precision the Gram is computed in (:func:`_gram_components` also drops those
+#: its rounding made). A centred cluster's zero eigenvalue came out at 1e-10 to 6e-10 of
+#: the largest in float32 on the Neghip bake (SH 1,600), its smallest non-zero ones at
+#: 1e-6.
+RANK_TOLERANCES = {np.dtype(np.float64): 1e-12, np.dtype(np.float32): 1e-8}
+#: Largest entry of ``R - I`` in the second pass of :func:`_orthonormal_rows`: beyond it the
+#: first pass did not orthonormalise the rows (they were too near dependent for their
+#: precision).
+ORTHONORMAL_SLACK = 1e-3
 
 
 def kmeans(x: np.ndarray, k: int, seed: int = 0, iterations: int = KMEANS_ITERATIONS):
@@ -139,24 +151,42 @@ def principal_components(x: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
 
 def _gram_components(x: np.ndarray, m: int) -> np.ndarray:
     """Leading right singular vectors of ``x`` (at most ``m``, the rank's only) by ``eigh``
-    of the smaller Gram matrix (all its eigenpairs: at 256 of 640 LAPACK's ``evd`` for all
-    took half the time of ``evr`` for the 256, here)."""
+    of the smaller Gram matrix, computed in ``x``'s precision, its eigen problem in float64
+    (all its eigenpairs: at 256 of 640 LAPACK's ``evd`` for all took half the time of
+    ``evr`` for the 256, here).
+
+    Raises LinAlgError when ``x``'s precision does not resolve the components it finds
+    (:func:`_orthonormal_rows`)."""
     small = x.shape[0] < x.shape[1]
-    ev, vecs = np.linalg.eigh(x @ x.T if small else x.T @ x)
+    ev, vecs = np.linalg.eigh((x @ x.T if small else x.T @ x).astype(np.float64, copy=False))
     top = np.argsort(ev)[::-1][:m]
-    top = top[ev[top] > max(ev.max(initial=0.0), 0.0) * RANK_TOLERANCE]
+    top = top[ev[top] > max(ev.max(initial=0.0), 0.0) * RANK_TOLERANCES[x.dtype]]
     if not small:
         return vecs[:, top].T
-    return _orthonormal_rows(vecs[:, top].T @ x)
+    y = vecs[:, top].T.astype(x.dtype) @ x
+    y /= np.sqrt(ev[top]).astype(x.dtype)[:, None]      # unit rows, in exact arithmetic
+    # a row far from unit length came from an eigenvalue of the Gram's rounding, not of x
+    # (in float32 those reach 1e-7 of the largest)
+    resolved = np.abs(np.einsum("ij,ij->i", y, y) - 1.0) < 0.5
+    return _orthonormal_rows(y[resolved])
 
 
 def _orthonormal_rows(y: np.ndarray) -> np.ndarray:
     """The rows of ``y`` (m, F) orthonormalised in order (Gram-Schmidt's result, each row
     keeping its sign) by Cholesky QR twice: the Gram squares errors, which the second pass
-    removes while the rows' condition is below about 1e8 (``RANK_TOLERANCE`` keeps it below
-    1e6). Matrix products only: half the time of LAPACK's QR at (256, 6,400) here."""
-    for _ in range(2):
-        y = np.linalg.inv(np.linalg.cholesky(y @ y.T)) @ y
+    removes while the rows' condition is below about 1e8 in float64 (1e3 in float32; the
+    rows :func:`_gram_components` passes are near orthonormal already). Matrix products
+    only: half the time of LAPACK's QR at (256, 6,400) here.
+
+    Raises LinAlgError when the rows are too near dependent for their precision: the Gram
+    is not positive definite, or the second pass's factor is more than
+    ``ORTHONORMAL_SLACK`` from the identity."""
+    for second in (False, True):
+        r = np.linalg.cholesky(y @ y.T)
+        if second and np.abs(r - np.eye(len(r), dtype=r.dtype)).max(initial=0.0) > \
+                ORTHONORMAL_SLACK:
+            raise np.linalg.LinAlgError("rows too near dependent to orthonormalise")
+        y = np.linalg.inv(r) @ y
     return y
 
 
@@ -242,16 +272,20 @@ class PCAModel(Model):
 SET_DIRECTIONS = 256
 
 
-def cluster_pca(x: np.ndarray, labels: np.ndarray, n_clusters: int, m: int, seed: int = 0):
+def cluster_pca(x: np.ndarray, labels: np.ndarray, n_clusters: int, m: int, seed: int = 0,
+                dtype=np.float64):
     """Mean and ``m`` principal components of each cluster.
 
     Parameters
     ----------
     x : (V, F) float64; labels : (V,) int in ``0..n_clusters-1``, every cluster non-empty
+    dtype : float64 or float32, the precision the components are computed in (float32:
+        where it resolves them, else float64 for that cluster; see :func:`_gram_components`)
 
     Returns
     -------
-    means : (Q, F) float64; bases : (Q, m, F) float64, orthonormal rows (or zero)
+    means : (Q, F) float64; bases : (Q, m, F) float64, orthonormal rows (or zero) to
+    ``dtype``'s precision
     """
     means = np.empty((n_clusters, x.shape[1]))
     bases = np.empty((n_clusters, m, x.shape[1]))
@@ -259,8 +293,19 @@ def cluster_pca(x: np.ndarray, labels: np.ndarray, n_clusters: int, m: int, seed
         rows = x[labels == q]                # a copy, centred in place
         means[q] = rows.mean(axis=0)
         rows -= means[q]
-        bases[q] = principal_components(rows, m, seed)
+        bases[q] = _components_in(rows, m, seed, np.dtype(dtype))
     return means, bases
+
+
+def _components_in(rows: np.ndarray, m: int, seed: int, dtype: np.dtype) -> np.ndarray:
+    """:func:`principal_components` of float64 ``rows`` computed in ``dtype``, or in float64
+    where ``dtype`` does not resolve them."""
+    if dtype != rows.dtype:
+        try:
+            return principal_components(rows.astype(dtype), m, seed)
+        except np.linalg.LinAlgError:
+            pass
+    return principal_components(rows, m, seed)
 
 
 def reconstruction_errors(x: np.ndarray, means: np.ndarray, bases: np.ndarray) -> np.ndarray:
@@ -316,7 +361,7 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     if ("labels", n_clusters, seed) not in shared:
         shared["labels", n_clusters, seed] = kmeans(shared["features"], n_clusters, seed)
     labels = shared["labels", n_clusters, seed]
-    means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
+    means, bases = cluster_pca(x, labels, n_clusters, n_components, seed, COMPONENT_DTYPE)
     rounds = em_rounds if complete is not None else 0
     target, last_step = (x.copy() if rounds else x), np.inf
     x32 = x.astype(np.float32) if rounds else None    # what the completion takes, once
@@ -337,7 +382,8 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
             target[rows] += relaxation * step[rows]
         last_step = size
         del step
-        means, bases = cluster_pca(target, labels, n_clusters, n_components, seed)
+        means, bases = cluster_pca(target, labels, n_clusters, n_components, seed,
+                                   COMPONENT_DTYPE)
     del x32
     x = target
     for _ in range(refinements):
@@ -346,7 +392,7 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
         if np.array_equal(new, labels):
             break
         labels = new
-        means, bases = cluster_pca(x, labels, n_clusters, n_components, seed)
+        means, bases = cluster_pca(x, labels, n_clusters, n_components, seed, COMPONENT_DTYPE)
     return PCAModel(_weights(x, labels, means, bases), labels, means.reshape(n_clusters, c, k),
                     bases.reshape(n_clusters, n_components, c, k))
 

@@ -66,6 +66,54 @@ def test_randomised_components_span_the_exact_subspace():
     np.testing.assert_allclose(three @ padded.T @ padded, three, atol=1e-10)
 
 
+def test_float32_components_match_float64_and_keep_only_the_rank():
+    rng = np.random.default_rng(3)
+    x = (rng.normal(size=(150, 30)) * np.logspace(0, -2, 30)) @ rng.normal(size=(30, 400))
+    x -= x.mean(axis=0)
+    exact = pca.principal_components(x, 20)
+    single = pca.principal_components(x.astype(np.float32), 20)
+    np.testing.assert_allclose(single @ single.T, np.eye(20), atol=1e-5)
+    np.testing.assert_allclose(np.abs(single @ exact.T), np.eye(20), atol=1e-3)
+    # rank 3 in a cluster of 12 rows and 8 components: the float32 Gram's rounding (here its
+    # zero eigenvalues come out up to 9e-8 of the largest) gives no spurious components
+    three = rng.normal(size=(12, 3)) @ rng.normal(size=(3, 400))
+    three -= three.mean(axis=0)
+    padded = pca.principal_components(three.astype(np.float32), 8)
+    assert np.count_nonzero(np.abs(padded).sum(axis=1)) == 3
+    np.testing.assert_allclose(three @ padded.T @ padded, three, atol=1e-4 * np.abs(three).max())
+    means, bases = pca.cluster_pca(three, np.zeros(12, int), 1, 8, dtype=np.float32)
+    np.testing.assert_allclose(bases[0], padded, atol=1e-6)
+    assert means.dtype == bases.dtype == np.float64
+
+
+def test_rows_too_near_dependent_for_float32_fall_back_to_float64():
+    rng = np.random.default_rng(4)
+    y = rng.normal(size=(3, 50))
+    near = np.vstack([y, y[0] + 1e-4 * rng.normal(size=50)])        # condition about 1e5
+    with pytest.raises(np.linalg.LinAlgError):
+        pca._orthonormal_rows(near.astype(np.float32))
+    rows = pca._orthonormal_rows(near)                               # float64 resolves them
+    np.testing.assert_allclose(rows @ rows.T, np.eye(4), atol=1e-10)
+    # a cluster whose float32 components do not come out orthonormal is computed in float64
+    calls = []
+    real = pca.principal_components
+
+    def unresolved(x, m, seed=0):
+        calls.append(x.dtype)
+        if x.dtype == np.float32:
+            raise np.linalg.LinAlgError("too near dependent")
+        return real(x, m, seed)
+
+    x = rng.normal(size=(20, 30))
+    try:
+        pca.principal_components = unresolved
+        _, bases = pca.cluster_pca(x, np.zeros(20, int), 1, 4, dtype=np.float32)
+    finally:
+        pca.principal_components = real
+    assert calls == [np.float32, np.float64]
+    np.testing.assert_allclose(bases[0], real(x - x.mean(axis=0), 4), atol=1e-12)
+
+
 def test_pca_of_a_low_rank_signal_reproduces_its_sh_fit():
     values = low_rank_sharp(60, DIRS)
     mask = np.ones(values.shape[:2], bool)
