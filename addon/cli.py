@@ -8,6 +8,7 @@ the traceback instead). Progress goes to stderr as ``PVRT-PROGRESS {json}`` line
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import sys
@@ -457,9 +458,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: glibc's ``mallopt`` parameters (malloc.h).
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep the memory the job frees for its next arrays.
+
+    By default every allocation over 32 MiB is a mapping of its own, handed back to the
+    kernel when freed, so the next large array is faulted in and zeroed again: a third of
+    the CPU time of ``fit --bytes`` on the Neghip bake was the kernel's (README,
+    2026-12-20). Only for the command line's own process; Blender's interactive session
+    keeps its allocator as it is. Returns whether it took effect (glibc only)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(_M_MMAP_MAX, 0)) and bool(
+            libc.mallopt(_M_TRIM_THRESHOLD, 2 ** 31 - 1))
+    except (OSError, AttributeError):
+        return False
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    keep_freed_memory()
     try:
         result = args.func(args)
     except (CliError, ValueError, OSError, RuntimeError) as exc:

@@ -1,6 +1,7 @@
 """End to end: the main job on a tiny phantom with the real Cycles bake, then resumed."""
 
 import json
+import sys
 
 import bpy
 import pytest
@@ -56,3 +57,30 @@ def test_run_end_to_end_then_resume(tmp_path, capsys):
     surface = scene.find_object("surface")
     assert set(live.model_names(surface)) >= {"sh9", "sh16", "sh9+r8", "interp"}
     assert live.is_live(surface)
+
+
+def _heap():
+    """(start, end) of the process's brk heap, from /proc/self/maps."""
+    with open("/proc/self/maps") as f:
+        for line in f:
+            if line.rstrip().endswith("[heap]"):
+                start, end = line.split()[0].split("-")
+                return int(start, 16), int(end, 16)
+    return None
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_the_command_line_keeps_freed_memory_for_its_next_arrays():
+    import numpy as np
+
+    if not cli.keep_freed_memory():
+        pytest.skip("not glibc")
+    # a 64 MiB array, by default a mapping of its own (over malloc's 32 MiB limit), now comes
+    # from the heap, which keeps it for the next array once freed
+    big = np.ones(2 ** 23)
+    start, end = _heap()
+    assert start <= big.ctypes.data < end
+    address = big.ctypes.data
+    del big
+    again = np.ones(2 ** 23)
+    assert again.ctypes.data == address
