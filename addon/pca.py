@@ -38,7 +38,7 @@ REFINEMENTS = 0
 EM_RELAXATION = 1.5
 #: Precision of :func:`fit_pca`'s cluster PCAs (the model keeps float32 tables). On the
 #: Neghip bake's 1.2 KB mode, ``pca256x26sh1600`` (7 cluster PCAs of 26 clusters), float32
-#: fitted in 71.6 and 84.1 s against 91.0 s in float64, its held-out PSNR the same to 5e-7 dB.
+#: fitted in 73.8 and 76.8 s against 84.7 s in float64, its held-out PSNR the same to 5e-7 dB.
 COMPONENT_DTYPE = np.float32
 #: Eigenvalues of a Gram matrix below this fraction of the largest count as zero (rank),
 #: by the precision the Gram is computed in (:func:`_gram_components` also drops those
