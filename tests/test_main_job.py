@@ -59,28 +59,21 @@ def test_run_end_to_end_then_resume(tmp_path, capsys):
     assert live.is_live(surface)
 
 
-def _heap():
-    """(start, end) of the process's brk heap, from /proc/self/maps."""
-    with open("/proc/self/maps") as f:
-        for line in f:
-            if line.rstrip().endswith("[heap]"):
-                start, end = line.split()[0].split("-")
-                return int(start, 16), int(end, 16)
-    return None
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
 def test_the_command_line_keeps_freed_memory_for_its_next_arrays():
+    import resource
+
     import numpy as np
+
+    def faults_of_a_new_array():
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        big = np.ones(2 ** 23)            # 64 MiB: by default a mapping of its own
+        del big
+        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
 
     if not cli.keep_freed_memory():
         pytest.skip("not glibc")
-    # a 64 MiB array, by default a mapping of its own (over malloc's 32 MiB limit), now comes
-    # from the heap, which keeps it for the next array once freed
-    big = np.ones(2 ** 23)
-    start, end = _heap()
-    assert start <= big.ctypes.data < end
-    address = big.ctypes.data
-    del big
-    again = np.ones(2 ** 23)
-    assert again.ctypes.data == address
+    faults_of_a_new_array()              # the first is faulted in once
+    # by default every such array is faulted in afresh (544 page faults each here, with
+    # transparent huge pages); kept, the next ones reuse the memory the last one freed
+    assert max(faults_of_a_new_array() for _ in range(3)) < 16
