@@ -86,7 +86,7 @@ def test_float32_components_match_float64_and_keep_only_the_rank():
     assert means.dtype == bases.dtype == np.float64
 
 
-def test_rows_too_near_dependent_for_float32_fall_back_to_float64():
+def test_rows_too_near_dependent_for_float32_fall_back_to_float64(monkeypatch):
     rng = np.random.default_rng(4)
     y = rng.normal(size=(3, 50))
     near = np.vstack([y, y[0] + 1e-4 * rng.normal(size=50)])        # condition about 1e5
@@ -105,11 +105,8 @@ def test_rows_too_near_dependent_for_float32_fall_back_to_float64():
         return real(x, m, seed)
 
     x = rng.normal(size=(20, 30))
-    try:
-        pca.principal_components = unresolved
-        _, bases = pca.cluster_pca(x, np.zeros(20, int), 1, 4, dtype=np.float32)
-    finally:
-        pca.principal_components = real
+    monkeypatch.setattr(pca, "principal_components", unresolved)
+    _, bases = pca.cluster_pca(x, np.zeros(20, int), 1, 4, dtype=np.float32)
     assert calls == [np.float32, np.float64]
     np.testing.assert_allclose(bases[0], real(x - x.mean(axis=0), 4), atol=1e-12)
 
