@@ -74,7 +74,7 @@ RUNTIME_ROOTS = ["scikit-image", "nibabel", "pydicom", "pylibjpeg", "pylibjpeg-l
 BUNDLED_BY_BLENDER = {"numpy"}
 
 # Build-only paths that the committed manifest's [build] exclusions do not cover (yet).
-EXTRA_EXCLUDES = ["/.*", "/build/", "/bench-out/", "/pytest.ini", "*.pyc", "*.zip", "/wheels/"]
+EXTRA_EXCLUDES = ["/.*", "/build/", "/bench-out/", "*.pyc", "*.zip", "/wheels/"]
 
 
 @dataclass(frozen=True)
