@@ -467,7 +467,7 @@ def keep_freed_memory() -> bool:
 
     By default every allocation over 32 MiB is a mapping of its own, handed back to the
     kernel when freed, so the next large array is faulted in and zeroed again: a third of
-    the CPU time of ``fit --bytes`` on the Neghip bake was the kernel's (README,
+    the CPU time of ``fit --bytes`` on the Neghip bake was the kernel's (FIGURES.md,
     2026-12-20). Only for the command line's own process; Blender's interactive session
     keeps its allocator as it is. Returns whether it took effect (glibc only)."""
     try:

@@ -83,7 +83,7 @@ def dequantize(q: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarr
 #: ``SHARED_MEAN_BITS`` bits a number on average, whatever the per-vertex bits, entropy
 #: coded (:func:`quantize_shared`) in the table's principal channels
 #: (:func:`principal_rotation`). Smaller shared arrays (directions) stay float32. On the
-#: 16,650-vertex Neghip mesh's ``pca256x23sh1600`` (README, 2026-12-19) tables coded in
+#: 16,650-vertex Neghip mesh's ``pca256x23sh1600`` (FIGURES.md, 2026-12-19) tables coded in
 #: 3.25 bits a number gave 37.86 dB held-out in 1,148 B a vertex, against 37.66 dB in
 #: 1,187 B with the fixed-rate 3 bits per band group they replace, whose bits, scale and
 #: offset per band group cost 77 B a vertex beside their numbers (a step a row: 6 B). Those

@@ -394,7 +394,7 @@ PCA_WEIGHT_SHARE = 0.25
 BUDGET_PCA_PER_BASE = 2
 MIN_BUDGET_CLUSTERS = 2
 #: Budgets from which a sparse mode (:func:`sparse_candidates`) is tried, and the share of
-#: the budget its base may take (set from ``make bench-sparse``, see the README).
+#: the budget its base may take (set from ``make bench-sparse``, see FIGURES.md).
 SPARSE_MIN_BUDGET = 2000.0
 SPARSE_BASE_SHARE = 0.5
 
@@ -502,7 +502,7 @@ def candidates_within(budget: float, n_directions: int, n_vertices: int,
 #: candidates are sized at ``models.SHARED_MEAN_BITS`` and their weights' full bits, so
 #: the chosen one leaves some bytes unused. On the Neghip bake at 1.2 KB,
 #: ``pca320x20sh1600`` gave 37.96 dB at 1,170.8 B with 3-bit tables, 38.005 dB at 1,196.8 B
-#: with 3.09-bit ones (README, 2026-12-19).
+#: with 3.09-bit ones (FIGURES.md, 2026-12-19).
 FILL_CANDIDATES = 2
 FILL_WITHIN_DB = 0.1
 #: A fill of fewer more bits a table number than this is not worth its re-coding.

@@ -115,7 +115,7 @@ def _refill_empty(labels: np.ndarray, dist: np.ndarray, k: int) -> np.ndarray:
 #: Gram matrix costs about ``min(N, F)^2 max(N, F)``, the range finder about six products of
 #: ``N F (m + 10)``. On a 1,476-vertex cluster of the Neghip bake at SH 1,600 and 256
 #: components (ratio 5.5) the exact one took 3.7 against 8.5 s and left 0.192 of the
-#: cluster's norm unexplained against the range finder's 0.195 (README, 2026-12-19).
+#: cluster's norm unexplained against the range finder's 0.195 (FIGURES.md, 2026-12-19).
 GRAM_MAX_RATIO = 6
 
 

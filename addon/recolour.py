@@ -52,7 +52,7 @@ from . import sh
 TRANSPOSED_COPY_LIMIT = 512 * 2 ** 20
 #: Largest cache of rebuilt coefficients (bytes) the clustered PCA's per-vertex path keeps:
 #: the refined Neghip mesh's ``pca256x60sh1600`` (70,165 vertices) needs 1.8 GB, and
-#: without it each perspective recolour calls ``model.evaluate`` (README, 2026-12-18).
+#: without it each perspective recolour calls ``model.evaluate`` (FIGURES.md, 2026-12-18).
 PCA_CACHE_LIMIT = 2 * 2 ** 30
 
 
@@ -436,7 +436,7 @@ class Recolourer:
         basis rows (K, n) without transposing either; None above ``PCA_CACHE_LIMIT`` bytes.
 
         Every vertex, seen or not: gathering the seen vertices' columns of this layout reads
-        as many cache lines as all of them (README: in cluster order 84 % of the 16-vertex
+        as many cache lines as all of them (FIGURES.md: in cluster order 84 % of the 16-vertex
         runs hold a seen vertex on Neghip), and the vertex-major layout of
         :meth:`_sh_per_vertex` needs the basis transposed, which costs more than the product
         (SH 1,600 on Neghip: 7.9 against 20 recolours a second)."""

@@ -21,7 +21,7 @@ Storage (compressed sparse rows, one row per vertex, its directions ascending): 
 (V + 1) int64 (counted as 32 bits), ``dir_index`` (N,) uint16, ``values`` (N, C) (in a
 quantised model at ``SAMPLE_BITS``), the baked directions (D, 3) and the base model's own
 arrays. On the Neghip bake the residual's
-energy is spread over the hemisphere (see the README): this mode pays off above a few KB a
+energy is spread over the hemisphere (see FIGURES.md): this mode pays off above a few KB a
 vertex, between clustered PCA and the interpolated mode.
 """
 

@@ -1,4 +1,4 @@
-"""The full Neghip bake that bench_fit and the README's Table 1 share (cached in bench-out/).
+"""The full Neghip bake that bench_fit and FIGURES.md's Table 1 share (cached in bench-out/).
 
 Neghip (../shared/data) at its lowest visible value (preset electron_density), 4,000 Fibonacci
 directions, 64 held-out directions at a higher sample count. Run again, it resumes from the
