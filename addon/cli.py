@@ -184,14 +184,12 @@ def cmd_fit(args) -> dict:
 
 
 def _byte_budgets(text: str) -> list[float]:
+    from . import modes
+
     try:
-        budgets = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise CliError(f"--bytes must be numbers of bytes per vertex, e.g. 300,1200: "
-                       f"{text!r}") from None
-    if not budgets or min(budgets) <= 0:
-        raise CliError(f"--bytes must be positive: {text!r}")
-    return budgets
+        return modes.parse_byte_budgets(text)
+    except ValueError as exc:
+        raise CliError(f"--bytes: {exc}") from None
 
 
 def cmd_colours(args) -> dict:

@@ -53,6 +53,19 @@ def base_spec(spec: str) -> str:
     return (split_sparse(spec) or (spec,))[0]
 
 
+def parse_byte_budgets(text: str) -> list[float]:
+    """``"300,1200"`` -> per-vertex byte budgets [300.0, 1200.0]; ValueError unless every one
+    is a positive number."""
+    try:
+        budgets = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"byte budgets must be numbers of bytes per vertex, e.g. 300,1200: "
+                         f"{text!r}") from None
+    if not budgets or not all(np.isfinite(b) and b > 0 for b in budgets):
+        raise ValueError(f"byte budgets must be positive: {text!r}")
+    return budgets
+
+
 def parse_modes(text) -> list[str]:
     """``"sh49,sh400,pca49"`` (or a list) -> validated list of specs."""
     specs = text.split(",") if isinstance(text, str) else list(text)

@@ -42,7 +42,9 @@ class PVRT_OT_import_volume(bpy.types.Operator, ImportHelper):
 
     filter_glob: bpy.props.StringProperty(default=FILE_FILTER, options={"HIDDEN"})
     directory: bpy.props.StringProperty(subtype="DIR_PATH", options={"HIDDEN"})
+    # SKIP_SAVE: "Import Scan" after "Phantom" must open the file browser, not remember True
     use_phantom: bpy.props.BoolProperty(name="Built-in Phantom", default=False,
+                                        options={"SKIP_SAVE"},
                                         description="Import the analytic phantom instead")
 
     def invoke(self, context, event):

@@ -1,8 +1,9 @@
 """Bake and fit from the sidebar, in a worker process, with a progress bar and cancel."""
 
 import bpy
+from bpy.app.handlers import persistent
 
-from ..addon import pipeline, scene as pvrt_scene, worker
+from ..addon import modes, pipeline, scene as pvrt_scene, worker
 from .preferences import cluster_args
 
 _job = {"job": None, "steps": [], "label": ""}
@@ -36,8 +37,37 @@ def estimate_status(plan: dict) -> str:
             f"{(plan['disk_gb']['bake_cache'] + plan['disk_gb']['fit']):.2f} GB on disk")
 
 
+def fit_settings_error(props, bakes_first: bool) -> str | None:
+    """Why the panel's fit settings would fail the fit step (checked before a bake that
+    would run first), or None."""
+    if bakes_first and props.heldout < 1:
+        return "Fitting needs held-out directions: set Held-out Directions to 1 or more"
+    try:
+        if props.byte_budgets.strip():
+            modes.parse_byte_budgets(props.byte_budgets.strip())
+        else:
+            modes.parse_modes(props.modes)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
 def running() -> bool:
     return _job["job"] is not None
+
+
+def stop_job() -> None:
+    """Cancel the worker, if one runs, and forget the job (finished chunks stay cached)."""
+    job = _job["job"]
+    if job is not None:
+        job.cancel()
+    _job.update(job=None, steps=[], label="")
+
+
+@persistent
+def stop_job_on_load(*_args):
+    """A worker bakes the file it was started for: opening or starting another stops it."""
+    stop_job()
 
 
 def _redraw(context):
@@ -54,12 +84,13 @@ class PVRT_OT_background_job(bpy.types.Operator):
     bl_label = "Bake in Background"
     bl_options = {"REGISTER"}
 
+    # SKIP_SAVE: every button sets what it means; a remembered value would leak into the next
     what: bpy.props.EnumProperty(items=[("BAKE_FIT", "Bake and Fit", ""),
                                         ("BAKE", "Bake", ""), ("FIT", "Fit", ""),
                                         ("ESTIMATE", "Estimate", "")],
-                                 default="BAKE_FIT")
+                                 default="BAKE_FIT", options={"SKIP_SAVE"})
     editable_colours: bpy.props.BoolProperty(
-        name="Editable Colours", default=False,
+        name="Editable Colours", default=False, options={"SKIP_SAVE"},
         description="Bake with editable colours whatever the panel's option says")
     _timer = None
 
@@ -74,6 +105,11 @@ class PVRT_OT_background_job(bpy.types.Operator):
         if bpy.data.is_dirty:
             bpy.ops.wm.save_mainfile()
         props = context.scene.pvrt
+        if "FIT" in self.what:
+            problem = fit_settings_error(props, bakes_first="BAKE" in self.what)
+            if problem:
+                self.report({"ERROR"}, problem)
+                return {"CANCELLED"}
         path = bpy.data.filepath
         steps = []
         if self.what == "ESTIMATE":
@@ -116,8 +152,24 @@ class PVRT_OT_background_job(bpy.types.Operator):
             return {"PASS_THROUGH"}
         if job.error:
             return self._finish(context, f"{_job['label']}: {job.error}", {"ERROR"})
+        try:
+            self._step_done(context, job)
+        except Exception as exc:            # the job must end, whatever went wrong here
+            return self._finish(context, f"{_job['label']}: {exc}", {"ERROR"})
+        if _job["steps"]:
+            if self._next_step(context):
+                return {"PASS_THROUGH"}
+            return self._finish(context, "could not start the next step", {"ERROR"})
+        return self._finish(context, props.status, {"INFO"})
+
+    def _step_done(self, context, job) -> None:
+        """What a finished step leaves: the fitted models attached, or its figures."""
+        props = context.scene.pvrt
         if _job["label"] == "fit":
             surface = pvrt_scene.find_object("surface", context.scene)
+            if surface is None:
+                raise RuntimeError("the PVRT surface is no longer in the scene: nothing to "
+                                   "attach the fitted models to")
             rows = pipeline.attach_fitted(surface, bpy.data.filepath)
             props.status = ", ".join(f"{r['spec']} {r['psnr']:.1f} dB" for r in rows)
         elif _job["label"] == "estimate":
@@ -126,14 +178,17 @@ class PVRT_OT_background_job(bpy.types.Operator):
             r = job.result or {}
             props.status = (f"baked {r.get('rays', 0):,} rays in {r.get('seconds', 0):.0f} s "
                             f"({r.get('rays_per_s', 0):,.0f} rays/s)")
-        if _job["steps"]:
-            if self._next_step(context):
-                return {"PASS_THROUGH"}
-            return self._finish(context, "could not start the next step", {"ERROR"})
-        return self._finish(context, props.status, {"INFO"})
+
+    def cancel(self, context):
+        """Blender ends the modal operator (a file is opened or a new one started)."""
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        stop_job()
 
     def _finish(self, context, message, level):
         context.window_manager.event_timer_remove(self._timer)
+        self._timer = None
         _job.update(job=None, steps=[], label="")
         context.scene.pvrt.job_progress = 0.0
         context.scene.pvrt.status = message
@@ -153,11 +208,11 @@ class PVRT_OT_cancel_job(bpy.types.Operator):
         return running()
 
     def execute(self, context):
-        job = _job["job"]
         _job["steps"] = []
+        job = _job["job"]
         if job is not None:
             job.cancel()
-        _job["job"] = None
+        _job["job"] = None          # the modal operator sees it at its next tick and ends
         return {"FINISHED"}
 
 
@@ -203,11 +258,16 @@ def _editable_cost(context) -> str:
             f"({passes}x a plain bake)")
 
 
+def register_extra():
+    if stop_job_on_load not in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.append(stop_job_on_load)
+
+
 def unregister_extra():
-    job = _job["job"]
-    if job is not None:
-        job.cancel()
-    _job.update(job=None, steps=[], label="")
+    for h in list(bpy.app.handlers.load_pre):
+        if getattr(h, "__name__", "") == stop_job_on_load.__name__:
+            bpy.app.handlers.load_pre.remove(h)
+    stop_job()
 
 
 CLASSES = (PVRT_OT_background_job, PVRT_OT_cancel_job)

@@ -117,3 +117,64 @@ def test_fit_within_byte_budgets_from_the_command_line(tiny_blend, capsys):
     assert out["budgets"][1]["psnr_vertex"] >= out["budgets"][0]["psnr_vertex"]
     assert cli.main(["fit", str(tiny_blend), "--bytes", "1", "--no-save"]) == 2
     assert "no mode fits within 1 bytes" in capsys.readouterr().err
+
+
+def test_fit_settings_that_would_fail_the_fit_are_refused_before_the_bake(tiny_blend):
+    from pvrt.operators import jobs
+
+    bpy.ops.wm.open_mainfile(filepath=str(tiny_blend))
+    props = bpy.context.scene.pvrt
+    for name, value, says in (("heldout", 0, "Held-out Directions"),
+                              ("modes", "sh49,", "unknown mode"),
+                              ("byte_budgets", "300,abc", "byte budgets must be numbers")):
+        setattr(props, name, value)
+        assert says in jobs.fit_settings_error(props, bakes_first=True)
+        with pytest.raises(RuntimeError, match=says):
+            bpy.ops.pvrt.background_job(what="BAKE_FIT")
+        assert not jobs.running()
+        props.property_unset(name)
+    assert jobs.fit_settings_error(props, bakes_first=True) is None
+    props.heldout = 0                 # a fit alone uses the held-out set already baked
+    assert jobs.fit_settings_error(props, bakes_first=False) is None
+
+
+def test_a_remembered_button_option_does_not_leak_into_the_next_press():
+    bpy.ops.pvrt.import_volume("EXEC_DEFAULT", use_phantom=True)
+    last = bpy.context.window_manager.operator_properties_last("pvrt.import_volume")
+    assert last.use_phantom is False        # "Import Scan" then opens the file browser
+    rna = bpy.ops.pvrt.background_job.get_rna_type().properties
+    assert rna["editable_colours"].is_skip_save and rna["what"].is_skip_save
+
+
+def test_opening_another_file_stops_the_background_job(tiny_blend):
+    from pvrt.operators import jobs
+
+    job = worker.BackgroundJob(worker.worker_command(
+        ["bake", str(tiny_blend), "--directions", "2000", "--samples", "64"]))
+    jobs._job.update(job=job, steps=[("fit", [])], label="bake")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert not jobs.running() and jobs._job["steps"] == []
+    assert job.process.returncode is not None
+
+
+def test_a_step_that_fails_after_the_worker_ends_the_job_with_its_reason():
+    """The fit finished but the surface is gone: the job ends with an error, not a traceback
+    from the timer that leaves the sidebar's job running for ever."""
+    import types
+
+    from pvrt.operators import jobs
+
+    cls = jobs.PVRT_OT_background_job
+    reports = []
+    op = types.SimpleNamespace(_timer=object(), report=lambda level, msg: reports.append(msg))
+    for name in ("_finish", "_step_done", "_next_step"):
+        setattr(op, name, getattr(cls, name).__get__(op))
+    ctx = types.SimpleNamespace(scene=bpy.context.scene, window_manager=types.SimpleNamespace(
+        event_timer_remove=lambda timer: None, windows=[]))
+    finished = types.SimpleNamespace(poll=lambda: False, error=None, result={}, fraction=1.0,
+                                     describe=lambda: "done")
+    jobs._job.update(job=finished, steps=[], label="fit")
+    assert scene.find_object("surface") is None
+    assert cls.modal(op, ctx, types.SimpleNamespace(type="TIMER")) == {"CANCELLED"}
+    assert not jobs.running() and op._timer is None
+    assert "no longer in the scene" in reports[-1]
