@@ -488,6 +488,12 @@ def main(argv=None) -> int:
         message = " ".join(str(exc).split()) or type(exc).__name__
         print(f"pvrt {args.command}: {message}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except MemoryError as exc:
+        if os.environ.get("PVRT_DEBUG"):
+            raise
+        print(f"pvrt {args.command}: out of memory: {' '.join(str(exc).split())}",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
     sys.stdout.flush()
     print(json.dumps(result))
     return 0

@@ -39,6 +39,12 @@ class Surface:
     stats: dict = field(default_factory=dict)
 
 
+#: Most voxels a refined extraction resamples the volume to: about 4 GB in float32 before
+#: marching cubes' own arrays (a 512^3 scan at refine 2 is 1.07 G). Checked before anything
+#: is allocated, so a large factor is refused in a line instead of exhausting memory.
+MAX_REFINED_VOXELS = 2 ** 30
+
+
 class SurfaceError(ValueError):
     """The requested isosurface is empty or cannot be built."""
 
@@ -97,6 +103,12 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
     if not 1.0 <= refine <= 8.0:
         raise SurfaceError(f"refine must be between 1 and 8, got {refine:g}")
     data = volume.data
+    refined = data.size * refine ** 3
+    if refined > MAX_REFINED_VOXELS:
+        most = (MAX_REFINED_VOXELS / data.size) ** (1 / 3)
+        raise SurfaceError(f"refine {refine:g} would resample the {data.shape} volume to "
+                           f"{refined / 1e9:.1f} G voxels, over {MAX_REFINED_VOXELS / 1e9:.1f} G "
+                           f"(several GB): use a refine of at most {np.floor(most * 100) / 100:g}")
     lo, hi = volume.value_range
     if not lo < iso < hi:
         raise SurfaceError(f"iso value {iso:g} lies outside the volume's range ({lo:g}, {hi:g}): "

@@ -867,6 +867,16 @@ def unregister() -> None:
     recolour.stop_threads()
 
 
+def forget_object(obj) -> None:
+    """Drop what this session keeps for ``obj`` (before it is removed): its models,
+    recolourers (a clustered PCA's may hold GBs) and caches."""
+    uid = _uid(obj)
+    for cache in (_models, _recolourers, _positions, _triangles, _stats, _editable, _mixed,
+                  _last_dirs, _valid_colours):
+        for key in [k for k in cache if k == uid or isinstance(k, tuple) and k[0] == uid]:
+            del cache[key]
+
+
 def forget_models() -> None:
     """Drop every model, recolourer and cache of this session (a new file, or unregister)."""
     for cache in (_models, _recolourers, _positions, _triangles, _stats, _editable, _mixed,

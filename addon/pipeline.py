@@ -48,10 +48,11 @@ class Imported:
 def import_volume(vol: volume_mod.Volume, *, preset: str | None, iso: float | None,
                   max_vertices: int | None, min_component_voxels: int,
                   vdb_path: str | Path, refine: float = 1.0) -> Imported:
-    """Build the volume object and its isosurface mesh in the current scene.
+    """Build the volume object and its isosurface mesh in the current scene, in place of the
+    PVRT pair it had (:func:`remove_pvrt_objects`).
 
     Everything that can fail (TF, isosurface) runs before anything is created, so a bad input
-    leaves neither Blender data nor files behind.
+    leaves neither Blender data nor files behind (and the previous pair as it was).
     """
     tf = transfer.preset_for(vol, preset)
     level = tf.lowest_visible_value() if iso is None else float(iso)
@@ -71,7 +72,32 @@ def import_volume(vol: volume_mod.Volume, *, preset: str | None, iso: float | No
     surf_obj["pvrt_source"] = vol.source
     surf_obj["pvrt_scene_scale"] = vol.scene_scale
     surf_obj["pvrt_refine"] = float(refine)
+    if remove_pvrt_objects(keep=(vol_obj, surf_obj)):    # an import replaces the scene's pair
+        for obj, name in ((vol_obj, scene.VOLUME_NAME), (surf_obj, scene.SURFACE_NAME)):
+            obj.name = obj.data.name = name              # the names the replaced pair freed
     return Imported(vol_obj, surf_obj, level, dict(surface.stats))
+
+
+def remove_pvrt_objects(scene=None, keep=()) -> list[str]:
+    """Remove the scene's PVRT volume and surface objects other than ``keep``, with their
+    data where nothing else uses it, and what the live preview keeps for them; returns their
+    names. A scene holds one pair: its bake cache belongs to the .blend, and every step
+    finds the pair by its role."""
+    from . import live
+
+    scene = scene or bpy.context.scene
+    kept = {o.session_uid for o in keep}
+    removed = []
+    for obj in [o for o in scene.objects if o.get("pvrt_role") in ("volume", "surface")
+                and o.session_uid not in kept]:
+        live.forget_object(obj)
+        data = obj.data
+        removed.append(obj.name)
+        bpy.data.objects.remove(obj)
+        if data is not None and data.users == 0:
+            pool = bpy.data.meshes if isinstance(data, bpy.types.Mesh) else bpy.data.volumes
+            pool.remove(data)
+    return removed
 
 
 def bake_dir(blend_path) -> Path:

@@ -13,10 +13,18 @@ FILE_FILTER = "*.raw;*.npy;*.nii;*.nii.gz;*.nrrd;*.nhdr;*.mha;*.mhd;*.tif;*.tiff
 
 
 def _vdb_path(source: str) -> Path:
+    """Where the import writes its grid: next to the .blend, under a name no volume of the
+    file uses (a re-import replaces the volume object, and undo brings the old one back with
+    the grid it had)."""
     stem = Path(source.rstrip("/")).name.split(".")[0] or "volume"
-    if bpy.data.filepath:
-        return pipeline.cache_dir_for(bpy.data.filepath) / f"{stem}.vdb"
-    return Path(tempfile.mkdtemp(prefix="pvrt-")) / f"{stem}.vdb"
+    if not bpy.data.filepath:
+        return Path(tempfile.mkdtemp(prefix="pvrt-")) / f"{stem}.vdb"
+    folder = pipeline.cache_dir_for(bpy.data.filepath)
+    used = {Path(bpy.path.abspath(v.filepath)).resolve() for v in bpy.data.volumes if v.filepath}
+    path, n = folder / f"{stem}.vdb", 1
+    while path.resolve() in used:
+        path, n = folder / f"{stem}.{n}.vdb", n + 1
+    return path
 
 
 def run_import(context, source: str, props) -> pipeline.Imported:
@@ -62,6 +70,10 @@ class PVRT_OT_import_volume(bpy.types.Operator, ImportHelper):
             imported = run_import(context, source, context.scene.pvrt)
         except (ValueError, OSError) as exc:
             self.report({"ERROR"}, " ".join(str(exc).split()))
+            return {"CANCELLED"}
+        except MemoryError as exc:
+            self.report({"ERROR"}, "Not enough memory for this import (lower Refine or the "
+                                   f"Vertex Budget): {' '.join(str(exc).split())}")
             return {"CANCELLED"}
         for obj in context.selected_objects:
             obj.select_set(False)

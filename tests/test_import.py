@@ -116,3 +116,40 @@ def test_import_before_first_save_moves_the_grid_next_to_the_blend(tmp_path):
     assert vol.data.filepath.startswith("//scan_pvrt/") and "pvrt_temporary" not in vol.data
     vol.data.grids.load()
     assert vol.data.grids.is_loaded
+
+
+def test_a_new_import_replaces_the_scenes_pvrt_pair(tmp_path):
+    from pvrt.addon import live
+
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scan.blend"))
+    props = bpy.context.scene.pvrt
+    props.max_vertices = 3000
+    assert bpy.ops.pvrt.import_volume(use_phantom=True) == {"FINISHED"}
+    old_surface, old_volume = scene.find_object("surface"), scene.find_object("volume")
+    old_vdb = Path(bpy.path.abspath(old_volume.data.filepath))
+    old_uid = old_surface.session_uid
+    live._models[old_uid] = {"sh9": object()}            # as the live preview would hold it
+    props.max_vertices = 1000
+    assert bpy.ops.pvrt.import_volume(use_phantom=True) == {"FINISHED"}
+    roles = [o.get("pvrt_role") for o in bpy.context.scene.objects]
+    assert sorted(roles) == ["surface", "volume"]
+    surface, volume = scene.find_object("surface"), scene.find_object("volume")
+    assert len(surface.data.vertices) <= 1000 < 3000 and surface.name == scene.SURFACE_NAME
+    assert volume.name == scene.VOLUME_NAME
+    assert len(bpy.data.meshes) == 1 and len(bpy.data.volumes) == 1
+    assert old_uid not in live._models
+    # the new grid does not overwrite the file the replaced volume (and its undo) shows
+    new_vdb = Path(bpy.path.abspath(volume.data.filepath))
+    assert new_vdb != old_vdb and old_vdb.is_file() and new_vdb.is_file()
+
+
+def test_cli_out_of_memory_exits_2_with_one_line(monkeypatch, capsys):
+    def exhausted(args):
+        raise MemoryError("Unable to allocate 4.00 GiB for an array with shape\n"
+                          "(1024, 1024, 1024)")
+
+    monkeypatch.setattr(cli, "cmd_info", exhausted)
+    assert cli.main(["info", "phantom"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["pvrt info: out of memory: Unable to allocate 4.00 GiB for an array with "
+                   "shape (1024, 1024, 1024)"]

@@ -110,6 +110,14 @@ def test_refine_follows_the_trilinear_field_with_more_vertices():
         isosurface.extract_isosurface(vol, 50.0, refine=0.5)
 
 
+def test_a_refine_that_would_exhaust_memory_is_refused_before_resampling(monkeypatch):
+    vol = _sphere(n=24)                                  # 13,824 voxels
+    monkeypatch.setattr(isosurface, "MAX_REFINED_VOXELS", 13_824 * 27)
+    isosurface.extract_isosurface(vol, 50.0, refine=3.0)      # exactly at the limit
+    with pytest.raises(isosurface.SurfaceError, match="use a refine of at most"):
+        isosurface.extract_isosurface(vol, 50.0, refine=3.5)
+
+
 def test_iso_outside_range_is_refused():
     vol = _sphere()
     with pytest.raises(isosurface.SurfaceError, match="outside the volume's range"):
