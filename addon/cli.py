@@ -10,16 +10,85 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
+import math
 import os
+import re
+import shutil
 import sys
 import time
 from pathlib import Path
 
 EXIT_BAD_INPUT = 2
+#: Smallest image side the comparison renders take (the report's views, ``render``).
+MIN_RESOLUTION = 16
 
 
 class CliError(Exception):
     """A user error: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the CLI's error contract: one line on stderr, exit code 2 (``--help``
+    still prints the usage)."""
+
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: {' '.join(message.split())}\n")
+
+
+def _at_least(minimum: int):
+    """argparse type: an integer of at least ``minimum``."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+    parse.__name__ = "integer"
+    return parse
+
+
+def _positive(text: str) -> float:
+    """argparse type: a finite number above 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a number above 0, got {text}")
+    return value
+
+
+def _finite(text: str) -> float:
+    """argparse type: a finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
+#: Options whose value is a comma-separated vector that may start with a minus sign, which
+#: argparse would take for an option (``--camera-direction -1,0,0``).
+VECTOR_OPTIONS = ("--camera-direction", "--spacing", "--colour")
+
+
+def _glue_vector_values(argv: list[str]) -> list[str]:
+    """``[--spacing, -1,1,1]`` -> ``[--spacing=-1,1,1]`` for the ``VECTOR_OPTIONS``."""
+    out, i = [], 0
+    while i < len(argv):
+        token = argv[i]
+        if token in VECTOR_OPTIONS and i + 1 < len(argv) and \
+                re.match(r"^-[\d.]", argv[i + 1]):
+            out.append(f"{token}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(token)
+        i += 1
+    return out
 
 
 def _raw_options(args) -> dict:
@@ -39,11 +108,11 @@ def _raw_options(args) -> dict:
 
 def _add_extraction_options(p):
     """The isosurface options that ``import`` and ``run`` share."""
-    p.add_argument("--max-vertices", type=int)
-    p.add_argument("--min-component-voxels", type=int, default=27,
+    p.add_argument("--max-vertices", type=_at_least(3))
+    p.add_argument("--min-component-voxels", type=_at_least(1), default=27,
                    help="drop components with fewer visible voxels, unless they reach half "
                         "the transfer function's peak opacity (default 27)")
-    p.add_argument("--refine", type=float, default=1.0,
+    p.add_argument("--refine", type=_finite, default=1.0,
                    help="extract the isosurface on a grid this many times finer (about "
                         "REFINE^2 as many vertices, for colours with sub-voxel detail)")
 
@@ -51,13 +120,15 @@ def _add_extraction_options(p):
 def _add_sampling_options(p, directions_default=1000):
     """Directions, samples and the held-out set: what ``bake``, ``run`` and ``estimate``
     share (``run`` takes None, meaning 1,000 but not asked for explicitly: its budget)."""
-    p.add_argument("--directions", type=int, default=directions_default,
+    p.add_argument("--directions", type=_at_least(1), default=directions_default,
                    help="baked view directions (default 1000)")
-    p.add_argument("--samples", type=int, default=1,
+    p.add_argument("--samples", type=_at_least(1), default=1,
                    help="Cycles samples per ray (ray-marched volumes: 1 spp has a noise floor "
                         "of about 50 dB, far above the fit's error)")
-    p.add_argument("--heldout", type=int, default=64, help="held-out directions (0: none)")
-    p.add_argument("--heldout-samples", type=int, help="default: 4 x samples, at least 16")
+    p.add_argument("--heldout", type=_at_least(0), default=64,
+                   help="held-out directions (0: none)")
+    p.add_argument("--heldout-samples", type=_at_least(1),
+                   help="default: 4 x samples, at least 16")
 
 
 def _add_raw_options(p):
@@ -92,11 +163,17 @@ def cmd_import(args) -> dict:
     started = time.perf_counter()
     vol = pipeline.load_volume(args.file, **_raw_options(args))
     _new_file()
+    vdb = pipeline.cache_dir_for(out) / "volume.vdb"
+    made = [p for p in (vdb.parent, vdb) if not p.exists()]
     imported = pipeline.import_volume(
         vol, preset=args.preset, iso=args.iso, max_vertices=args.max_vertices,
-        min_component_voxels=args.min_component_voxels, refine=args.refine,
-        vdb_path=pipeline.cache_dir_for(out) / "volume.vdb")
-    pipeline.save_blend(out)
+        min_component_voxels=args.min_component_voxels, refine=args.refine, vdb_path=vdb)
+    try:
+        pipeline.save_blend(out)
+    except (RuntimeError, OSError):
+        for path in reversed(made):          # nothing half-written: the grid without its file
+            path.unlink() if path.is_file() else shutil.rmtree(path, ignore_errors=True)
+        raise
     return {"output": str(out), "iso": imported.iso, "shape": list(vol.shape),
             "vertices_full": imported.stats["vertices_full"],
             "vertices": imported.stats["vertices"], "faces": imported.stats["faces"],
@@ -237,9 +314,17 @@ def _vector(text: str, what: str) -> list[float]:
 def cmd_render(args) -> dict:
     from . import render_compare, scene
 
+    from . import live
+
     d = _vector(args.camera_direction, "--camera-direction")
     path = _open(args.blend)
     surface = _surface(path)
+    shown = live.available(surface)
+    if not shown:
+        raise CliError(f"{path}: no fitted mode is attached to its surface: run "
+                       "'./pvrt fit' first")
+    if args.mode and args.mode not in shown:
+        raise CliError(f"{path}: no fitted mode {args.mode!r}; it has {', '.join(shown)}")
     result = render_compare.compare_view(surface, scene.find_object("volume"), d,
                                          mode=args.mode, samples=args.samples,
                                          resolution=args.resolution)
@@ -255,6 +340,10 @@ def cmd_run(args) -> dict:
     if out.suffix != ".blend":
         raise CliError(f"{out}: the output must be a .blend file")
     explicit = args.directions is not None or args.max_vertices is not None
+    if args.modes:
+        from . import modes
+
+        modes.parse_modes(args.modes)        # before the import and bake, not after them
     try:
         return _run(args, out, explicit)
     except main_job.OverBudget as exc:
@@ -281,7 +370,11 @@ def cmd_report(args) -> dict:
     from . import modes, pipeline
 
     path = Path(args.blend).resolve()
+    scaling = _scaling_rows(args.scaling) if args.scaling else None
     summary = modes.load_summary(pipeline.fit_dir(path))
+    if not isinstance(summary, dict) or not isinstance(summary.get("modes"), list):
+        raise CliError(f"{pipeline.fit_dir(path)}: its summary lists no fitted modes: run "
+                       "'./pvrt fit' again")
     rows = [{k: row.get(k) for k in ("spec", "name", "coefficients", "bytes_per_vertex",
                                      "bytes_per_vertex_16bit", "bytes_per_vertex_8bit",
                                      "stored_bits", "bytes_per_vertex_stored", "psnr",
@@ -294,15 +387,13 @@ def cmd_report(args) -> dict:
         Path(args.json).write_text(json.dumps(out, indent=1, default=float))
         out["json"] = args.json
     if args.output:
-        out["html"] = str(_write_html(path, rows, Path(args.output), args.scaling))
+        out["html"] = str(_write_html(path, rows, Path(args.output), scaling))
     return out
 
 
-def _write_html(path: Path, rows: list[dict], out_dir: Path, scaling_json) -> Path:
+def _write_html(path: Path, rows: list[dict], out_dir: Path, scaling: list | None) -> Path:
     """The HTML report: the measured Table 1 of ``./pvrt run`` when there is one (its
     report.json next to the .blend), else the fit figures alone; plus a scaling figure."""
-    import shutil
-
     from . import report
 
     run_dir = path.with_name(path.stem + "_report")
@@ -318,13 +409,25 @@ def _write_html(path: Path, rows: list[dict], out_dir: Path, scaling_json) -> Pa
                           "stored_bits": r["stored_bits"], "fit_s": r["fit_seconds"],
                           "psnr_vertex": r["psnr_stored"]}
                          for r in rows]}
-    if scaling_json:
-        data["scaling"] = json.loads(Path(scaling_json).read_text())["rows"]
+    if scaling:
+        data["scaling"] = scaling
     return report.write_report(out_dir, data)
 
 
+def _scaling_rows(path) -> list[dict]:
+    """The rows of a ``make bench-sizes`` JSON (bench-out/bench_sizes.json), checked before
+    any of the report is written."""
+    try:
+        rows = json.loads(Path(path).read_text()).get("rows")
+    except (OSError, ValueError, AttributeError) as exc:
+        raise CliError(f"--scaling {path}: not a bench_sizes.json ({exc})") from None
+    if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
+        raise CliError(f"--scaling {path}: not a bench_sizes.json (no list of 'rows')")
+    return rows
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pvrt", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="pvrt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("info", help="print a volume's shape, spacing, range and orientation")
@@ -336,7 +439,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="a scan file or folder, or 'phantom[:N]'")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--preset", help="transfer function preset")
-    p.add_argument("--iso", type=float, help="isosurface level (default: lowest visible value)")
+    p.add_argument("--iso", type=_finite,
+                   help="isosurface level (default: lowest visible value)")
     _add_extraction_options(p)
     _add_raw_options(p)
     p.set_defaults(func=cmd_import)
@@ -351,10 +455,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render the chunks on a Dask cluster: tcp://HOST:PORT of a running "
                         "'dask scheduler', or local:N worker processes here; the .blend and "
                         "its cache folder must be on a folder all workers reach")
-    p.add_argument("--step-rate", type=float, default=1.0,
+    p.add_argument("--step-rate", type=_positive, default=1.0,
                    help="Cycles' volume step rate: the ray-march step in voxels (1: one "
                         "voxel; larger is faster and coarser)")
-    p.add_argument("--chunk-rays", type=int,
+    p.add_argument("--chunk-rays", type=_at_least(1),
                    help="rays per render, one task each on a cluster (default: about 8 M "
                         "ray-samples per chunk)")
     p.add_argument("--editable-colours", action="store_true",
@@ -368,16 +472,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("blend")
     _add_sampling_options(p)
     p.add_argument("--modes", default="sh49,sh100,sh196,sh400,pca16x32,pca49x32,interp")
-    p.add_argument("--views", type=int, default=0,
+    p.add_argument("--views", type=_at_least(0), default=0,
                    help="report views to count (./pvrt run renders 8; the sidebar none)")
-    p.add_argument("--resolution", type=int, default=512)
+    p.add_argument("--resolution", type=_at_least(MIN_RESOLUTION), default=512)
     p.add_argument("--editable-colours", action="store_true")
     p.set_defaults(func=cmd_estimate)
 
     p = sub.add_parser("colours", help="set Transfer Function colours and recolour the "
                                        "preview (editable-colours bakes), no new bake")
     p.add_argument("blend")
-    p.add_argument("--element", type=int, action="append", default=[], required=True,
+    p.add_argument("--element", type=_at_least(0), action="append", default=[], required=True,
                    help="the ramp element to change (0 is the leftmost); may repeat")
     p.add_argument("--colour", action="append", default=[], required=True,
                    help="its new linear colour R,G,B; one per --element")
@@ -388,7 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("blend")
     p.add_argument("--sh", default="49,100,196,400",
                    help="SH coefficient counts, comma separated, or 'auto'")
-    p.add_argument("--tolerance", type=float, default=30.0,
+    p.add_argument("--tolerance", type=_finite, default=30.0,
                    help="with --sh auto: the held-out PSNR (dB) to meet")
     p.add_argument("--pca", action="append", default=[],
                    help="clustered PCA budget M[,CLUSTERS]; may repeat")
@@ -410,8 +514,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-direction", required=True,
                    help="X,Y,Z: from the object towards the camera")
     p.add_argument("--mode", help="a fitted mode (default: the one shown)")
-    p.add_argument("--samples", type=int, default=64, help="volume render samples")
-    p.add_argument("--resolution", type=int, default=512)
+    p.add_argument("--samples", type=_at_least(1), default=64, help="volume render samples")
+    p.add_argument("--resolution", type=_at_least(MIN_RESOLUTION), default=512)
     p.add_argument("-o", "--output", required=True, help="the side-by-side PNG")
     p.set_defaults(func=cmd_render)
 
@@ -419,7 +523,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="a scan file or folder, or 'phantom[:N]'")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--preset")
-    p.add_argument("--iso", type=float)
+    p.add_argument("--iso", type=_finite)
     _add_extraction_options(p)
     _add_sampling_options(p, directions_default=None)
     p.add_argument("--modes", default=None, help="e.g. sh49,sh400,pca49x32,interp")
@@ -427,17 +531,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="import, then print what the run would cost (vertices, rays, bake, "
                         "fit and report time from a short measured probe, peak memory, disk, "
                         "bytes per mode) and stop")
-    p.add_argument("--budget-minutes", type=float, default=15.0,
+    p.add_argument("--budget-minutes", type=_positive, default=15.0,
                    help="time budget of the run (default 15): a larger run is cut to fit "
                         "(a smaller report, fewer directions, then vertices), or, when "
                         "--directions or --max-vertices ask for it, stops with the estimate")
-    p.add_argument("--memory-gb", type=float, default=8.0,
+    p.add_argument("--memory-gb", type=_positive, default=8.0,
                    help="peak-memory budget (default 8): the vertices are cut to what it "
                         "allows, from the estimate's measured probe")
     p.add_argument("--no-budget", action="store_true", help="run whatever it costs")
     p.add_argument("--report", help="report folder (default OUT_report next to OUT)")
-    p.add_argument("--resolution", type=int, default=512, help="comparison image size")
-    p.add_argument("--views", type=int, default=8,
+    p.add_argument("--resolution", type=_at_least(MIN_RESOLUTION), default=512,
+                   help="comparison image size")
+    p.add_argument("--views", type=_at_least(0), default=8,
                    help="random views for image PSNR (their squared errors pooled)")
     p.add_argument("--eevee", action="store_true",
                    help="the report also measures EEVEE's own render of the volume (default "
@@ -478,7 +583,7 @@ def keep_freed_memory() -> bool:
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_glue_vector_values(sys.argv[1:] if argv is None else list(argv)))
     keep_freed_memory()
     try:
         result = args.func(args)

@@ -549,19 +549,26 @@ def _frames(path, ds) -> int:
         raise _error(path, f"NumberOfFrames cannot be read ({exc})") from None
 
 
+#: Suffixes of files that say they are DICOM: one that cannot be read is named in a warning
+#: (other unreadable files in a series folder, a LICENSE.txt say, are passed over silently).
+DICOM_SUFFIXES = (".dcm", ".dicom", ".ima")
+
+
 def _dicom_headers(folder, series=None) -> tuple[list, list]:
     """(file, dataset without pixels) of one image series in ``folder``, in name order, and
     the warnings: several series in the folder read the one ``series`` names, else the one
     with the most files."""
     import pydicom
 
-    groups = {}
+    groups, unreadable = {}, []
     for file in sorted(p for p in folder.iterdir() if p.is_file()):
         try:
             ds = pydicom.dcmread(file, stop_before_pixels=True)
             if "Rows" not in ds:   # a DICOMDIR, report or plan, not an image
                 continue
         except (pydicom.errors.InvalidDicomError, OSError, EOFError, ValueError, TypeError):
+            if file.suffix.lower() in DICOM_SUFFIXES:
+                unreadable.append(file.name)    # named as DICOM: a slice may be missing
             continue  # LICENSE.txt, metadata.csv ...
         groups.setdefault(str(ds.get("SeriesInstanceUID", "?")), []).append((file, ds))
     if not groups:
@@ -574,6 +581,10 @@ def _dicom_headers(folder, series=None) -> tuple[list, list]:
                              f"{_series_list(groups)}")
     chosen = str(series) if series is not None else max(groups, key=lambda u: len(groups[u]))
     warnings = []
+    if unreadable:
+        shown = ", ".join(unreadable[:5]) + (", ..." if len(unreadable) > 5 else "")
+        warnings.append(f"skipped {len(unreadable)} unreadable DICOM file(s) of the folder "
+                        f"({shown}): if one was a slice of the series, the volume misses it")
     if len(groups) > 1 and series is None:
         others = {u: g for u, g in groups.items() if u != chosen}
         warnings.append(f"the folder holds {len(groups)} series: read {chosen} "

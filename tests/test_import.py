@@ -153,3 +153,66 @@ def test_cli_out_of_memory_exits_2_with_one_line(monkeypatch, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["pvrt info: out of memory: Unable to allocate 4.00 GiB for an array with "
                    "shape (1024, 1024, 1024)"]
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["bake", "x.blend", "--directions", "0"], "argument --directions: must be at least 1, got 0"),
+    (["import", "phantom", "-o", "x.blend", "--max-vertices", "0"],
+     "argument --max-vertices: must be at least 3, got 0"),
+    (["bake", "x.blend", "--chunk-rays=-4"], "argument --chunk-rays: must be at least 1"),
+    (["run", "phantom", "-o", "x.blend", "--budget-minutes=-1"],
+     "argument --budget-minutes: must be a number above 0, got -1"),
+    (["fit", "x.blend", "--tolerance", "nan"], "argument --tolerance: must be a finite number"),
+    (["render", "x.blend", "--camera-direction", "0,0,1", "-o", "x.png", "--samples", "0"],
+     "argument --samples: must be at least 1"),
+    (["run", "phantom", "-o", "x.blend", "--resolution", "0"], "argument --resolution"),
+    (["bake"], "the following arguments are required: blend"),
+])
+def test_cli_refuses_bad_option_values_in_one_line(argv, says, capsys, tmp_path,
+                                                   monkeypatch):
+    monkeypatch.chdir(tmp_path)          # what a command let through would write stays here
+    with pytest.raises(SystemExit) as stop:
+        cli.main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0] and err[0].startswith("pvrt ")
+
+
+def test_cli_takes_vectors_that_start_with_a_minus_sign():
+    argv = cli._glue_vector_values(["render", "x.blend", "--camera-direction", "-1,0,0",
+                                    "-o", "x.png"])
+    args = cli.build_parser().parse_args(argv)
+    assert args.camera_direction == "-1,0,0" and args.output == "x.png"
+    args = cli.build_parser().parse_args(cli._glue_vector_values(
+        ["info", "v.raw", "--spacing", "-.5,1,1", "--shape", "2,2,2"]))
+    assert args.spacing == "-.5,1,1"
+
+
+def test_cli_run_refuses_an_unknown_mode_before_importing(tmp_path, capsys):
+    out = tmp_path / "p.blend"
+    assert cli.main(["run", "phantom:16", "-o", str(out), "--modes", "sh49,foo"]) == 2
+    assert "unknown mode 'foo'" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_render_and_report_refuse_what_they_cannot_use(tmp_path, capsys):
+    blend = tmp_path / "p.blend"
+    assert cli.main(["import", "phantom:16", "-o", str(blend), "--max-vertices", "300"]) == 0
+    capsys.readouterr()
+    assert cli.main(["render", str(blend), "--camera-direction", "0,0,1", "-o",
+                     str(tmp_path / "r.png")]) == 2
+    assert "no fitted mode is attached" in capsys.readouterr().err
+    bad = tmp_path / "sizes.json"
+    bad.write_text('{"rows": "zz"}')
+    assert cli.main(["report", str(blend), "-o", str(tmp_path / "rep"), "--scaling",
+                     str(bad)]) == 2
+    assert "not a bench_sizes.json" in capsys.readouterr().err
+    assert not (tmp_path / "rep").exists() and not (tmp_path / "r.png").exists()
+
+
+def test_cli_import_whose_blend_cannot_be_saved_leaves_no_grid(tmp_path, capsys):
+    (tmp_path / "x.blend").mkdir()                  # a folder where the file should go
+    assert cli.main(["import", "phantom:16", "-o", str(tmp_path / "x.blend"),
+                     "--max-vertices", "300"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not (tmp_path / "x_pvrt").exists()

@@ -403,6 +403,16 @@ def test_dicom_series_with_a_missing_slice_is_resampled_with_a_warning(tmp_path,
     assert "irregular slice spacing (2.5 to 5 mm" in warning and "resampled to 5 slices" in warning
 
 
+def test_dicom_series_with_an_unreadable_dcm_file_names_it_in_a_warning(tmp_path, rng):
+    _ct_series(rng, tmp_path / "ct", [0.0, 2.5])
+    (tmp_path / "ct" / "slice-5.0.dcm").write_bytes(b"not a DICOM file at all")
+    (tmp_path / "ct" / "LICENSE.txt").write_text("not DICOM, and not named so")
+    vol = read_volume(tmp_path / "ct")
+    assert vol.shape == (4, 5, 2)
+    (warning,) = vol.metadata["warnings"]
+    assert "skipped 1 unreadable DICOM file(s) of the folder (slice-5.0.dcm)" in warning
+
+
 def test_dicom_without_geometry_loads_with_each_assumption_named(tmp_path, rng):
     frames = _random(rng, (3, 5, 4), np.uint16)
     _dicom(tmp_path / "mf.dcm", frames, "1.2.3.6", modality="MR", SliceThickness=2.0)
