@@ -37,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+import zipfile
 from collections import deque
 
 import bpy
@@ -123,8 +124,13 @@ def load(obj, name: str) -> None:
     path = _record(obj).get(name, "")
     full = bpy.path.abspath(path) if path else ""
     if full and os.path.isfile(full):
-        with np.load(full) as f:
-            model = load_arrays({k: f[k] for k in f.files})
+        try:
+            with np.load(full) as f:
+                model = load_arrays({k: f[k] for k in f.files})
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            # a KeyError like a missing model: the panel and the watcher show it, not raise
+            raise KeyError(f"model {name!r} of {obj.name!r}: file {full} is unreadable "
+                           f"({' '.join(str(exc).split())})") from None
         if isinstance(model, element_colours.EditableModel):
             _editable.setdefault(_uid(obj), {})[name] = model
         else:

@@ -954,3 +954,19 @@ def test_animation_render_of_a_non_native_mode_uses_the_frame_handler(tmp_path):
         seen.append(want)
     assert np.abs(seen[0] - seen[1]).max() > 0.02
     live.set_live(obj, False)
+
+
+def test_a_model_file_that_cannot_be_read_is_a_message_not_a_broken_panel(tmp_path):
+    import types
+    obj = _surface(subdivisions=1)
+    path = tmp_path / "sh9.npz"
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9), path=path)
+    obj.pvrt_preview.mode = "SH"
+    path.write_bytes(b"PK\x03\x04 not a whole zip")           # damaged on disk
+    live.forget_models()                                      # as after reopening the file
+    with pytest.raises(KeyError, match="sh9.npz is unreadable"):
+        live.load(obj, "sh9")
+    log = []
+    ops_live.draw_live(_FakeLayout(log), types.SimpleNamespace(object=obj,
+                                                                scene=bpy.context.scene))
+    assert ("operator", "Start") in log
