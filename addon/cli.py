@@ -111,7 +111,8 @@ def _add_extraction_options(p):
                         "the transfer function's peak opacity (default 27)")
     p.add_argument("--refine", type=_finite, default=1.0,
                    help="extract the isosurface on a grid this many times finer (about "
-                        "REFINE^2 as many vertices, for colours with sub-voxel detail)")
+                        "REFINE^2 as many vertices, for colours with sub-voxel detail; at "
+                        "most 8, and at most 2^30 voxels resampled)")
 
 
 def _add_sampling_options(p, directions_default=1000):
