@@ -106,7 +106,7 @@ def _raw_options(args) -> dict:
 def _add_extraction_options(p):
     """The isosurface options that ``import`` and ``run`` share."""
     p.add_argument("--max-vertices", type=_at_least(3))
-    p.add_argument("--min-component-voxels", type=_at_least(1), default=27,
+    p.add_argument("--min-component-voxels", type=_at_least(0), default=27,
                    help="drop components with fewer visible voxels, unless they reach half "
                         "the transfer function's peak opacity (default 27)")
     p.add_argument("--refine", type=_finite, default=1.0,

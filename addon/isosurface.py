@@ -104,7 +104,7 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
         raise SurfaceError(f"refine must be between 1 and 8, got {refine:g}")
     data = volume.data
     refined = data.size * refine ** 3
-    if refined > MAX_REFINED_VOXELS:
+    if refine > 1.0 and refined > MAX_REFINED_VOXELS:
         most = (MAX_REFINED_VOXELS / data.size) ** (1 / 3)
         raise SurfaceError(f"refine {refine:g} would resample the {data.shape} volume to "
                            f"{refined / 1e9:.1f} G voxels, over {MAX_REFINED_VOXELS / 1e9:.1f} G "

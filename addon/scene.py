@@ -149,6 +149,17 @@ def surface_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
     return pos, nw
 
 
+def remove_unused_grids(blend_path) -> list[Path]:
+    """Delete the .vdb files in ``<blend stem>_pvrt/`` that no volume of the open file uses
+    (the grids of volumes a later import replaced), as Blender drops unused data on saving."""
+    folder = Path(blend_path).with_name(Path(blend_path).stem + "_pvrt")
+    used = {Path(bpy.path.abspath(v.filepath)).resolve() for v in bpy.data.volumes if v.filepath}
+    removed = [p for p in folder.glob("*.vdb") if p.resolve() not in used]
+    for p in removed:
+        p.unlink()
+    return removed
+
+
 def adopt_temporary_vdbs(blend_path) -> list[Path]:
     """Move the .vdb files of volumes imported into an unsaved file next to ``blend_path``.
 

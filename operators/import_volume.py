@@ -13,16 +13,15 @@ FILE_FILTER = "*.raw;*.npy;*.nii;*.nii.gz;*.nrrd;*.nhdr;*.mha;*.mhd;*.tif;*.tiff
 
 
 def _vdb_path(source: str) -> Path:
-    """Where the import writes its grid: next to the .blend, under a name no volume of the
-    file uses (a re-import replaces the volume object, and undo brings the old one back with
-    the grid it had)."""
+    """Where the import writes its grid: next to the .blend, under a name no file there has
+    (a re-import replaces the volume object, and undo brings the old one back with the grid
+    it had; grids no volume uses are removed when the file is saved)."""
     stem = Path(source.rstrip("/")).name.split(".")[0] or "volume"
     if not bpy.data.filepath:
         return Path(tempfile.mkdtemp(prefix="pvrt-")) / f"{stem}.vdb"
     folder = pipeline.cache_dir_for(bpy.data.filepath)
-    used = {Path(bpy.path.abspath(v.filepath)).resolve() for v in bpy.data.volumes if v.filepath}
     path, n = folder / f"{stem}.vdb", 1
-    while path.resolve() in used:
+    while path.exists():
         path, n = folder / f"{stem}.{n}.vdb", n + 1
     return path
 
@@ -87,7 +86,10 @@ class PVRT_OT_import_volume(bpy.types.Operator, ImportHelper):
 
 @persistent
 def adopt_vdbs_on_save(filepath="", *_args):
-    pvrt_scene.adopt_temporary_vdbs(filepath or bpy.data.filepath)
+    path = filepath or bpy.data.filepath
+    pvrt_scene.adopt_temporary_vdbs(path)
+    if bpy.data.filepath and Path(path).resolve() == Path(bpy.data.filepath).resolve():
+        pvrt_scene.remove_unused_grids(path)       # those of replaced imports
 
 
 CLASSES = (PVRT_OT_import_volume,)

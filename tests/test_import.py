@@ -141,6 +141,12 @@ def test_a_new_import_replaces_the_scenes_pvrt_pair(tmp_path):
     # the new grid does not overwrite the file the replaced volume (and its undo) shows
     new_vdb = Path(bpy.path.abspath(volume.data.filepath))
     assert new_vdb != old_vdb and old_vdb.is_file() and new_vdb.is_file()
+    assert bpy.ops.pvrt.import_volume(use_phantom=True) == {"FINISHED"}
+    third_vdb = Path(bpy.path.abspath(scene.find_object("volume").data.filepath))
+    assert third_vdb not in (old_vdb, new_vdb) and new_vdb.is_file()
+    # saving drops the grids no volume uses any more
+    bpy.ops.wm.save_mainfile()
+    assert not old_vdb.exists() and not new_vdb.exists() and third_vdb.is_file()
 
 
 def test_cli_out_of_memory_exits_2_with_one_line(monkeypatch, capsys):
@@ -176,6 +182,15 @@ def test_cli_refuses_bad_option_values_in_one_line(argv, says, capsys, tmp_path,
     assert stop.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and says in err[0] and err[0].startswith("pvrt ")
+
+
+def test_cli_still_takes_the_smallest_values_that_mean_something():
+    args = cli.build_parser().parse_args(["import", "phantom", "-o", "x.blend",
+                                          "--min-component-voxels", "0"])   # drop nothing
+    assert args.min_component_voxels == 0
+    args = cli.build_parser().parse_args(["run", "phantom", "-o", "x.blend", "--heldout", "0",
+                                          "--views", "0"])
+    assert args.heldout == 0 and args.views == 0
 
 
 def test_cli_takes_vectors_that_start_with_a_minus_sign():

@@ -116,6 +116,8 @@ def test_a_refine_that_would_exhaust_memory_is_refused_before_resampling(monkeyp
     isosurface.extract_isosurface(vol, 50.0, refine=3.0)      # exactly at the limit
     with pytest.raises(isosurface.SurfaceError, match="use a refine of at most"):
         isosurface.extract_isosurface(vol, 50.0, refine=3.5)
+    monkeypatch.setattr(isosurface, "MAX_REFINED_VOXELS", 13_824 - 1)
+    isosurface.extract_isosurface(vol, 50.0)         # refine 1 resamples nothing
 
 
 def test_iso_outside_range_is_refused():
