@@ -172,6 +172,9 @@ class PVRT_OT_background_job(bpy.types.Operator):
                                    "attach the fitted models to")
             rows = pipeline.attach_fitted(surface, bpy.data.filepath)
             props.status = ", ".join(f"{r['spec']} {r['psnr']:.1f} dB" for r in rows)
+            # a step of its own: Ctrl+Z undoes the attach, not the step before the job too
+            if bpy.ops.ed.undo_push.poll():
+                bpy.ops.ed.undo_push(message="PVRT: fitted modes attached")
         elif _job["label"] == "estimate":
             props.status = estimate_status((job.result or {}).get("estimate") or {})
         elif _job["label"] == "bake":

@@ -178,3 +178,36 @@ def test_a_step_that_fails_after_the_worker_ends_the_job_with_its_reason():
     assert cls.modal(op, ctx, types.SimpleNamespace(type="TIMER")) == {"CANCELLED"}
     assert not jobs.running() and op._timer is None
     assert "no longer in the scene" in reports[-1]
+
+
+def test_the_fitted_modes_a_job_attaches_are_one_undo_step(monkeypatch):
+    """Undo after the job takes back the attach only, not also what was done before it."""
+    import types
+
+    from pvrt.operators import jobs
+
+    bpy.ops.ed.undo_push(message="empty file")
+    assert bpy.ops.pvrt.import_volume(use_phantom=True) == {"FINISHED"}
+    bpy.ops.ed.undo_push(message="imported")
+
+    def attach(surface, path):                   # what attach_fitted leaves on the surface
+        surface["pvrt_live_models"] = {"sh9": ""}
+        return [{"spec": "sh9", "psnr": 30.0}]
+
+    monkeypatch.setattr(jobs.pipeline, "attach_fitted", attach)
+    cls = jobs.PVRT_OT_background_job
+    op = types.SimpleNamespace(_timer=object(), report=lambda level, msg: None)
+    for name in ("_finish", "_step_done", "_next_step"):
+        setattr(op, name, getattr(cls, name).__get__(op))
+    ctx = types.SimpleNamespace(scene=bpy.context.scene, window_manager=types.SimpleNamespace(
+        event_timer_remove=lambda timer: None, windows=[]))
+    finished = types.SimpleNamespace(poll=lambda: False, error=None, result={}, fraction=1.0,
+                                     describe=lambda: "done")
+    jobs._job.update(job=finished, steps=[], label="fit")
+    assert cls.modal(op, ctx, types.SimpleNamespace(type="TIMER")) == {"FINISHED"}
+    assert "sh9" in scene.find_object("surface")["pvrt_live_models"]
+    bpy.ops.ed.undo()
+    surface = scene.find_object("surface")
+    assert surface is not None and "pvrt_live_models" not in surface
+    bpy.ops.ed.redo()
+    assert "sh9" in scene.find_object("surface")["pvrt_live_models"]
