@@ -120,6 +120,20 @@ def test_a_refine_that_would_exhaust_memory_is_refused_before_resampling(monkeyp
     isosurface.extract_isosurface(vol, 50.0)         # refine 1 resamples nothing
 
 
+@pytest.mark.parametrize("shape", [(12, 10, 9), (1, 7, 7), (6, 1, 5), (2, 2, 2), (9, 9)])
+def test_fill_cavities_is_binary_fill_holes(shape):
+    rng = np.random.default_rng(sum(shape))
+    for density in (0.3, 0.55, 0.8):
+        mask = rng.random(shape) < density
+        np.testing.assert_array_equal(isosurface.fill_cavities(mask),
+                                      ndimage.binary_fill_holes(mask))
+    shell = np.zeros((7, 7, 7), bool)
+    shell[1:6, 1:6, 1:6] = True
+    shell[2:5, 2:5, 2:5] = False                 # a closed cavity: filled
+    filled = isosurface.fill_cavities(shell)
+    assert filled[3, 3, 3] and not filled[0, 0, 0]
+
+
 def test_iso_outside_range_is_refused():
     vol = _sphere()
     with pytest.raises(isosurface.SurfaceError, match="outside the volume's range"):
