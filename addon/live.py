@@ -555,6 +555,11 @@ def set_model(obj, name: str) -> bool:
         obj["pvrt_live_status"] = str(exc.args[0]) if name in model_names(obj) else \
             f"no fitted model {name!r} (have {', '.join(available(obj))})"
         return False
+    n = getattr(model, "n_vertices", len(mesh.vertices))
+    if n != len(mesh.vertices):
+        obj["pvrt_live_status"] = (f"{name} was fitted to {n} vertices, the mesh has "
+                                   f"{len(mesh.vertices)}: bake and fit it again")
+        return False
     obj["pvrt_live_model"] = name
     _set_material(mesh, display.build_display_material())
     native_k = model.coeffs.shape[2] if getattr(model, "kind", "") == "sh" else None
@@ -752,11 +757,12 @@ def watch_tick(views=None) -> float | None:
         _watch["interval"] = min(_watch["interval"] * BACKOFF, MAX_INTERVAL)
         return _watch["interval"]
     vm, persp = moved
+    forget_removed_objects()
     for obj in surfaces:
         try:
             recolour_view(obj, vm, persp)
         except (KeyError, ValueError) as exc:
-            obj["pvrt_live_status"] = str(exc)
+            obj["pvrt_live_status"] = str(exc.args[0]) if exc.args else type(exc).__name__
     _watch["recolours"] += 1
     _watch["interval"] = MIN_INTERVAL
     for window in bpy.context.window_manager.windows if bpy.context.window_manager else ():
@@ -793,14 +799,30 @@ def on_load_post(*_args):
             bring_forward()
         except (RuntimeError, TypeError, AttributeError, ReferenceError) as exc:
             print(f"PVRT: {bring_forward.__name__} on load: {exc}")
-    if live_surfaces():
-        for obj in live_surfaces():
-            mod = obj.modifiers.get(MODIFIER)
-            if mod is not None:
-                mod.show_viewport = False
+    resume_live_surfaces()
+
+
+def resume_live_surfaces() -> None:
+    """Match the session to the file's live surfaces: their native modifiers hidden in the
+    viewport (numpy recolours it) and the watcher running, or stopped when none is live."""
+    _watch["last"].clear()
+    surfaces = live_surfaces()
+    for obj in surfaces:
+        mod = obj.modifiers.get(MODIFIER)
+        if mod is not None:
+            mod.show_viewport = False
+    if surfaces:
         start_watcher()
     else:
         stop_watcher()
+
+
+@persistent
+def on_undo_redo_post(*_args):
+    """Undo and redo can bring back a live surface (or a stopped one) that the session did
+    not start: resume the watcher as a file load does."""
+    forget_removed_objects()
+    resume_live_surfaces()
 
 
 @persistent
@@ -837,10 +859,14 @@ def on_frame_change_post(scene, depsgraph=None, *_args):
             recolour_camera(obj, camera, scene)
         except (KeyError, ValueError):
             pass
+        else:
+            if not bpy.app.is_job_running("RENDER"):
+                _watch["last"].clear()      # the viewport shows its view: the watcher redoes it
 
 
 _HANDLERS = (("load_post", on_load_post), ("save_pre", on_save_pre),
-             ("save_post", on_save_post), ("frame_change_post", on_frame_change_post))
+             ("save_post", on_save_post), ("frame_change_post", on_frame_change_post),
+             ("undo_post", on_undo_redo_post), ("redo_post", on_undo_redo_post))
 
 
 def install_handlers(handlers) -> None:
@@ -873,20 +899,34 @@ def unregister() -> None:
     recolour.stop_threads()
 
 
+def _session_caches() -> tuple:
+    """Every dict this module keeps per object, keyed by its ``session_uid`` (or a tuple
+    starting with it)."""
+    return (_models, _recolourers, _positions, _triangles, _stats, _editable, _mixed,
+            _last_dirs, _valid_colours)
+
+
 def forget_object(obj) -> None:
     """Drop what this session keeps for ``obj`` (before it is removed): its models,
     recolourers (a clustered PCA's may hold GBs) and caches."""
     uid = _uid(obj)
-    for cache in (_models, _recolourers, _positions, _triangles, _stats, _editable, _mixed,
-                  _last_dirs, _valid_colours):
+    for cache in _session_caches():
         for key in [k for k in cache if k == uid or isinstance(k, tuple) and k[0] == uid]:
+            del cache[key]
+
+
+def forget_removed_objects() -> None:
+    """Drop what this session keeps for objects that are no longer in the file (deleted,
+    or undone): a clustered PCA's recolourer alone may hold GBs."""
+    present = {o.session_uid for o in bpy.data.objects}
+    for cache in _session_caches():
+        for key in [k for k in cache if (k[0] if isinstance(k, tuple) else k) not in present]:
             del cache[key]
 
 
 def forget_models() -> None:
     """Drop every model, recolourer and cache of this session (a new file, or unregister)."""
-    for cache in (_models, _recolourers, _positions, _triangles, _stats, _editable, _mixed,
-                  _last_dirs, _valid_colours):
+    for cache in _session_caches():
         cache.clear()
 
 

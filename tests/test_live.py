@@ -970,3 +970,71 @@ def test_a_model_file_that_cannot_be_read_is_a_message_not_a_broken_panel(tmp_pa
     ops_live.draw_live(_FakeLayout(log), types.SimpleNamespace(object=obj,
                                                                 scene=bpy.context.scene))
     assert ("operator", "Start") in log
+
+
+def _view(obj_distance=6.0):
+    cam = np.eye(4)
+    cam[:3, 3] = (0.0, -obj_distance, 0.0)
+    cam[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]    # looking along +Y
+    vm = np.linalg.inv(cam)
+    return cam, [((1, 2), (tuple(np.round(vm, 7).ravel()), False), vm, False)]
+
+
+def test_undo_that_brings_a_live_surface_back_resumes_the_watcher():
+    obj = _surface(subdivisions=1)
+    name = obj.name
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    live.set_live(obj, True)
+    bpy.ops.ed.undo_push(message="live on")
+    live.set_live(obj, False)
+    assert not live.watcher_running()
+    bpy.ops.ed.undo_push(message="live off")
+    bpy.ops.ed.undo()                                   # back to "live on"
+    assert live.is_live(bpy.data.objects[name]) and live.watcher_running()
+    bpy.ops.ed.redo()
+    assert not live.live_surfaces() and not live.watcher_running()
+
+
+def test_a_frame_change_leaves_the_viewport_colours_for_the_watcher_to_redo():
+    obj = _surface(subdivisions=1)
+    model = _sh_model(len(obj.data.vertices), 9)
+    live.attach_model(obj, model)
+    obj.pvrt_preview.mode = "SH"
+    live._set_native(obj, None)             # recoloured by the frame handler, as PCA is
+    live.set_live(obj, True)
+    cam, views = _view()
+    live.watch_tick(views)
+    camera = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    bpy.context.scene.collection.objects.link(camera)
+    camera.location = (4.0, 0.0, 0.0)
+    camera.rotation_euler = (np.pi / 2, 0.0, np.pi / 2)   # looking along -X
+    bpy.context.scene.camera = camera
+    bpy.context.scene.frame_set(2)                       # colours for the scene camera now
+    assert live.watch_tick(views) == live.MIN_INTERVAL    # the same view: coloured again
+    np.testing.assert_allclose(live.read_colours(obj), model.evaluate(cam[:3, 2]),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_what_the_session_keeps_for_a_deleted_surface_is_dropped():
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    live.set_live(obj, True)
+    other = _surface(subdivisions=1)
+    live.attach_model(other, _sh_model(len(other.data.vertices), 9))
+    live.set_live(other, True)
+    _, views = _view()
+    live.watch_tick(views)
+    uid = other.session_uid
+    assert uid in live._models and (uid, "sh9") in live._recolourers
+    bpy.data.objects.remove(other)
+    live.watch_tick(_view(5.0)[1])                       # the view moved: a recolour
+    assert uid not in live._models and not any(k[0] == uid for k in live._recolourers)
+    assert obj.session_uid in live._models
+
+
+def test_a_model_fitted_to_another_mesh_is_refused_with_a_message():
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices) + 5, 9))
+    assert not live.set_model(obj, "sh9")
+    assert "fitted to" in obj["pvrt_live_status"] and "bake and fit it again" in \
+        obj["pvrt_live_status"]
