@@ -157,15 +157,14 @@ def test_opening_another_file_stops_the_background_job(tiny_blend):
     assert job.process.returncode is not None
 
 
-def test_a_step_that_fails_after_the_worker_ends_the_job_with_its_reason():
-    """The fit finished but the surface is gone: the job ends with an error, not a traceback
-    from the timer that leaves the sidebar's job running for ever."""
+def _tick_after_finished_step(label: str, reports: list) -> set:
+    """One timer tick of the background-job operator whose worker has just finished step
+    ``label`` (the operator's own methods on a stand-in: operators cannot be made in tests)."""
     import types
 
     from pvrt.operators import jobs
 
     cls = jobs.PVRT_OT_background_job
-    reports = []
     op = types.SimpleNamespace(_timer=object(), report=lambda level, msg: reports.append(msg))
     for name in ("_finish", "_step_done", "_next_step"):
         setattr(op, name, getattr(cls, name).__get__(op))
@@ -173,17 +172,23 @@ def test_a_step_that_fails_after_the_worker_ends_the_job_with_its_reason():
         event_timer_remove=lambda timer: None, windows=[]))
     finished = types.SimpleNamespace(poll=lambda: False, error=None, result={}, fraction=1.0,
                                      describe=lambda: "done")
-    jobs._job.update(job=finished, steps=[], label="fit")
+    jobs._job.update(job=finished, steps=[], label=label)
+    result = cls.modal(op, ctx, types.SimpleNamespace(type="TIMER"))
+    assert op._timer is None and not jobs.running()
+    return result
+
+
+def test_a_step_that_fails_after_the_worker_ends_the_job_with_its_reason():
+    """The fit finished but the surface is gone: the job ends with an error, not a traceback
+    from the timer that leaves the sidebar's job running for ever."""
     assert scene.find_object("surface") is None
-    assert cls.modal(op, ctx, types.SimpleNamespace(type="TIMER")) == {"CANCELLED"}
-    assert not jobs.running() and op._timer is None
+    reports = []
+    assert _tick_after_finished_step("fit", reports) == {"CANCELLED"}
     assert "no longer in the scene" in reports[-1]
 
 
 def test_the_fitted_modes_a_job_attaches_are_one_undo_step(monkeypatch):
     """Undo after the job takes back the attach only, not also what was done before it."""
-    import types
-
     from pvrt.operators import jobs
 
     bpy.ops.ed.undo_push(message="empty file")
@@ -195,16 +200,7 @@ def test_the_fitted_modes_a_job_attaches_are_one_undo_step(monkeypatch):
         return [{"spec": "sh9", "psnr": 30.0}]
 
     monkeypatch.setattr(jobs.pipeline, "attach_fitted", attach)
-    cls = jobs.PVRT_OT_background_job
-    op = types.SimpleNamespace(_timer=object(), report=lambda level, msg: None)
-    for name in ("_finish", "_step_done", "_next_step"):
-        setattr(op, name, getattr(cls, name).__get__(op))
-    ctx = types.SimpleNamespace(scene=bpy.context.scene, window_manager=types.SimpleNamespace(
-        event_timer_remove=lambda timer: None, windows=[]))
-    finished = types.SimpleNamespace(poll=lambda: False, error=None, result={}, fraction=1.0,
-                                     describe=lambda: "done")
-    jobs._job.update(job=finished, steps=[], label="fit")
-    assert cls.modal(op, ctx, types.SimpleNamespace(type="TIMER")) == {"FINISHED"}
+    assert _tick_after_finished_step("fit", []) == {"FINISHED"}
     assert "sh9" in scene.find_object("surface")["pvrt_live_models"]
     bpy.ops.ed.undo()
     surface = scene.find_object("surface")
