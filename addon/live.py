@@ -172,9 +172,17 @@ def display_colours(obj, editable: element_colours.EditableModel) -> tuple:
     if obj.get("pvrt_colours_stale", "") != stale:   # written only when it changes
         obj["pvrt_colours_stale"] = stale
     if stale:
-        return _valid_colours.get(_uid(obj), editable.ramp.colours)
+        if _uid(obj) in _valid_colours:
+            return _valid_colours[_uid(obj)]
+        saved = obj.get("pvrt_valid_colours")        # the file was reopened since
+        if saved is not None:
+            return tuple(tuple(float(v) for v in saved[i:i + 3]) for i in range(0, len(saved), 3))
+        return editable.ramp.colours
     colours = volume_material.element_colours(node)
     _valid_colours[_uid(obj)] = colours
+    flat = [float(v) for c in colours for v in c]
+    if list(obj.get("pvrt_valid_colours", ())) != flat:   # written only when it changes
+        obj["pvrt_valid_colours"] = flat
     return colours
 
 

@@ -297,6 +297,25 @@ def test_alpha_edit_marks_the_preview_stale_and_keeps_the_last_matching_colours(
                                rtol=1e-4, atol=1e-5)
 
 
+def test_the_last_matching_colours_survive_saving_and_reopening_a_stale_file(tmp_path):
+    blend, vobj, sobj, _ = _fitted(tmp_path, "sh16")
+    node = _ramp_node(vobj)
+    d = recolour.normalize([0.0, -1.0, 0.2])
+    red = np.tile([1.0, 0.1, 0.1], (6, 1))
+    volume_material.set_element_colours(node, red)
+    bpy.context.view_layer.update()                  # as a colour dragged in the ramp is
+    live.recolour_direction(sobj, d)
+    node.color_ramp.elements[3].alpha = 0.9          # the bake no longer matches the ramp
+    bpy.context.view_layer.update()
+    assert "alphas changed" in sobj["pvrt_colours_stale"]
+    bpy.ops.wm.save_mainfile()
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    sobj = scene.find_object("surface")
+    live.recolour_direction(sobj, d)
+    np.testing.assert_allclose(live.read_colours(sobj), _expected(sobj, "sh16", red, d),
+                               rtol=1e-4, atol=1e-5)
+
+
 def test_colours_command_recolours_the_saved_file(tmp_path, capsys):
     blend, vobj, sobj, _ = _fitted(tmp_path, "sh16")
     pipeline.save_blend(blend)
