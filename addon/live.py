@@ -73,7 +73,6 @@ _blas = {}                                        # "libs": threadpoolctl's BLAS
 _editable: dict[int, dict[str, element_colours.EditableModel]] = {}   # uid -> {name: model}
 _mixed: dict[tuple[int, str], tuple] = {}         # (uid, name) -> colours its model was mixed with
 _last_dirs: dict[int, tuple] = {}                 # uid -> (dirs, seen) of the last recolour
-_valid_colours: dict[int, tuple] = {}             # uid -> ramp colours last matching its bake
 
 
 # ------------------------------------------------------------------------- models
@@ -172,14 +171,11 @@ def display_colours(obj, editable: element_colours.EditableModel) -> tuple:
     if obj.get("pvrt_colours_stale", "") != stale:   # written only when it changes
         obj["pvrt_colours_stale"] = stale
     if stale:
-        if _uid(obj) in _valid_colours:
-            return _valid_colours[_uid(obj)]
-        saved = obj.get("pvrt_valid_colours")        # the file was reopened since
-        if saved is not None:
-            return tuple(tuple(float(v) for v in saved[i:i + 3]) for i in range(0, len(saved), 3))
-        return editable.ramp.colours
+        saved = obj.get("pvrt_valid_colours")        # kept in the file: it may be reopened
+        if saved is None:
+            return editable.ramp.colours
+        return tuple(tuple(float(v) for v in saved[i:i + 3]) for i in range(0, len(saved), 3))
     colours = volume_material.element_colours(node)
-    _valid_colours[_uid(obj)] = colours
     flat = [float(v) for c in colours for v in c]
     if list(obj.get("pvrt_valid_colours", ())) != flat:   # written only when it changes
         obj["pvrt_valid_colours"] = flat
@@ -911,21 +907,12 @@ def _session_caches() -> tuple:
     """Every dict this module keeps per object, keyed by its ``session_uid`` (or a tuple
     starting with it)."""
     return (_models, _recolourers, _positions, _triangles, _stats, _editable, _mixed,
-            _last_dirs, _valid_colours)
-
-
-def forget_object(obj) -> None:
-    """Drop what this session keeps for ``obj`` (before it is removed): its models,
-    recolourers (a clustered PCA's may hold GBs) and caches."""
-    uid = _uid(obj)
-    for cache in _session_caches():
-        for key in [k for k in cache if k == uid or isinstance(k, tuple) and k[0] == uid]:
-            del cache[key]
+            _last_dirs)
 
 
 def forget_removed_objects() -> None:
     """Drop what this session keeps for objects that are no longer in the file (deleted,
-    or undone): a clustered PCA's recolourer alone may hold GBs."""
+    replaced by an import, or undone): a clustered PCA's recolourer alone may hold GBs."""
     present = {o.session_uid for o in bpy.data.objects}
     for cache in _session_caches():
         for key in [k for k in cache if (k[0] if isinstance(k, tuple) else k) not in present]:

@@ -90,13 +90,13 @@ def remove_pvrt_objects(scene=None, keep=()) -> list[str]:
     removed = []
     for obj in [o for o in scene.objects if o.get("pvrt_role") in ("volume", "surface")
                 and o.session_uid not in kept]:
-        live.forget_object(obj)
         data = obj.data
         removed.append(obj.name)
         bpy.data.objects.remove(obj)
         if data is not None and data.users == 0:
             pool = bpy.data.meshes if isinstance(data, bpy.types.Mesh) else bpy.data.volumes
             pool.remove(data)
+    live.forget_removed_objects()
     return removed
 
 
