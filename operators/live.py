@@ -1,7 +1,8 @@
 """The "Live preview" step of the sidebar: mode, order, on/off and the recolour rate.
 
 The state itself lives in ID properties of the surface object (see ``addon/live.py``); the
-property group ``Object.pvrt_preview`` only picks mode and order and forwards them.
+property group ``Object.pvrt_preview`` stores nothing: its mode and order are read from the
+shown model and picking one shows it.
 """
 
 import bpy
@@ -53,37 +54,88 @@ def _names_for(obj, mode: str) -> list[tuple[str, str]]:
     return [(n, n) for n in names if n == "interp"]
 
 
+def mode_of(name: str) -> str:
+    """The sidebar mode that shows model ``name`` (``SH`` for an unknown name)."""
+    if modes.split_sparse(name):
+        return "SPARSE"
+    for prefix, mode in (("gpu", "GPU"), ("shc", "SHC"), ("sh", "SH"), ("pca", "PCA")):
+        if name.startswith(prefix):
+            return mode
+    return "INTERP" if name == "interp" else "SH"
+
+
+_NOT_SHOWN = "NONE"
+_MODE_PICK = "pvrt_preview_mode"    # a mode picked with nothing fitted for it
+
+
 def _order_items(self, context):
+    """The mode's fitted models, numbered from 1; item 0 when the shown model is not one."""
     obj = self.id_data
-    items = [(n, label, "") for n, label in _names_for(obj, self.mode)] or \
-        [("NONE", "Not fitted", "No fitted model for this mode")]
+    names = _names_for(obj, _get_mode_name(obj))
+    items = [(n, label, "", i) for i, (n, label) in enumerate(names, start=1)]
+    if live.model_name(obj) not in {n for n, _ in names}:
+        items.insert(0, (_NOT_SHOWN, "Choose a model" if names else "Not fitted",
+                         "The shown model is not of this mode" if names else
+                         "No fitted model for this mode", 0))
     _item_cache[:] = items
     return items
 
 
-def _apply(self, context):
+def _get_mode_name(obj) -> str:
+    """The mode picked for nothing fitted, while it still has nothing; else the shown model's."""
+    picked = obj.get(_MODE_PICK, "")
+    if picked and not _names_for(obj, picked):
+        return picked
+    return mode_of(live.model_name(obj))
+
+
+def _get_mode(self):
+    return [m[0] for m in MODES].index(_get_mode_name(self.id_data))
+
+
+def _set_mode(self, value):
+    """Show the mode's default model (its largest; GPU: its smallest), or note that it has none."""
     obj = self.id_data
-    if self.order == "NONE" or not self.order:
-        obj["pvrt_live_status"] = f"no fitted model for mode {self.mode}"
+    mode = MODES[value][0]
+    names = _names_for(obj, mode)
+    if not names:
+        obj[_MODE_PICK] = mode
+        obj["pvrt_live_status"] = f"no fitted model for mode {mode}"
         return
-    if live.set_model(obj, self.order) and live.is_live(obj):
+    obj.pop(_MODE_PICK, None)
+    _show(obj, names[0][0] if mode == "GPU" else names[-1][0])
+
+
+def _get_order(self):
+    obj = self.id_data
+    shown = live.model_name(obj)
+    for n, _label, _desc, number in _order_items(self, None):
+        if n == shown:
+            return number
+    return 0
+
+
+def _set_order(self, value):
+    obj = self.id_data
+    for n, _label, _desc, number in _order_items(self, None):
+        if number == value and n != _NOT_SHOWN:
+            obj.pop(_MODE_PICK, None)
+            _show(obj, n)
+
+
+def _show(obj, name: str) -> None:
+    if live.set_model(obj, name) and live.is_live(obj):
         live._watch["last"].clear()
         live.start_watcher()
 
 
-def _mode_update(self, context):
-    names = _names_for(self.id_data, self.mode)
-    if names:
-        try:
-            self.order = names[-1][0] if self.mode != "GPU" else names[0][0]
-        except TypeError:
-            pass
-    _apply(self, context)
-
-
 class PVRT_LiveProperties(bpy.types.PropertyGroup):
-    mode: bpy.props.EnumProperty(name="Mode", items=MODES, update=_mode_update)
-    order: bpy.props.EnumProperty(name="Order", items=_order_items, update=_apply,
+    """Mode and order as views of the shown model (``obj["pvrt_live_model"]``), so that a refit
+    or an undo that changes the fitted models cannot leave them naming another one."""
+
+    mode: bpy.props.EnumProperty(name="Mode", items=MODES, get=_get_mode, set=_set_mode)
+    order: bpy.props.EnumProperty(name="Order", items=_order_items, get=_get_order,
+                                  set=_set_order,
                                   description="Fitted model (SH: number of coefficients)")
 
 

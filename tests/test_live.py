@@ -692,6 +692,37 @@ def test_sidebar_properties_and_toggle_operator():
     assert not live.is_live(obj) and not live.watcher_running()
 
 
+
+def test_sidebar_mode_and_order_name_the_shown_model_after_a_refit():
+    """Mode and order are read from the shown model: a refit that shows another model (or a
+    mode with nothing fitted) cannot leave them naming the one shown before."""
+    from pvrt.addon.pca import PCAModel
+
+    obj = _surface(subdivisions=1)
+    v = len(obj.data.vertices)
+    for K in (9, 16, 49):
+        live.attach_model(obj, _sh_model(v, K))
+    props = obj.pvrt_preview
+    props.mode = "SH"
+    props.order = "sh16"
+    assert (props.mode, props.order, obj["pvrt_live_model"]) == ("SH", "sh16", "sh16")
+    rng = np.random.default_rng(3)
+    pca = PCAModel(rng.standard_normal((v, 2)), rng.integers(0, 3, v),
+                   rng.standard_normal((3, 4, 16)), rng.standard_normal((3, 2, 4, 16)))
+    live.attach_model(obj, pca, name="pca2x3sh16")        # as pipeline.fit_modes does
+    live.set_model(obj, "pca2x3sh16")
+    assert (props.mode, props.order) == ("PCA", "pca2x3sh16")
+    live.attach_model(obj, _sh_model(v, 4))               # sh4 sorts first among SH
+    live.set_model(obj, "sh49")
+    assert (props.mode, props.order) == ("SH", "sh49")
+    props.mode = "INTERP"                                 # nothing fitted: said, not shown
+    assert (props.mode, props.order) == ("INTERP", "NONE")
+    assert obj["pvrt_live_model"] == "sh49" and "no fitted model" in obj["pvrt_live_status"]
+    props.mode = "PCA"
+    assert (props.mode, props.order, obj["pvrt_live_model"]) == ("PCA",) + ("pca2x3sh16",) * 2
+    props.mode = "SH"                                     # its largest, as before
+    assert (props.mode, props.order, obj["pvrt_live_model"]) == ("SH",) + ("sh49",) * 2
+
 def _sparse_model(v, seed=12):
     """sh9 plus a few random residual samples per vertex at 200 baked directions."""
     from pvrt.addon import directions as pvrt_directions, sparse
