@@ -258,11 +258,27 @@ def _read_nifti(path) -> _Decoded:
     else:
         available = path.stat().st_size
     _check_holds(path, f"{_dims(img.shape)} {dt}", needed, available)
+    if dt.fields is not None or dt.kind == "V":
+        raise _error(path, f"holds colour voxels ({dt}, RGB or RGBA): PVRT reads greyscale "
+                           "scans (CT, MR, ...)")
+    if dt.kind == "c":
+        raise _error(path, f"complex voxels ({dt}) are not supported: save the magnitude")
     try:
         data = img.get_fdata(dtype=np.float32)  # applies scl_slope / scl_inter
     except (OSError, EOFError, zlib.error, ValueError) as exc:
         raise _error(path, f"cannot read the NIfTI voxels ({exc})") from None
-    return _Decoded(data, RAS_TO_LPS @ img.affine, str(dt))
+    return _Decoded(data, RAS_TO_LPS @ _in_mm(img.affine, header.get_xyzt_units()[0]), str(dt))
+
+
+#: Millimetres per NIfTI distance unit (xyzt_units); "unknown" is taken as mm, as NIfTI says.
+_NIFTI_MM = {"meter": 1000.0, "mm": 1.0, "micron": 1e-3, "unknown": 1.0}
+
+
+def _in_mm(affine: np.ndarray, unit: str) -> np.ndarray:
+    """``affine`` (4, 4) with its voxel axes and origin in mm, from NIfTI distance ``unit``."""
+    scaled = np.array(affine, dtype=np.float64)
+    scaled[:3] *= _NIFTI_MM.get(unit, 1.0)
+    return scaled
 
 
 # --- NRRD --------------------------------------------------------------------------------------
@@ -564,9 +580,12 @@ def _dicom_headers(folder, series=None) -> tuple[list, list]:
     for file in sorted(p for p in folder.iterdir() if p.is_file()):
         try:
             ds = pydicom.dcmread(file, stop_before_pixels=True)
-            if "Rows" not in ds:   # a DICOMDIR, report or plan, not an image
-                continue
-        except (pydicom.errors.InvalidDicomError, OSError, EOFError, ValueError, TypeError):
+            if "Rows" not in ds:
+                if _is_image_file(file, ds):
+                    unreadable.append(file.name)    # a slice cut short before its size
+                continue                            # a DICOMDIR, report or plan
+            _geometry_tags(ds)
+        except Exception:   # noqa: BLE001 - pydicom parses lazily: any error, any tag
             if file.suffix.lower() in DICOM_SUFFIXES:
                 unreadable.append(file.name)    # named as DICOM: a slice may be missing
             continue  # LICENSE.txt, metadata.csv ...
@@ -593,6 +612,32 @@ def _dicom_headers(folder, series=None) -> tuple[list, list]:
     headers = groups[chosen]
     _check_image(headers[0][0], headers[0][1], pixels_read=False)
     return headers, warnings
+
+
+def _is_image_file(file, ds) -> bool:
+    """Whether a file without an image size was meant to be an image (named .dcm and not of
+    a known non-image class or modality): then it is a damaged slice, not a DICOMDIR."""
+    sop = ds.get("SOPClassUID")
+    name = getattr(sop, "name", "") if sop is not None else ""
+    known = any(key in name for key, _ in _NOT_IMAGES) or \
+        str(ds.get("Modality", "")) in _NOT_IMAGE_MODALITIES or file.name.upper() == "DICOMDIR"
+    return file.suffix.lower() in DICOM_SUFFIXES and not known
+
+
+def _geometry_tags(ds) -> None:
+    """Read (and so parse) every tag a series' geometry uses; raises on a damaged one."""
+    int(ds.Rows), int(ds.Columns)
+    for keyword, count in (("ImagePositionPatient", 3), ("ImageOrientationPatient", 6),
+                           ("PixelSpacing", 2)):
+        value = ds.get(keyword)
+        if value is not None and not (len(value) == count and
+                                      np.all(np.isfinite([float(v) for v in value]))):
+            raise ValueError(f"{keyword} {value!r}")
+    for keyword in ("InstanceNumber", "SliceThickness", "SpacingBetweenSlices",
+                    "RescaleSlope", "RescaleIntercept"):
+        if ds.get(keyword) not in (None, ""):
+            float(ds.get(keyword))
+    str(ds.get("SeriesInstanceUID", ""))
 
 
 def _series_list(groups) -> str:
@@ -645,7 +690,15 @@ def _dicom_series(path, headers, warnings) -> _Decoded:
             raise _error(path, f"{file.name} differs from {first_file.name} in size, "
                                "orientation or pixel spacing")
     positions = [ds.get("ImagePositionPatient") for _, ds in headers]
-    if any(p is None for p in positions):
+    lacking = [i for i, p in enumerate(positions) if p is None]
+    if lacking and len(headers) - len(lacking) >= 2:
+        names = ", ".join(headers[i][0].name for i in lacking[:5])
+        warnings.append(f"skipped {len(lacking)} slice(s) without ImagePositionPatient "
+                        f"({names}{', ...' if len(lacking) > 5 else ''}): the others' "
+                        "positions place the volume")
+        headers = [h for h, p in zip(headers, positions) if p is not None]
+        positions = [p for p in positions if p is not None]
+    elif lacking:
         step, source = _slice_step(first, first.get)
         order = sorted(range(len(headers)),
                        key=lambda i: (int(headers[i][1].get("InstanceNumber", 0) or 0), i))
@@ -686,6 +739,14 @@ def _dicom_multiframe(path, ds) -> _Decoded:
 
     iop, spacing, warnings = _in_plane_geometry(ds, lambda k: shared(k, {
         "ImageOrientationPatient": "PlaneOrientationSequence"}.get(k, "PixelMeasuresSequence")))
+    for sequence, keyword in (("PlaneOrientationSequence", "ImageOrientationPatient"),
+                              ("PixelMeasuresSequence", "PixelSpacing")):
+        reference = shared(keyword, sequence)
+        for f in range(1, frames if reference is not None else 0):
+            value = _group_value(ds, f, sequence, keyword, per_frame_only=True)
+            if value is not None and not np.allclose(value, reference, atol=1e-4, rtol=1e-4):
+                raise _error(path, f"frame {f + 1}'s {keyword} differs from frame 1's: the "
+                                   "frames are no single stack (a localizer's planes?)")
     positions = [_group_value(ds, f, "PlanePositionSequence", "ImagePositionPatient",
                               per_frame_only=True) for f in range(frames)]
     if any(p is None for p in positions):
@@ -732,6 +793,12 @@ def _group_value(ds, frame, sequence, keyword, per_frame_only=False):
 #: offsets leaving the normal by more than this angle (degrees) are a gantry tilt.
 SPACING_TOLERANCE = 0.05
 TILT_DEGREES = 0.5
+#: Slices nearer than this along the normal (mm) are at the same position: all but the first
+#: are skipped.
+SAME_POSITION_MM = 1e-3
+#: The most slices (as a multiple of those read) resampling irregular spacing may make: more
+#: means a gap no missing slice explains, a slice of another stack say.
+MAX_RESAMPLE_GROWTH = 4
 
 
 def _slice_geometry(path, iop, pixel_spacing, positions, names, warnings):
@@ -764,15 +831,31 @@ def _slice_geometry(path, iop, pixel_spacing, positions, names, warnings):
     order = np.argsort(along, kind="stable")
     steps = np.diff(along[order])
     step = float(np.median(steps))
-    if step < 1e-3:
+    if step < SAME_POSITION_MM:
         raise _error(path, f"slices share positions along the slice normal (median spacing "
                            f"{step:g} mm): duplicate slices or several stacks?")
+    repeated = np.flatnonzero(steps < SAME_POSITION_MM) + 1
+    if repeated.size:
+        shown = ", ".join(f"{names[order[i]]} (as {names[order[i - 1]]})" for i in repeated[:3])
+        warnings.append(f"skipped {repeated.size} slice(s) at the position of another: "
+                        f"{shown}{', ...' if repeated.size > 3 else ''} (duplicate slices?)")
+        order = np.delete(order, repeated)
+        steps = np.diff(along[order])
+        if order.size < 2:
+            raise _error(path, "every slice is at the same position")
     resample = None
     off = np.flatnonzero(np.abs(steps - step) > SPACING_TOLERANCE * step)
     if off.size:
         i = int(off[0])
         span = float(along[order[-1]] - along[order[0]])
         count = int(round(span / step)) + 1
+        if count > MAX_RESAMPLE_GROWTH * order.size:
+            g = int(np.argmax(steps))
+            raise _error(path, f"a gap of {steps[g]:g} mm between {names[order[g]]} and "
+                               f"{names[order[g + 1]]}, against {step:g} mm between most "
+                               f"slices: filling it would make {count} slices of "
+                               f"{order.size}. A slice of another stack? Remove it, or pick "
+                               "the series with --series")
         uniform = along[order[0]] + np.arange(count) * (span / (count - 1))
         resample = (along[order], uniform)
         warnings.append(

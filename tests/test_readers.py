@@ -446,6 +446,95 @@ def test_gantry_tilt_keeps_the_slices_where_they_are_with_a_warning(tmp_path, rn
     assert any("gantry tilt of 12.0 degrees" in w for w in vol.metadata["warnings"])
 
 
+
+def test_a_far_off_slice_is_refused_before_the_gap_is_filled(tmp_path, rng):
+    _ct_series(rng, tmp_path / "ct", [0.0, 0.5, 1.0, 1.5, 2.0, 5000.0])
+    message = _refuses(tmp_path / "ct", "a gap of 4998 mm between s1.dcm and s0.dcm",
+                       "would make 10001 slices of 6", "another stack")
+    assert "--series" in message
+
+
+def test_a_duplicate_slice_is_skipped_with_a_warning_not_averaged_into_nan(tmp_path, rng):
+    for last in (True, False):
+        folder = tmp_path / f"dup{int(last)}"
+        slices = _ct_series(rng, folder, [0.0, 2.0, 4.0, 6.0])
+        twin = 6.0 if last else 2.0
+        _dicom(folder / "twin.dcm", _random(rng, (5, 4)), "1.2.3.4",
+               ImagePositionPatient=[-3.0, 4.0, twin], ImageOrientationPatient=[1, 0, 0, 0, 1, 0],
+               PixelSpacing=[0.5, 0.7], RescaleSlope=2.0, RescaleIntercept=-1024.0)
+        vol = read_volume(folder)
+        assert vol.shape == (4, 5, 4) and np.allclose(vol.spacing, (0.7, 0.5, 2.0))
+        for k, z in enumerate([0.0, 2.0, 4.0, 6.0]):
+            np.testing.assert_array_equal(vol.data[:, :, k], slices[z].T * 2.0 - 1024.0)
+        (warning,) = vol.metadata["warnings"]
+        assert "skipped 1 slice(s) at the position of another" in warning and "twin.dcm" in \
+            warning
+
+
+def test_a_slice_without_a_position_is_skipped_and_the_others_place_the_volume(tmp_path, rng):
+    folder = tmp_path / "ct"
+    slices = _ct_series(rng, folder, [0.0, 2.0, 4.0, 6.0])
+    _dicom(folder / "lost.dcm", _random(rng, (5, 4)), "1.2.3.4", InstanceNumber=9,
+           ImageOrientationPatient=[1, 0, 0, 0, 1, 0], PixelSpacing=[0.5, 0.7])
+    vol = read_volume(folder)
+    assert vol.shape == (4, 5, 4) and np.allclose(vol.spacing, (0.7, 0.5, 2.0))
+    np.testing.assert_allclose(vol.affine[:3, 3], [-3.0, 4.0, 0.0])
+    np.testing.assert_array_equal(vol.data[:, :, 3], slices[6.0].T * 2.0 - 1024.0)
+    (warning,) = vol.metadata["warnings"]
+    assert "skipped 1 slice(s) without ImagePositionPatient (lost.dcm)" in warning
+
+
+@pytest.mark.parametrize("damage", ["cut", "spacing", "position"])
+def test_a_damaged_slice_is_named_in_a_warning_not_a_traceback_nor_silently_lost(
+        tmp_path, rng, damage):
+    folder = tmp_path / "ct"
+    _ct_series(rng, folder, [0.0, 2.0, 4.0, 6.0])
+    bad = folder / "s0.dcm"                          # the slice at z = 6
+    data = bad.read_bytes()
+    if damage == "cut":                              # cut short before its image size
+        data = data[:300]
+    else:                                            # one byte of a decimal string flipped
+        text = rb"0.5\0.7" if damage == "spacing" else rb"4.0\6.0"
+        assert data.count(text) == 1
+        data = data.replace(text, text[:-2] + b"o" + text[-1:])
+    bad.write_bytes(data)
+    vol = read_volume(folder)
+    assert vol.shape == (4, 5, 3)
+    (warning,) = vol.metadata["warnings"]
+    assert "skipped 1 unreadable DICOM file(s) of the folder (s0.dcm)" in warning
+
+
+def test_multiframe_frames_of_other_planes_are_refused(tmp_path, rng):
+    path = tmp_path / "localizer.dcm"
+    planes = [[1, 0, 0, 0, 1, 0]] * 2 + [[0, 1, 0, 0, 0, -1]] * 2
+    _dicom(path, _random(rng, (4, 5, 4), np.uint16), "1.2.3.9", modality="MR",
+           SharedFunctionalGroupsSequence=[_item(
+               PixelMeasuresSequence=[_item(PixelSpacing=[0.8, 0.6])])],
+           PerFrameFunctionalGroupsSequence=[
+               _item(PlanePositionSequence=[_item(ImagePositionPatient=[0.0, 0.0, 2.0 * f])],
+                     PlaneOrientationSequence=[_item(ImageOrientationPatient=iop)])
+               for f, iop in enumerate(planes)])
+    _refuses(path, "frame 3's ImageOrientationPatient differs from frame 1's")
+
+
+def test_nifti_colour_and_complex_voxels_are_refused_in_one_line(tmp_path, rng):
+    rgb = np.zeros((4, 4, 4), dtype=[("R", "u1"), ("G", "u1"), ("B", "u1")])
+    nib.save(nib.Nifti1Image(rgb, np.eye(4)), tmp_path / "rgb.nii")
+    _refuses(tmp_path / "rgb.nii", "colour voxels")
+    nib.save(nib.Nifti1Image(rng.random((4, 4, 4)).astype(np.complex64), np.eye(4)),
+             tmp_path / "complex.nii")
+    _refuses(tmp_path / "complex.nii", "complex voxels (complex64)")
+
+
+@pytest.mark.parametrize("unit, scale", [("meter", 1000.0), ("micron", 1e-3), ("mm", 1.0),
+                                         ("unknown", 1.0)])
+def test_nifti_distance_units_are_converted_to_mm(tmp_path, rng, unit, scale):
+    img = nib.Nifti1Image(_random(rng, (4, 5, 6), np.float32), np.diag([-0.5, -0.5, 2.0, 1.0]))
+    img.header.set_xyzt_units(xyz=unit)
+    nib.save(img, tmp_path / "v.nii")
+    vol = read_volume(tmp_path / "v.nii")
+    np.testing.assert_allclose(vol.spacing, np.array([0.5, 0.5, 2.0]) * scale)
+
 def test_refuses_corrupt_gzip(tmp_path, rng):
     raw = bytearray(gzip.compress(_nifti_bytes(_random(rng, (16, 16, 16), np.float32))))
     middle = len(raw) // 2
