@@ -373,11 +373,12 @@ def cmd_report(args) -> dict:
     if not isinstance(summary, dict) or not isinstance(summary.get("modes"), list):
         raise CliError(f"{pipeline.fit_dir(path)}: its summary lists no fitted modes: run "
                        "'./pvrt fit' again")
-    rows = [{k: row.get(k) for k in ("spec", "name", "coefficients", "bytes_per_vertex",
-                                     "bytes_per_vertex_16bit", "bytes_per_vertex_8bit",
-                                     "stored_bits", "bytes_per_vertex_stored", "psnr",
-                                     "psnr_16bit", "psnr_8bit", "psnr_stored", "alpha_rmse",
-                                     "fit_seconds")}
+    rows = [{**{k: row.get(k) for k in ("spec", "name", "coefficients", "bytes_per_vertex",
+                                        "bytes_per_vertex_16bit", "bytes_per_vertex_8bit",
+                                        "stored_bits", "bytes_per_vertex_stored", "psnr",
+                                        "psnr_16bit", "psnr_8bit", "psnr_stored", "alpha_rmse",
+                                        "fit_seconds")},
+             **{k: row[k] for k in ("budgets",) + modes.BYTES_DISTRIBUTION_KEYS if k in row}}
             for row in summary["modes"]]
     out = {"blend": str(path), "modes": rows}
     if args.json:
@@ -392,7 +393,7 @@ def cmd_report(args) -> dict:
 def _write_html(path: Path, rows: list[dict], out_dir: Path, scaling: list | None) -> Path:
     """The HTML report: the measured Table 1 of ``./pvrt run`` when there is one (its
     report.json next to the .blend), else the fit figures alone; plus a scaling figure."""
-    from . import report
+    from . import modes, report
 
     run_dir = path.with_name(path.stem + "_report")
     if (run_dir / "report.json").exists():
@@ -405,7 +406,8 @@ def _write_html(path: Path, rows: list[dict], out_dir: Path, scaling: list | Non
         data = {"title": f"PVRT report: {path.name}", "command": " ".join(sys.argv),
                 "rows": [{"mode": r["spec"], "bytes_per_vertex": r["bytes_per_vertex_stored"],
                           "stored_bits": r["stored_bits"], "fit_s": r["fit_seconds"],
-                          "psnr_vertex": r["psnr_stored"]}
+                          "psnr_vertex": r["psnr_stored"],
+                          **{k: r[k] for k in modes.BYTES_DISTRIBUTION_KEYS if k in r}}
                          for r in rows]}
     if scaling:
         data["scaling"] = scaling

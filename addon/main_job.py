@@ -15,8 +15,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from . import (directions as dirs_mod, isosurface, live, metrics, pipeline, render_compare, scene,
-               worker)
+from . import (directions as dirs_mod, isosurface, live, metrics, modes as modes_mod, pipeline,
+               render_compare, scene, worker)
 
 DEFAULT_MODES = "sh49,sh100,sh196,sh400,pca16x32,pca49x32,interp"
 
@@ -103,10 +103,6 @@ def image_views(n: int = IMAGE_VIEWS, seed: int = IMAGE_VIEW_SEED) -> np.ndarray
 EEVEE_ROWS = {"eevee": False, "eevee tuned": True}
 
 
-#: What a measured row of a mode whose bytes vary per vertex adds (``modes.bytes_distribution``).
-VARIABLE_BYTES_KEYS = ("bytes_per_vertex_percentiles", "bytes_histogram", "bytes_split")
-
-
 def _eevee_rows(volume, views, volume_renders, resolution: int) -> list[dict]:
     """Table rows of EEVEE's own render of the Volume object (default and tuned volume
     settings) against the same Cycles renders, at the same views, pooled like the modes."""
@@ -190,7 +186,7 @@ def measure_table(surface, volume, rows: list[dict], bake_seconds: float, *,
             "psnr_image_min": min(views_psnr) if views_psnr else None,
             "psnr_image_max": max(views_psnr) if views_psnr else None,
             "image_views": len(views_psnr), "alpha_rmse": row["alpha_rmse"],
-            **{k: row[k] for k in VARIABLE_BYTES_KEYS if k in row}})
+            **{k: row[k] for k in modes_mod.BYTES_DISTRIBUTION_KEYS if k in row}})
     return table, images
 
 
@@ -356,7 +352,7 @@ def run_job(source: str, out: Path, *, preset=None, iso=None, max_vertices=None,
         "machine": f"{platform.node()} {platform.processor() or platform.machine()}, "
                    f"Blender {bpy.app.version_string}",
         "command": f"pvrt run {source} -o {out}", "vertices": len(surface.data.vertices),
-        "rows": table, "images": images, "bake": baked, "fit": rows})
+        "resolution": resolution, "rows": table, "images": images, "bake": baked, "fit": rows})
     return {"output": str(out), "report": str(html), "vertices": len(surface.data.vertices),
             "reused_import": reused, "bake": baked, "budget": budget,
             "phase_seconds": {k: round(v, 2) for k, v in phases.items()},

@@ -317,6 +317,10 @@ def stored_bits(row: dict) -> int:
 BYTES_HISTOGRAM_BINS = 24
 
 
+#: What :func:`bytes_distribution` adds to a measured row.
+BYTES_DISTRIBUTION_KEYS = ("bytes_per_vertex_percentiles", "bytes_histogram", "bytes_split")
+
+
 def bytes_distribution(model) -> dict:
     """How the stored bytes of a mode whose size varies per vertex (``model.bytes_each``)
     are spread, as stored (a quantised model at its bits): percentiles, a histogram and the

@@ -22,13 +22,17 @@ PAPER_TABLE1 = {
     "interp": {"bytes_per_vertex": 12000, "fps": 31.5},
 }
 
-REPORT_KEYS = ("title", "machine", "command", "vertices", "rows", "images", "scaling")
+REPORT_KEYS = ("title", "machine", "command", "vertices", "resolution", "rows", "images",
+               "scaling")
 
 COLUMNS = (("mode", "mode"), ("bytes_per_vertex", "bytes/vertex"), ("stored_bits", "bits"),
-           ("recolours_per_s", "recolours/s"), ("bake_s", "bake s"), ("fit_s", "fit s"),
+           ("recolours_per_s", "frames/s (recolour, or render)"),
+           ("recolours_per_s_perspective", "perspective recolours/s"),
+           ("render_s", "render s/frame"), ("bake_s", "bake s"), ("fit_s", "fit s"),
            ("psnr_vertex", "per-vertex PSNR dB"), ("psnr_image", "image PSNR dB (pooled)"),
            ("psnr_image_min", "worst view dB"), ("psnr_image_max", "best view dB"),
-           ("paper_bytes_per_vertex", "paper bytes/vertex"), ("paper_fps", "paper frames/s"))
+           ("paper_bytes_per_vertex", "paper bytes/vertex"), ("paper_fps", "paper frames/s"),
+           ("note", "note"))
 
 
 def fit_exponent(x, y) -> float:
@@ -78,24 +82,47 @@ def _save(plt, fig, path: Path, dpi: int) -> None:
     plt.close(fig)
 
 
+#: The speed-against-error plot's panels: (x key, y key, x label, y label).
+SPEED_ERROR_PANELS = (
+    ("bytes_per_vertex", "psnr_vertex", "bytes per vertex", "per-vertex held-out PSNR (dB)"),
+    ("recolours_per_s", "psnr_vertex", "recolours per second", "per-vertex held-out PSNR (dB)"),
+    ("recolours_per_s", "psnr_image", "frames per second (recolour, or EEVEE's render)",
+     "image PSNR (dB, pooled over the views)"))
+
+
+def speed_error_points(rows) -> list[list[tuple[str, float, float]]]:
+    """``(mode, x, y)`` of each panel of :data:`SPEED_ERROR_PANELS`: every row with both
+    figures (EEVEE's rows have an image PSNR only; Cycles is the reference, so no point)."""
+    return [[(r["mode"], r[x_key], r[y_key]) for r in rows
+             if r.get(x_key) and r.get(y_key) is not None and r["mode"] != "cycles"]
+            for x_key, y_key, _, _ in SPEED_ERROR_PANELS]
+
+
 def _plot_speed_error(rows, path: Path):
     plt = _pyplot()
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for row in rows:
-        if row.get("psnr_vertex") is None or row["mode"] == "cycles":
-            continue
-        for ax, key in zip(axes, ("bytes_per_vertex", "recolours_per_s")):
-            if row.get(key):
-                ax.scatter(row[key], row["psnr_vertex"])
-                ax.annotate(row["mode"], (row[key], row["psnr_vertex"]), fontsize=8)
-    axes[0].set_xlabel("bytes per vertex")
-    axes[1].set_xlabel("recolours per second")
-    for ax in axes:
+    fig, axes = plt.subplots(1, len(SPEED_ERROR_PANELS), figsize=(15, 4))
+    for ax, points, (_, _, x_label, y_label) in zip(axes, speed_error_points(rows),
+                                                    SPEED_ERROR_PANELS):
+        for mode, x, y in points:
+            ax.scatter(x, y, marker="s" if mode.startswith("eevee") else "o")
+            ax.annotate(mode, (x, y), fontsize=8)
         ax.set_xscale("log")
-        ax.set_ylabel("held-out PSNR (dB)")
+        ax.set_xlabel(x_label)
+        ax.set_ylabel(y_label)
         ax.grid(alpha=0.3)
     _save(plt, fig, path, dpi=110)
+
+
+def _psnr_text(data: dict) -> str:
+    """What the report's two PSNRs are measured over."""
+    size = data.get("resolution")
+    views = "each view" if not size else f"each {size}x{size} view"
+    return (f"{data.get('vertices', '?')} vertices. PSNR = 20 log10(peak / RMSE) over RGB, "
+            "peak = 99.9th percentile of the ground truth. Per-vertex: the held-out directions "
+            f"each vertex faces. Image: the pixels that the reference or the image covers in "
+            f"{views}, their squared errors pooled over the views (worst and best view "
+            "beside it).")
 
 
 def _plot_scaling(scaling: list[dict], path: Path) -> dict:
@@ -127,9 +154,7 @@ def write_report(out_dir, data: dict) -> Path:
     parts = [f"<h1>{html.escape(data.get('title', 'PVRT report'))}</h1>",
              f"<p>{html.escape(data.get('machine', ''))}<br><code>"
              f"{html.escape(data.get('command', ''))}</code></p>",
-             f"<p>{data.get('vertices', '?')} vertices. PSNR = 20 log10(peak / RMSE) over RGB, "
-             "peak = 99.9th percentile of the ground truth, held-out directions the vertex "
-             "faces (per-vertex) or the whole 512x512 frame (image).</p>",
+             f"<p>{html.escape(_psnr_text(data))}</p>",
              "<h2>Table 1 rebuilt</h2>", _table(rows)]
     if rows:
         _plot_speed_error(rows, out / "speed_error.png")

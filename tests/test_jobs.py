@@ -115,8 +115,28 @@ def test_fit_within_byte_budgets_from_the_command_line(tiny_blend, capsys):
         assert b["bytes_per_vertex"] <= b["budget"] and np.isfinite(b["psnr_vertex"])
         assert b["mode"] in [m["spec"] for m in out["modes"]]
     assert out["budgets"][1]["psnr_vertex"] >= out["budgets"][0]["psnr_vertex"]
+    # ./pvrt report keeps what the budgets chose from
+    assert cli.main(["report", str(tiny_blend)]) == 0
+    rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["modes"]
+    chosen = {b["mode"] for b in out["budgets"]}
+    assert chosen and all(r.get("budgets") for r in rows if r["spec"] in chosen)
     assert cli.main(["fit", str(tiny_blend), "--bytes", "1", "--no-save"]) == 2
     assert "no mode fits within 1 bytes" in capsys.readouterr().err
+
+
+def test_the_report_of_a_fit_shows_how_a_variable_modes_bytes_are_spread(tiny_blend, capsys,
+                                                                         tmp_path):
+    assert cli.main(["bake", str(tiny_blend), "--directions", "64", "--heldout", "16"]) == 0
+    assert cli.main(["fit", str(tiny_blend), "--modes", "sh9,sh9+r8", "--no-save"]) == 0
+    capsys.readouterr()
+    assert cli.main(["report", str(tiny_blend), "-o", str(tmp_path / "rep")]) == 0
+    rows = {r["spec"]: r for r in json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+            ["modes"]}
+    spread = rows["sh9+r8"]["bytes_per_vertex_percentiles"]
+    assert spread["p0"] <= spread["p50"] <= spread["p100"]
+    assert "bytes_per_vertex_percentiles" not in rows["sh9"]
+    assert "Bytes per vertex" in (tmp_path / "rep" / "index.html").read_text()
+    assert (tmp_path / "rep" / "bytes_per_vertex.png").exists()
 
 
 def test_fit_settings_that_would_fail_the_fit_are_refused_before_the_bake(tiny_blend):

@@ -59,6 +59,27 @@ def test_run_end_to_end_then_resume(tmp_path, capsys):
     assert live.is_live(surface)
 
 
+def test_report_gives_eevee_its_seconds_note_and_a_point_beside_the_modes(tmp_path):
+    from pvrt.addon import report
+
+    rows = [{"mode": "cycles", "recolours_per_s": 0.05, "render_s": 20.0, "psnr_image": None},
+            {"mode": "eevee tuned", "bytes_per_vertex": None, "recolours_per_s": 0.25,
+             "render_s": 4.0, "psnr_vertex": None, "psnr_image": 37.3,
+             "note": "EEVEE on this machine's software rasteriser"},
+            {"mode": "pca16x32", "bytes_per_vertex": 79.1, "recolours_per_s": 900.0,
+             "recolours_per_s_perspective": 120.0, "psnr_vertex": 40.4, "psnr_image": 39.7}]
+    page = report.write_report(tmp_path, {"vertices": 1000, "resolution": 256, "rows": rows})
+    text = page.read_text()
+    for shown in ("render s/frame", "software rasteriser", "perspective recolours/s",
+                  "each 256x256 view", "pooled over the views"):
+        assert shown in text
+    assert "512x512" not in text
+    bytes_panel, rate_panel, image_panel = report.speed_error_points(rows)
+    assert bytes_panel == [("pca16x32", 79.1, 40.4)]
+    assert rate_panel == [("pca16x32", 900.0, 40.4)]
+    assert image_panel == [("eevee tuned", 0.25, 37.3), ("pca16x32", 900.0, 39.7)]
+    assert (tmp_path / "speed_error.png").stat().st_size > 0
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
 def test_the_command_line_keeps_freed_memory_for_its_next_arrays():
     import resource
