@@ -84,3 +84,38 @@ def alpha_rmse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = No
     """
     p, t = _selected(pred, truth, mask, slice(3, 4))
     return float(np.sqrt(np.mean((p - t) ** 2)))
+
+
+def vertex_mse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Mean squared RGB error of each vertex over its selected directions.
+
+    Parameters
+    ----------
+    pred, truth : (V, H, C) float arrays of the same shape, C >= 3 (RGB first)
+    mask : (V, H) bool, the directions that count (a vertex's faced held-out ones)
+
+    Returns
+    -------
+    (V,) float64; NaN for a vertex with no selected direction
+    """
+    if np.shape(pred) != np.shape(truth) or np.shape(mask) != np.shape(truth)[:2]:
+        raise ValueError(f"prediction {np.shape(pred)}, truth {np.shape(truth)} and mask "
+                         f"{np.shape(mask)} do not match")
+    mask = np.asarray(mask, dtype=bool)
+    sq = np.zeros(mask.shape)
+    for c in range(3):          # one channel at a time: no (V, H, 3) float64 temporary
+        sq += np.square(np.asarray(pred[..., c], np.float64) - truth[..., c])
+    counts = mask.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, (sq * mask).sum(axis=1) / (3 * counts), np.nan)
+
+
+def median_loss_db(mse: np.ndarray, reference_mse: np.ndarray) -> float:
+    """Median over vertices of ``10 log10(mse / reference_mse)``: what a typical vertex loses
+    (dB of PSNR) against the reference, however large a few vertices' own errors are. Vertices
+    with no error in the reference, or none measured, are left out; 0.0 if that is all."""
+    mse, ref = np.asarray(mse, np.float64), np.asarray(reference_mse, np.float64)
+    keep = np.isfinite(mse) & np.isfinite(ref) & (ref > 0)
+    if not keep.any():
+        return 0.0
+    return float(np.median(10.0 * np.log10(np.maximum(mse[keep], 1e-300) / ref[keep])))

@@ -259,7 +259,7 @@ def measure(model, bake) -> dict:
            "psnr": metrics.psnr(pred, truth, held[1]),
            "alpha_rmse": metrics.alpha_rmse(pred, truth, held[1])}
     del pred
-    distributions = {}
+    distributions, vertex_errors = {}, {}
     tables = None                # a clustered PCA's tables, decoded once for every variant
     for bits in (16, 8) + ((models.CODED_BITS,) if stored.codes_per_vertex else ()):
         q = stored.quantized(bits, tables)
@@ -268,8 +268,10 @@ def measure(model, bake) -> dict:
         row[f"bytes_per_vertex_{bits}bit"] = q.bytes_per_vertex()
         if hasattr(q, "bytes_each"):
             distributions[bits] = bytes_distribution(q)
-        row[f"psnr_{bits}bit"] = _psnr(q, held, truth, bake)
+        row[f"psnr_{bits}bit"], vertex_errors[bits] = _errors(q, held, truth, bake)
         del q  # before the next copy: an interpolated model's is gigabytes
+    row["vertex_loss_8bit_db"] = metrics.median_loss_db(vertex_errors[8], vertex_errors[16])
+    del vertex_errors
     bits = stored_bits(row)
     row.update(stored_bits=bits, bytes_per_vertex_stored=row[f"bytes_per_vertex_{bits}bit"],
                psnr_stored=row[f"psnr_{bits}bit"], **distributions.get(bits, {}))
@@ -301,16 +303,27 @@ def _psnr(model: models.Model, held: tuple, truth: np.ndarray, bake) -> float:
     return metrics.psnr(_rgba(model, bake).evaluate_set(held[2]), truth, held[1])
 
 
+def _errors(model: models.Model, held: tuple, truth: np.ndarray, bake) -> tuple:
+    """(:func:`_psnr`, :func:`metrics.vertex_mse`) of ``model`` from one evaluation."""
+    pred = _rgba(model, bake).evaluate_set(held[2])
+    return metrics.psnr(pred, truth, held[1]), metrics.vertex_mse(pred, truth, held[1])
+
+
 #: A mode is stored with 8-bit per-vertex numbers when that costs at most this much held-out
-#: PSNR against 16 bits, else with 16-bit ones. On the Neghip bake 8 bits cost SH 49-400 and
-#: clustered PCA 0.005-0.03 dB for half their per-vertex bytes (SH 400: 3,201 -> 1,601 B),
-#: the sparse and interpolated modes 0.07-0.1 dB.
+#: PSNR against 16 bits, both over all vertices and for the median vertex, else with 16-bit
+#: ones. On the Neghip bake 8 bits cost SH 49-400 and clustered PCA 0.005-0.03 dB for half
+#: their per-vertex bytes (SH 400: 3,201 -> 1,601 B; the median vertex 0.007-0.024 dB), the
+#: sparse and interpolated modes 0.07-0.1 dB. The median matters where a few vertices have
+#: large errors of their own: one bright spot sets the 8-bit steps of every vertex and hides,
+#: in the pooled error, the 3.8 dB the others lose (tests/test_modes.py).
 MAX_8BIT_LOSS_DB = 0.05
 
 
 def stored_bits(row: dict) -> int:
     """8 or 16: the bits :func:`save` stores a measured mode's per-vertex numbers in."""
-    return 8 if row["psnr_16bit"] - row["psnr_8bit"] <= MAX_8BIT_LOSS_DB else 16
+    pooled = row["psnr_16bit"] - row["psnr_8bit"]
+    typical = row.get("vertex_loss_8bit_db", 0.0)     # rows measured before it: pooled only
+    return 8 if max(pooled, typical) <= MAX_8BIT_LOSS_DB else 16
 
 
 #: Bins of the histogram of bytes per vertex in a measured row of a variable-size mode.

@@ -299,6 +299,24 @@ def test_pooled_psnr_pools_squared_errors_not_decibels():
                      np.concatenate([truths[0], truths[1][:40]])))
 
 
+
+def test_vertex_errors_and_the_median_vertex_loss():
+    rng = np.random.default_rng(1)
+    truth = rng.uniform(0, 1, (5, 6, 4))
+    pred = truth + rng.normal(0, 0.1, truth.shape)
+    mask = rng.random((5, 6)) < 0.7
+    mask[2] = False                                     # a vertex with nothing measured
+    mse = metrics.vertex_mse(pred, truth, mask)
+    for v in (0, 1, 3, 4):
+        assert mse[v] == pytest.approx(np.mean((pred[v, mask[v], :3] - truth[v, mask[v], :3])
+                                               ** 2))
+    assert np.isnan(mse[2])
+    worse = mse * np.array([100.0, 2.0, 2.0, 2.0, 1.0])  # one vertex far worse: not typical
+    assert metrics.median_loss_db(worse, mse) == pytest.approx(10 * np.log10(2.0))
+    assert metrics.median_loss_db(np.zeros(5), np.zeros(5)) == 0.0
+    with pytest.raises(ValueError):
+        metrics.vertex_mse(pred, truth, mask[:4])
+
 def test_orders_fitted_together_match_each_fitted_alone():
     values = lobes(12)
     mask = np.stack([UPPER if v % 3 else ~UPPER for v in range(12)])

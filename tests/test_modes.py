@@ -89,6 +89,21 @@ def test_a_mode_is_stored_in_8_bits_only_where_they_cost_next_to_nothing(tmp_pat
         row["bytes_per_vertex_stored"])
 
 
+
+def test_one_bright_spot_cannot_hide_what_8_bits_cost_every_other_vertex():
+    bake = _synthetic_bake(order=4)
+    (_, plain), = modes.fit_all(["sh16"], bake)
+    assert plain["stored_bits"] == 8 and plain["vertex_loss_8bit_db"] < modes.MAX_8BIT_LOSS_DB
+    packed = bake.packed.copy()
+    packed[int(bake.mask[:7].sum()), :3] += 200.0     # vertex 7's first baked direction
+    spot = bake_cache.BakeResult(bake.directions, bake.mask, packed, 4, 0, "ray", bake.heldout)
+    (_, row), = modes.fit_all(["sh16"], spot)
+    # the spot's vertex dominates the pooled error, which hides the loss of 8-bit steps as
+    # wide as its coefficients need; the median vertex shows it
+    assert row["psnr_16bit"] - row["psnr_8bit"] < modes.MAX_8BIT_LOSS_DB
+    assert row["vertex_loss_8bit_db"] > 5 * modes.MAX_8BIT_LOSS_DB
+    assert row["stored_bits"] == 16 and row["psnr_stored"] == row["psnr_16bit"]
+
 def test_a_budget_counts_a_mode_in_the_bits_it_is_stored_in():
     bake = _synthetic_bake(n_vertices=200, order=9)      # beyond every order within it
     budget = 250.0           # SH 49 in 8 bits (204 B) fits it, in 16 bits (408 B) not
