@@ -6,7 +6,13 @@ minimise ::
     w * sum_{d in S_v} |B[d] c - R[v, d]|^2 + lam * |c|^2,     w = 4 pi / D
 
 so that with all ``D`` (near uniform) directions baked the data term approximates the L2 norm
-on the sphere and ``lam`` is relative to it. Vertices with the same mask row share one
+on the sphere and ``lam`` is relative to it. With ``smooth=True`` the penalty is
+``lam * sum_lm (l (l + 1) + 1) c_lm^2`` instead (:func:`penalty_weights`: the squared gradient
+on the sphere plus the L2 norm), so that where a vertex has no data its fit goes on smoothly
+from the edge of its faced directions instead of falling to zero there (a constant on half
+the sphere: 0.92 just past its edge, against 0.33 with the ridge, and less ringing inside):
+the base of the clustered PCA (:mod:`.pca`), whose clusters and components then need not
+spend themselves on each vertex's edge. Vertices with the same mask row share one
 matrix ``P = (w B_S^T B_S + lam I)^-1 w B_S^T`` (one K x K inverse per distinct mask; the
 matrix is symmetric positive definite for ``lam > 0``), and the fit of the group is one
 matrix product. The ridge keeps the coefficients bounded where a vertex
@@ -101,6 +107,15 @@ def group_members(inverse: np.ndarray, n_groups: int) -> list[np.ndarray]:
     return np.split(np.argsort(inverse, kind="stable"), np.cumsum(sizes)[:-1])
 
 
+def penalty_weights(L: int, smooth: bool = False) -> np.ndarray:
+    """The penalty's weight on each coefficient, (K,) float64: ones (the ridge), or with
+    ``smooth`` ``l (l + 1) + 1`` of the coefficient's degree ``l`` (module docstring)."""
+    if not smooth:
+        return np.ones((L + 1) ** 2)
+    degrees = sh.sh_degrees(L).astype(np.float64)
+    return degrees * (degrees + 1.0) + 1.0
+
+
 def ridge_for(n: int, k: int, ridge: float) -> float:
     """The ridge of a fit of ``k`` coefficients to ``n`` baked directions: raised to
     ``UNDERDETERMINED_RIDGE`` when ``n < k``."""
@@ -145,7 +160,8 @@ def _fit_warnings(L, k, counts, group_sizes, lams):
 
 
 def fit_sh(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, L: int,
-           ridge: float = DEFAULT_RIDGE, window: str | None = None) -> SHModel:
+           ridge: float = DEFAULT_RIDGE, window: str | None = None,
+           smooth: bool = False) -> SHModel:
     """Fit SH coefficients to baked radiance.
 
     Parameters
@@ -156,6 +172,7 @@ def fit_sh(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, L: int,
     L : int, SH order (``K = (L+1)**2`` coefficients)
     ridge : float > 0, ridge ``lam`` (module docstring)
     window : None or ``'lanczos'``, sigma factors applied to the fitted coefficients
+    smooth : bool, the smoothness penalty instead of the ridge (module docstring)
 
     Returns
     -------
@@ -168,11 +185,12 @@ def fit_sh(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, L: int,
     ValueError
         bad shapes, NaN/inf in a baked entry, a ridge <= 0 or an unknown window.
     """
-    return fit_sh_orders(values, mask, dirs, [L], ridge=ridge, window=window)[L]
+    return fit_sh_orders(values, mask, dirs, [L], ridge=ridge, window=window, smooth=smooth)[L]
 
 
 def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders,
-                  ridge: float = DEFAULT_RIDGE, window: str | None = None) -> dict:
+                  ridge: float = DEFAULT_RIDGE, window: str | None = None,
+                  smooth: bool = False) -> dict:
     """:func:`fit_sh` at several orders at once, for little more than the cost of the highest.
 
     The normal matrix of order ``L'`` is the leading block of that of order ``L`` (the SH
@@ -183,7 +201,9 @@ def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders
 
     Parameters
     ----------
-    values, mask, dirs, ridge, window : as :func:`fit_sh`
+    values, mask, dirs, ridge, window, smooth : as :func:`fit_sh` (the penalty's weights of
+        the orders' common coefficients are the same, so each is the leading block of the
+        highest order's)
     orders : iterable of int, SH orders ``L``
 
     Returns
@@ -198,6 +218,7 @@ def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders
     values = np.asarray(values)
     mask = check_samples(values, mask, dirs)
     basis = sh.sh_basis(dirs, orders[-1])
+    weights = penalty_weights(orders[-1], smooth)
     rows, inverse = mask_groups(mask)
     sizes = np.bincount(inverse, minlength=len(rows))
     members = group_members(inverse, len(rows))
@@ -209,7 +230,8 @@ def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders
     for g, gram in _group_grams(basis, rows):
         n = int(rows[g].sum())
         for lam, group_ks in _ridge_classes(ks, n, ridge):
-            _solve_group(values, members[g], rows[g], basis, w * gram, lam, group_ks, out)
+            _solve_group(values, members[g], rows[g], basis, w * gram, lam * weights,
+                         group_ks, out)
             for k in group_ks:
                 lams[k][g] = lam
     models = {}
@@ -268,10 +290,11 @@ def _greedy_path(rows: np.ndarray) -> np.ndarray:
     return np.array(path, dtype=np.int64)
 
 
-def _solve_group(values, idx, row, basis, normal, lam, ks, out):
+def _solve_group(values, idx, row, basis, normal, penalty, ks, out):
     """Coefficients of the vertices ``idx`` (sharing mask ``row``) at every order in ``ks``.
 
-    ``normal`` is ``w B^T B`` of the row at the highest order; ``out[k][idx]`` is written.
+    ``normal`` is ``w B^T B`` of the row at the highest order and ``penalty`` (K,) the
+    diagonal added to it; ``out[k][idx]`` is written.
     numpy's LAPACK only: scipy's links its own BLAS, whose threads fight numpy's.
     """
     kmax = max(ks)
@@ -284,23 +307,25 @@ def _solve_group(values, idx, row, basis, normal, lam, ks, out):
         x = values[ci[:, None], cols].astype(np.float64)
         rhs = np.tensordot(x, b, axes=([1], [0])).reshape(-1, kmax).T  # (K, n * C)
         for k in ks:
-            coef = np.linalg.solve(normal[:k, :k] + lam * np.eye(k), rhs[:k])
+            coef = np.linalg.solve(normal[:k, :k] + np.diag(penalty[:k]), rhs[:k])
             out[k][ci] = coef.T.reshape(len(ci), c, k)
 
 
-def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAULT_RIDGE):
+def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAULT_RIDGE,
+               smooth: bool = False):
     """The E step of fitting a model to order-``L`` coefficients on baked directions only.
 
     For a vertex with ridge fit ``x`` (:func:`fit_sh`) and a model's estimate ``x_hat``, the
     SH fit of the baked values where baked and of ``x_hat``'s function everywhere else is
-    ``x_hat + A^-1 A_g (x - x_hat)``, with ``A_g = w B_g^T B_g + lam I`` the normal matrix of
-    the vertex's mask and ``A`` that of all directions. Alternating it with the model's fit
+    ``x_hat + A^-1 A_g (x - x_hat)``, with ``A_g = w B_g^T B_g + lam W`` the normal matrix of
+    the vertex's mask (``W`` the penalty's weights, :func:`penalty_weights`) and ``A`` that
+    of all directions. Alternating it with the model's fit
     (expectation-maximisation) makes the model fit the baked directions and ignore the ridge's
     extrapolation to directions the vertex never faces.
 
     Parameters
     ----------
-    mask : (V, D) bool; dirs : (D, 3); L, ridge : those of the fit of ``x``
+    mask : (V, D) bool; dirs : (D, 3); L, ridge, smooth : those of the fit of ``x``
 
     Returns
     -------
@@ -311,8 +336,12 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     basis = sh.sh_basis(dirs, L)
     k = basis.shape[1]
     w = 4.0 * np.pi / len(basis)
-    full_inv = np.linalg.inv(w * (basis.T @ basis) + ridge * np.eye(k)).astype(np.float32)
+    weights = penalty_weights(L, smooth)
+    full_inv = np.linalg.inv(w * (basis.T @ basis) + ridge * np.diag(weights)
+                             ).astype(np.float32)
     group_rows, inverse = mask_groups(mask)
+    # A_g of a vertex with no baked direction: its penalty alone
+    unbaked = (max(ridge, UNDERDETERMINED_RIDGE) * weights).astype(np.float32)
 
     normals: dict = {}  # float32 normal matrix of each baked group, built on first use
 
@@ -320,11 +349,11 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
         shape = np.shape(x)
         x_hat = np.asarray(x_hat, np.float32)
         r = (np.asarray(x, np.float32) - x_hat).reshape(-1, k)
-        out = max(ridge, UNDERDETERMINED_RIDGE) * r  # vertices with no baked direction
+        out = unbaked * r                   # vertices with no baked direction
         if not normals:
             for g, gram in _group_grams(basis, group_rows):
                 lam = ridge_for(group_rows[g].sum(), k, ridge)
-                normals[g] = (w * gram + lam * np.eye(k)).astype(np.float32)
+                normals[g] = (w * gram + lam * np.diag(weights)).astype(np.float32)
         groups = inverse[rows]
         for g, members in enumerate(group_members(groups, len(group_rows))):
             if len(members) and g in normals:

@@ -10,9 +10,10 @@ clusters, over an SH fit with K coefficients, by default ``(pca.DEFAULT_SH_ORDER
 clustered PCA spec as base, plus the N baked residual samples per vertex, on average, that
 it misses most: :mod:`.sparse`, not band-limited, bytes varying per vertex).
 
-:func:`fit_all` fits every SH order its specs need (``sh<K>``, the PCA bases, the
-interpolated mode's fill) in one :func:`fit.fit_sh_orders` call, and the PCA modes over the
-same base share its k-means features and, per cluster count, its clusters.
+:func:`fit_all` fits every SH order its specs need (``sh<K>``, the interpolated mode's fill)
+in one :func:`fit.fit_sh_orders` call and every PCA base (fitted with the smoothness penalty,
+:data:`pca.BASE_RIDGE`) in another, and the PCA modes over the same base share its k-means
+features and, per cluster count, its clusters.
 
 Error is measured one way everywhere (``metrics``): held-out directions only, over the
 directions each vertex faces (the held-out mask of the bake).
@@ -141,9 +142,10 @@ def _fit_new(spec: str, bake, tolerance_db: float, sh_cache: dict):
         clusters = int(m.group(4) or DEFAULT_CLUSTERS)
         shared = sh_cache.setdefault(("pca", L), {})
         if "complete" not in shared:
-            shared["complete"] = fit.completion(bake.mask, bake.directions, L)
+            shared["complete"] = fit.completion(bake.mask, bake.directions, L,
+                                                pca.BASE_RIDGE, smooth=True)
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
-                           sh_model=_sh(bake, L, sh_cache), shared=shared,
+                           sh_model=_sh(bake, L, sh_cache, smooth=True), shared=shared,
                            complete=shared["complete"], em_rounds=pca_em_rounds(L, bake))
     fill = None if bake.mask.all() else _sh(bake, interp.DEFAULT_FILL_ORDER, sh_cache)
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
@@ -213,8 +215,10 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
     return cols * each + n_directions * 3 * 8 / max(n_vertices, 1)
 
 
-def sh_orders_needed(specs) -> set[int]:
-    """SH orders ``L`` that fitting ``specs`` uses (modes, PCA bases, interpolation fill)."""
+def sh_fits_needed(specs) -> set:
+    """The SH fits that fitting ``specs`` uses, by their keys in :func:`fit_mode`'s cache:
+    order ``L`` for the ridge fit of an SH mode or the interpolation fill, ``('smooth', L)``
+    for a PCA base's."""
     out = set()
     for spec in parse_modes(specs):
         spec = base_spec(spec)
@@ -222,18 +226,28 @@ def sh_orders_needed(specs) -> set[int]:
         if m.group(2) or m.group(6):      # (shc: its first channel's; the data set the others)
             out.add(sh.sh_order(int(m.group(2) or m.group(6))))
         elif m.group(3):
-            out.add(_pca_order(m))
+            out.add(("smooth", _pca_order(m)))
         elif spec == "interp":
             out.add(interp.DEFAULT_FILL_ORDER)
     return out
 
 
-def _sh(bake, L: int, cache: dict):
-    """The order-``L`` SH fit of ``bake``; a miss also fits the orders in ``cache['wanted']``."""
-    if L not in cache:
-        wanted = {L} | {w for w in cache.get("wanted", ()) if w not in cache}
-        cache.update(fit.fit_sh_orders(bake.values, bake.mask, bake.directions, wanted))
-    return cache[L]
+def sh_orders_needed(specs) -> set[int]:
+    """SH orders ``L`` that fitting ``specs`` uses (modes, PCA bases, interpolation fill)."""
+    return {key[1] if isinstance(key, tuple) else key for key in sh_fits_needed(specs)}
+
+
+def _sh(bake, L: int, cache: dict, smooth: bool = False):
+    """The order-``L`` SH fit of ``bake`` (a PCA base's with ``smooth``); a miss also fits
+    the other orders of its kind in ``cache['wanted']`` (keys of :func:`sh_fits_needed`)."""
+    key = ("smooth", L) if smooth else L
+    if key not in cache:
+        orders = {L} | {(w[1] if smooth else w) for w in cache.get("wanted", ())
+                        if isinstance(w, tuple) == smooth and w not in cache}
+        penalty = {"ridge": pca.BASE_RIDGE, "smooth": True} if smooth else {}
+        fits = fit.fit_sh_orders(bake.values, bake.mask, bake.directions, orders, **penalty)
+        cache.update({(("smooth", k) if smooth else k): model for k, model in fits.items()})
+    return cache[key]
 
 
 def _held(bake) -> tuple:
@@ -361,7 +375,7 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
     """
     specs = parse_modes(specs)
     cache = {} if cache is None else cache
-    cache["wanted"] = sh_orders_needed(specs)
+    cache["wanted"] = sh_fits_needed(specs)
     out = []
     for i, spec in enumerate(specs):
         started = time.perf_counter()
@@ -390,14 +404,14 @@ def _release(cache: dict, later: list[str]) -> None:
         del cache["residuals"][base]
     if any(s in ("auto", "sh:auto") or base_spec(s).startswith("shc") for s in later):
         return
-    needed = sh_orders_needed(later)
-    pca_bases = {_pca_order(m) for m in (_SPEC.match(base_spec(s)) for s in later)
-                 if m.group(3)}
+    needed = sh_fits_needed(later)
+    pca_bases = {key[1] for key in needed if isinstance(key, tuple)}
     for key in [k for k in cache if isinstance(k, tuple) and k[0] == "pca"
                 and k[1] not in pca_bases]:
         del cache[key]
-    for L in [k for k in cache if isinstance(k, int) and k not in needed]:
-        del cache[L]
+    for key in [k for k in cache if (isinstance(k, int) or isinstance(k, tuple) and
+                                     k[0] == "smooth") and k not in needed]:
+        del cache[key]
     cache["wanted"] = set(cache.get("wanted", ())) & needed
 
 
@@ -708,7 +722,7 @@ def fit_auto(bake, tolerance_db: float, cache: dict | None = None):
         new = [s for s in candidates_within(budget, n_directions, n_vertices, channels,
                                             energies, every_order=True) if s not in tried]
         # every SH order this round needs in one fit, not one fit per candidate
-        cache.setdefault("wanted", set()).update(sh_orders_needed(new))
+        cache.setdefault("wanted", set()).update(sh_fits_needed(new))
         for spec in new:
             model = fit_mode(spec, bake, tolerance_db, cache)
             tried[spec] = (model, measure(model, bake))

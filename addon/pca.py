@@ -23,6 +23,15 @@ from . import fit, sh
 from .models import Model, check_dirs
 
 DEFAULT_SH_ORDER = 19
+#: ``lam`` of the smoothness penalty of the SH fit a clustered PCA works on (``fit.fit_sh``
+#: with ``smooth=True``), and of its EM rounds' completion. Its extension past a vertex's
+#: faced directions goes on smoothly instead of falling to zero, an edge that the clusters
+#: and components otherwise spend themselves on. On the Neghip bake, against the ridge 1e-3
+#: of the SH modes (float32 / 8-bit held-out dB): pca96x28sh900 34.10 / 33.76 -> 34.73 /
+#: 34.51, pca256x26sh1600 38.49 / 37.94 -> 39.18 / 38.90; at pca96x28sh900 3e-6 gave 34.49,
+#: 3e-5 34.72 (FIGURES.md, 2026-12-20). With alpha 1 in every faced direction
+#: (tests/test_pca.py's hard cases) pca3x2sh100 went from 23.4 to 36.0 dB.
+BASE_RIDGE = 1e-5
 KMEANS_ITERATIONS = 50
 #: k-means runs on the projection of the centred vectors onto this many global principal
 #: components (exact distances when the vectors span no more dimensions).
@@ -320,7 +329,7 @@ def reconstruction_errors(x: np.ndarray, means: np.ndarray, bases: np.ndarray) -
 
 
 def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
-            L: int = DEFAULT_SH_ORDER, ridge: float = fit.DEFAULT_RIDGE, seed: int = 0,
+            L: int = DEFAULT_SH_ORDER, ridge: float = BASE_RIDGE, seed: int = 0,
             sh_model=None, refinements: int = REFINEMENTS, shared: dict | None = None,
             complete=None, em_rounds: int = 0, relaxation: float = EM_RELAXATION) -> PCAModel:
     """Clustered PCA of baked radiance with budget ``pca(n_components, n_clusters)``.
@@ -334,7 +343,7 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     values, mask, dirs : as :func:`fit.fit_sh`
     n_components : int, ``M`` weights per vertex
     n_clusters : int, ``Q`` clusters (at most 65535)
-    L, ridge : the high-order SH fit the PCA works on
+    L, ridge : the high-order SH fit the PCA works on (with the smoothness penalty)
     seed : int, k-means++ seed
     sh_model : optional SHModel already fitted to these values (then ``L``, ``ridge``,
         ``values``, ``mask`` and ``dirs`` are not used)
@@ -354,7 +363,7 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     if not 1 <= n_clusters <= np.iinfo(np.uint16).max:
         raise ValueError(f"clusters must be in 1..65535, got {n_clusters}")
     if sh_model is None:
-        sh_model = fit.fit_sh(values, mask, dirs, L, ridge=ridge)
+        sh_model = fit.fit_sh(values, mask, dirs, L, ridge=ridge, smooth=True)
     shared = _shared_for(sh_model, {} if shared is None else shared, seed)
     x = shared["x"]
     v, c, k = sh_model.coeffs.shape

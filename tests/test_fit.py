@@ -317,6 +317,25 @@ def test_vertex_errors_and_the_median_vertex_loss():
     with pytest.raises(ValueError):
         metrics.vertex_mse(pred, truth, mask[:4])
 
+
+def test_the_smooth_penalty_carries_the_values_past_the_faced_half():
+    assert np.array_equal(fit.penalty_weights(2), np.ones(9))
+    assert np.array_equal(fit.penalty_weights(2, smooth=True), [1, 3, 3, 3, 7, 7, 7, 7, 7])
+    values = np.ones((3, len(DIRS), 4), np.float32)
+    mask = np.tile(UPPER, (3, 1))
+    ridge, smooth = (fit.fit_sh(values, mask, DIRS, 9, ridge=lam, smooth=smoothly)
+                     for lam, smoothly in ((fit.DEFAULT_RIDGE, False), (1e-5, True)))
+    edge = (DIRS[:, 2] < 0) & (DIRS[:, 2] > -0.3)
+    # the ridge falls towards zero past the baked half and rings inside it; the smooth fit
+    # goes on from the edge (and on to 0.59 at the far pole)
+    assert ridge.evaluate_set(DIRS[edge]).min() < 0.5
+    assert smooth.evaluate_set(DIRS[edge]).min() > 0.9
+    assert np.abs(smooth.evaluate_set(DIRS[UPPER]) - 1.0).max() < 2e-3 < \
+        np.abs(ridge.evaluate_set(DIRS[UPPER]) - 1.0).max()
+    # and its completion agrees: baked values where baked, the estimate's elsewhere
+    complete = fit.completion(mask, DIRS, 9, 1e-5, smooth=True)
+    np.testing.assert_allclose(complete(smooth.coeffs, smooth.coeffs), smooth.coeffs, atol=1e-5)
+
 def test_orders_fitted_together_match_each_fitted_alone():
     values = lobes(12)
     mask = np.stack([UPPER if v % 3 else ~UPPER for v in range(12)])

@@ -202,9 +202,10 @@ def test_fit_all_releases_each_base_once_no_later_mode_needs_it():
         return held, rows
 
     held, rows = held_after_each(["pca4x4sh16", "sh9", "pca4x4sh25", "sh25"])
-    # SH orders 3, 2 and 4 are fitted together; the PCA preparation of order 4 goes with
-    # its last PCA, its SH fit with the last mode of that order
-    assert held == [["2", "4"], ["4"], ["4"], []]
+    # the PCA bases of orders 3 and 4 are fitted together (smooth), as are the SH modes'
+    # orders 2 and 4 (ridge); each goes with the last mode that needs it, the PCA
+    # preparation of order 4 with its last PCA
+    assert held == [["('smooth', 4)"], ["('smooth', 4)", "4"], ["4"], []]
     alone = modes.fit_all(["pca4x4sh25"], bake)[0][1]
     assert rows[2]["psnr"] == alone["psnr"]
     # an SH-per-channel mode later takes its orders from the data: nothing is released

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pvrt.addon import directions, fit, metrics, models, modes, pca, sh
+from pvrt.addon import bake_cache, directions, fit, metrics, models, modes, pca, sh
 
 DIRS = directions.fibonacci_sphere(900)
 HELD = directions.heldout_directions(300)
@@ -563,3 +563,114 @@ def test_evaluate_set_is_the_per_vertex_path_at_one_shared_direction():
     model = pca.fit_pca(values, np.ones(values.shape[:2], bool), DIRS, 5, 3, L=6)
     per_vertex = np.stack([model.evaluate(np.tile(d, (120, 1))) for d in HELD[:5]], axis=1)
     np.testing.assert_allclose(model.evaluate_set(HELD[:5]), per_vertex, rtol=1e-5, atol=1e-6)
+
+
+# --- hard cases, through the path a bake takes (modes.fit_all: smooth base, EM, storage) ---
+
+HARD_SPEC = "pca4x2sh100"
+HARD_TRAIN = directions.fibonacci_sphere(900)
+HARD_HELD = directions.heldout_directions(60)
+
+
+def _hard_bake(alpha_one=False, spot=0.0, few=False, zero=False, dtype=np.float32):
+    """80 vertices of :func:`low_rank_sharp`-like lobes (wider, about 18 degrees), each
+    facing half the sphere: optionally alpha 1 everywhere, ``spot`` added to vertex 7's
+    most frontal baked direction, vertex 0 baked in 3 directions only, or all zero."""
+    rng = np.random.default_rng(3)
+    normals = rng.normal(size=(80, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    centres = rng.normal(size=(2, 3, 4, 3))
+    centres /= np.linalg.norm(centres, axis=-1, keepdims=True)
+    colour = rng.random((2, 3, 4))
+    colour[..., 3] = 0.2
+    mix, group = rng.random((80, 3)), np.arange(80) % 2
+
+    def part(dirs, baked):
+        patterns = np.exp(20.0 * (np.einsum("gpjx,dx->gpdj", centres, dirs) - 1)).sum(-1)
+        values = np.einsum("vp,vpd,vpc->vdc", mix, patterns[group], colour[group])
+        values[..., 3] = 1.0 if alpha_one else values[..., 3]
+        values *= 0.0 if zero else 1.0
+        mask = directions.faced_mask(normals, dirs)
+        if few:
+            mask[0] = False
+            mask[0, np.argsort(-(dirs @ normals[0]))[:3]] = baked
+        if spot and baked:
+            values[7, np.argmax(dirs @ normals[7]), :3] += spot
+        return mask, values.astype(dtype)[mask]
+
+    bake = bake_cache.BakeResult(HARD_TRAIN, *part(HARD_TRAIN, True), 4, 0, "ray",
+                                 bake_cache.HeldOut(HARD_HELD, *part(HARD_HELD, False), 16))
+    return bake, normals
+
+
+def _hard_fit(bake):
+    (model, row), = modes.fit_all([HARD_SPEC], bake)
+    return model, row
+
+
+def _psnr_of(model, bake, exclude=()):
+    h = bake.heldout
+    mask = h.mask.copy()
+    mask[list(exclude)] = False
+    return metrics.psnr(model.evaluate_set(h.directions), h.values, mask)
+
+
+def test_clustered_pca_of_all_zero_radiance_is_zero_in_every_storage():
+    bake, _ = _hard_bake(zero=True)
+    model, row = _hard_fit(bake)
+    assert row["psnr"] == np.inf and row["psnr_stored"] == np.inf
+    for bits in (16, 8, models.CODED_BITS):
+        q = model.quantized(bits)
+        assert np.isfinite(q.bytes_per_vertex())
+        assert np.all(q.evaluate_set(HARD_HELD) == 0.0)
+
+
+def test_clustered_pca_keeps_alpha_one_where_faced_without_costing_the_colours():
+    plain, _ = _hard_bake()
+    opaque, _ = _hard_bake(alpha_one=True)
+    model, row = _hard_fit(opaque)
+    h = opaque.heldout
+    alpha = model.quantized(row["stored_bits"]).evaluate_set(h.directions)[..., 3][h.mask]
+    # with the ridge base, its edge at each vertex's faced half took the components:
+    # alpha 0.54-1.25 and 10 dB less in colour (2026-12-20)
+    assert np.abs(alpha - 1.0).max() < 0.06
+    assert row["psnr"] > _hard_fit(plain)[1]["psnr"] - 3.0
+
+
+def test_one_bright_spot_costs_the_other_vertices_little():
+    plain, _ = _hard_bake()
+    spotted, _ = _hard_bake(spot=1.0)        # the top of premultiplied radiance, in one sample
+    before, after = (_psnr_of(_hard_fit(b)[0], b, exclude=[7]) for b in (plain, spotted))
+    assert after > before - 1.0
+    model, _ = _hard_fit(spotted)
+    assert np.isfinite(model.evaluate_set(HARD_TRAIN)[7]).all()
+
+
+def test_few_baked_directions_and_the_edge_of_the_faced_region_stay_bounded():
+    plain, _ = _hard_bake()
+    sparse_vertex, normals = _hard_bake(few=True)
+    model, row = _hard_fit(sparse_vertex)
+    top = float(sparse_vertex.values.max())
+    # vertex 0 has 3 baked directions: bounded everywhere it faces
+    faced = directions.faced_mask(normals, HARD_TRAIN)
+    got = model.evaluate_set(HARD_TRAIN)
+    assert np.isfinite(got).all()
+    assert np.abs(got[0][faced[0]]).max() < 2.0 * top
+    # just past every vertex's faced directions (never baked): no blow-up
+    dots = normals @ HARD_TRAIN.T
+    lowest = np.where(faced, dots, np.inf).min(axis=1, keepdims=True)
+    edge = ~faced & (dots > lowest - 0.15)
+    assert edge.sum() > 80 and np.abs(got[edge]).max() < 2.0 * top
+    # and the other vertices are fitted as well as without it
+    assert _psnr_of(model, sparse_vertex, exclude=[0]) > \
+        _psnr_of(_hard_fit(plain)[0], plain, exclude=[0]) - 0.5
+
+
+def test_hard_cases_lose_little_at_the_budgets_bit_depth_and_in_float32():
+    for kwargs in ({}, {"alpha_one": True}, {"spot": 1.0}, {"few": True}):
+        bake, _ = _hard_bake(**kwargs)
+        _, row = _hard_fit(bake)
+        assert row[f"psnr_{models.CODED_BITS}bit"] > row["psnr_16bit"] - 0.5, kwargs
+    _, single = _hard_fit(_hard_bake(dtype=np.float32)[0])
+    _, double = _hard_fit(_hard_bake(dtype=np.float64)[0])
+    assert single["psnr"] == pytest.approx(double["psnr"], abs=0.01)
