@@ -329,7 +329,8 @@ def _errors(model: models.Model, held: tuple, truth: np.ndarray, bake) -> tuple:
 #: their per-vertex bytes (SH 400: 3,201 -> 1,601 B; the median vertex 0.007-0.024 dB), the
 #: sparse and interpolated modes 0.07-0.1 dB. The median matters where a few vertices have
 #: large errors of their own: one bright spot sets the 8-bit steps of every vertex and hides,
-#: in the pooled error, the 3.8 dB the others lose (tests/test_modes.py).
+#: in the pooled error, what the others lose (tests/test_modes.py: 0.32 dB at the median
+#: vertex, 0.009 dB pooled).
 MAX_8BIT_LOSS_DB = 0.05
 
 
