@@ -139,15 +139,10 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
     # Cavity voxels are raised above iso and speck voxels lowered, so that marching cubes sees
     # only the reachable boundary while edges that cross it keep their true interpolation.
     work = np.where(mask & (data < iso), hi, np.where(~mask & (data >= iso), lo, data))
-    if refine > 1.0:
-        verts, faces, grad_normals = _march_resampled(work, iso, volume.spacing, refine)
-    else:
-        verts, faces, grad_normals = _march(work, iso, volume.spacing)
-    stats = {"vertices_full": int(len(verts)), "specks_removed": specks,
+    (verts, faces, grad_normals), full = _march_within(work, iso, volume.spacing, refine,
+                                                       max_vertices)
+    stats = {"vertices_full": full, "specks_removed": specks,
              "cavity_voxels_filled": cavity_voxels}
-    if max_vertices is not None and len(verts) > max_vertices:
-        verts, faces, grad_normals = _decimate(work, iso, volume.spacing, max_vertices,
-                                               refine * np.sqrt(max_vertices / len(verts)))
     world = volume.world_matrix()
     index = verts / volume.spacing
     wverts = index @ world[:3, :3].T + world[:3, 3]
@@ -168,6 +163,29 @@ def extract_visible(volume: Volume, tf, iso: float | None = None, **kwargs) -> S
     value), keeping small components that reach half of ``tf``'s peak opacity."""
     level = tf.lowest_visible_value() if iso is None else float(iso)
     return extract_isosurface(volume, level, keep_level=tf.opaque_value(), **kwargs)
+
+
+def _march_within(work, iso, spacing, refine, max_vertices):
+    """(mesh, vertices before decimation) of marching cubes on ``work`` ``refine`` times finer,
+    decimated to ``max_vertices``. A refined mesh that the budget would cut back is never
+    marched in full: its count is estimated from the volume's own grid (about ``refine**2``
+    times as many vertices), and the decimation starts from there."""
+    if refine == 1.0 or max_vertices is None:
+        mesh = _march(work, iso, spacing) if refine == 1.0 else \
+            _march_resampled(work, iso, spacing, refine)
+        full = len(mesh[0])
+    else:
+        coarse = len(_march(work, iso, spacing)[0])
+        full = coarse * refine ** 2
+        if full <= max_vertices:
+            mesh = _march_resampled(work, iso, spacing, refine)
+            full = len(mesh[0])
+        else:
+            mesh, refine = None, min(refine, np.sqrt(max_vertices / max(coarse, 1)))
+    if mesh is None or max_vertices is not None and len(mesh[0]) > max_vertices:
+        factor = refine if mesh is None else refine * np.sqrt(max_vertices / len(mesh[0]))
+        mesh = _decimate(work, iso, spacing, max_vertices, factor)
+    return mesh, int(round(full))
 
 
 def _march_resampled(work, iso, spacing, factor):

@@ -106,6 +106,24 @@ def test_refine_follows_the_trilinear_field_with_more_vertices():
     budget = isosurface.extract_isosurface(vol, 50.0, refine=2.0,
                                            max_vertices=coarse.stats["vertices"])
     assert budget.stats["vertices"] <= coarse.stats["vertices"]
+
+
+def test_a_vertex_budget_never_marches_the_refined_grid_it_would_cut_back(monkeypatch):
+    vol = _sphere(n=24)
+    coarse = isosurface.extract_isosurface(vol, 50.0).stats["vertices"]
+    fine = isosurface.extract_isosurface(vol, 50.0, refine=3.0).stats["vertices"]
+    factors = []
+    resample = isosurface._march_resampled
+    monkeypatch.setattr(isosurface, "_march_resampled", lambda work, iso, spacing, factor:
+                        factors.append(factor) or resample(work, iso, spacing, factor))
+    budget = 2 * coarse
+    cut = isosurface.extract_isosurface(vol, 50.0, refine=3.0, max_vertices=budget)
+    assert factors and max(factors) < 2.0               # never the refined grid (3.0)
+    assert 0.7 * budget < cut.stats["vertices"] <= budget
+    assert cut.stats["vertices_full"] == pytest.approx(fine, rel=0.2)
+    factors.clear()                                      # a budget it fits: marched as asked
+    kept = isosurface.extract_isosurface(vol, 50.0, refine=3.0, max_vertices=2 * fine)
+    assert factors == [3.0] and kept.stats["vertices"] == kept.stats["vertices_full"] == fine
     with pytest.raises(isosurface.SurfaceError, match="refine"):
         isosurface.extract_isosurface(vol, 50.0, refine=0.5)
 
