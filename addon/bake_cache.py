@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from . import element_colours
+from .paths import cache_dir_for
 
 FORMAT = 1
 INDEX = "index.json"
@@ -79,8 +80,7 @@ def file_hash(path) -> str:
 
 def default_cache_dir(blend_path) -> Path:
     """``<folder>/<blend stem>_pvrt/bake`` for a saved .blend file."""
-    p = Path(blend_path)
-    return p.parent / f"{p.stem}_pvrt" / "bake"
+    return cache_dir_for(blend_path) / "bake"
 
 
 # ----------------------------------------------------------------------------- layout

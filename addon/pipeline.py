@@ -9,6 +9,7 @@ from pathlib import Path
 import bpy
 
 from . import isosurface, scene, transfer, volume as volume_mod
+from .paths import cache_dir_for
 from .worker import bake_progress
 
 PHANTOM_PREFIX = "phantom"
@@ -19,12 +20,6 @@ def save_blend(path: str | Path):
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()), relative_remap=True)
-
-
-def cache_dir_for(blend_path: str | Path) -> Path:
-    """The folder next to a .blend that holds its volume, bake and fit data."""
-    blend_path = Path(blend_path)
-    return blend_path.with_name(blend_path.stem + "_pvrt")
 
 
 def load_volume(source: str, **raw_options) -> volume_mod.Volume:

@@ -9,6 +9,7 @@ import bpy
 import numpy as np
 
 from . import compat
+from .paths import cache_dir_for
 from .isosurface import Surface
 from .transfer import TransferFunction
 from .volume import Volume
@@ -152,7 +153,7 @@ def surface_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
 def remove_unused_grids(blend_path) -> list[Path]:
     """Delete the .vdb files in ``<blend stem>_pvrt/`` that no volume of the open file uses
     (the grids of volumes a later import replaced), as Blender drops unused data on saving."""
-    folder = Path(blend_path).with_name(Path(blend_path).stem + "_pvrt")
+    folder = cache_dir_for(blend_path)
     used = {Path(bpy.path.abspath(v.filepath)).resolve() for v in bpy.data.volumes if v.filepath}
     removed = [p for p in folder.glob("*.vdb") if p.resolve() not in used]
     for p in removed:
@@ -175,7 +176,7 @@ def adopt_temporary_vdbs(blend_path) -> list[Path]:
         if not data.get("pvrt_temporary"):
             continue
         src = Path(bpy.path.abspath(data.filepath))
-        dst = blend_path.with_name(blend_path.stem + "_pvrt") / src.name
+        dst = cache_dir_for(blend_path) / src.name
         if src.exists():
             dst.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(src, dst)
