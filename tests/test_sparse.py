@@ -108,12 +108,19 @@ def test_unbaked_entries_are_never_kept_or_read_and_few_baked_directions_work():
     vertex = np.repeat(np.arange(20), model.counts)
     assert mask[vertex, model.dir_index].all()
     assert set(model.dir_index[model.indptr[0]:model.indptr[1]]) <= {10, 11, 12}
+    top = float(np.nanmax(values))
     for d in (DIRS[10], rng.normal(size=(20, 3))):
         d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-        assert np.isfinite(model.evaluate(d)).all()
-    # at a baked, kept direction the residual sample makes the model exact
-    v, i = vertex[0], model.dir_index[0]
-    np.testing.assert_allclose(model.evaluate(DIRS[i])[v], values[v, i], atol=1e-4)
+        got = model.evaluate(d)
+        assert np.isfinite(got).all() and np.abs(got).max() < 2.0 * top
+    # every vertex at the unbaked directions next to its baked ones: bounded, no ringing up
+    edge = ~mask & (normals @ DIRS.T > -0.2)
+    got = model.evaluate_set(DIRS)
+    assert edge.sum() > 20 and np.abs(got[edge]).max() < 2.0 * top
+    # at a baked, kept direction of the three-direction vertex its sample makes it exact
+    assert model.counts[0] > 0
+    i = model.dir_index[model.indptr[0]]
+    np.testing.assert_allclose(model.evaluate(DIRS[i])[0], values[0, i], atol=1e-4)
 
 
 def test_per_vertex_one_direction_and_recolourer_agree():
