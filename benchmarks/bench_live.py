@@ -4,7 +4,8 @@ Prints one JSON line (last line of stdout). Each recolour = directions for the v
 ones included) + model evaluation + ``foreach_set`` into ``pvrt_color`` + ``mesh.update()``.
 Models are random but shaped like fitted ones (speed does not depend on the values):
 SH 49 / 400 / 1,600 coefficients, clustered PCA ``pca49x16`` over 400 SH coefficients (the
-``modes.py`` default) and ``pca256x14sh1600`` (a 1.2 KB budget's choice on Neghip),
+``modes.py`` default), ``pca96x28sh900`` and ``pca256x26sh1600`` (what ``./pvrt fit --bytes
+300,1200`` chooses on Neghip),
 interpolated over 4096 directions (the bake's count). Per-vertex (perspective) recolours go
 through ``live.recolour_eye`` as the preview does: only the vertices that face the camera where
 the model's path saves work on the others (``seen_share``). Also the native
@@ -122,13 +123,13 @@ def bench_recolours(obj, cam, seconds, rng, V):
     sh1600 = SHModel(rng.standard_normal((V, 4, 1600), dtype=np.float32))
     run("sh1600_per_vertex", sh1600, per_vertex=True)
     del sh1600
-    for M, Q, K in ((49, 16, 400), (256, 14, 1600)):     # the modes.py default, a 1.2 KB one
+    # the modes.py default, then the ones `./pvrt fit --bytes 300,1200` chooses on Neghip
+    for M, Q, K in ((49, 16, 400), (96, 28, 900), (256, 26, 1600)):
         pca = PCAModel(rng.standard_normal((V, M), dtype=np.float32), rng.integers(0, Q, V),
                        rng.standard_normal((Q, 4, K), dtype=np.float32),
                        rng.standard_normal((Q, M, 4, K), dtype=np.float32))
         name = f"pca{M}x{Q}" + ("" if K == 400 else f"sh{K}")
-        if K == 400:
-            run(f"{name}_one_direction", pca)
+        run(f"{name}_one_direction", pca)
         run(f"{name}_per_vertex", pca, per_vertex=True)
         del pca
     D = 4096
