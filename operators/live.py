@@ -103,7 +103,8 @@ def _set_mode(self, value):
         obj["pvrt_live_status"] = f"no fitted model for mode {mode}"
         return
     obj.pop(_MODE_PICK, None)
-    _show(obj, names[0][0] if mode == "GPU" else names[-1][0])
+    if obj.get("pvrt_live_model", "") not in {n for n, _ in names}:   # again: keep the order
+        _show(obj, names[0][0] if mode == "GPU" else names[-1][0])
 
 
 def _get_order(self):

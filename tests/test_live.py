@@ -706,6 +706,8 @@ def test_sidebar_mode_and_order_name_the_shown_model_after_a_refit():
     props.mode = "SH"
     props.order = "sh16"
     assert (props.mode, props.order, obj["pvrt_live_model"]) == ("SH", "sh16", "sh16")
+    props.mode = "SH"                                     # the same mode again: same order
+    assert obj["pvrt_live_model"] == "sh16"
     rng = np.random.default_rng(3)
     pca = PCAModel(rng.standard_normal((v, 2)), rng.integers(0, 3, v),
                    rng.standard_normal((3, 4, 16)), rng.standard_normal((3, 2, 4, 16)))
