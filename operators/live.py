@@ -65,26 +65,35 @@ def mode_of(name: str) -> str:
 
 
 _NOT_SHOWN = "NONE"
-_MODE_PICK = "pvrt_preview_mode"    # a mode picked with nothing fitted for it
+#: ``"<mode>\t<shown model>"``: a mode picked with nothing fitted for it, and the model shown
+#: then; the pick counts only while that model is still the one shown.
+_MODE_PICK = "pvrt_preview_mode"
 
 
-def _order_items(self, context):
-    """The mode's fitted models, numbered from 1; item 0 when the shown model is not one."""
-    obj = self.id_data
+def _order_entries(obj) -> list[tuple]:
+    """(identifier, label, description, number) of the shown mode's fitted models, numbered
+    from 1, with item 0 first when the shown model is not one of them."""
     names = _names_for(obj, _get_mode_name(obj))
     items = [(n, label, "", i) for i, (n, label) in enumerate(names, start=1)]
     if live.model_name(obj) not in {n for n, _ in names}:
         items.insert(0, (_NOT_SHOWN, "Choose a model" if names else "Not fitted",
                          "The shown model is not of this mode" if names else
                          "No fitted model for this mode", 0))
-    _item_cache[:] = items
     return items
 
 
+def _order_items(self, context):
+    # only here: Blender reads the strings of the items it was last given, so get and set
+    # (which may run while a menu shows them) must not replace them
+    _item_cache[:] = _order_entries(self.id_data)
+    return _item_cache
+
+
 def _get_mode_name(obj) -> str:
-    """The mode picked for nothing fitted, while it still has nothing; else the shown model's."""
-    picked = obj.get(_MODE_PICK, "")
-    if picked and not _names_for(obj, picked):
+    """The mode picked for nothing fitted, while it still has nothing and the same model is
+    shown; else the shown model's."""
+    picked, _, shown = str(obj.get(_MODE_PICK, "")).partition("\t")
+    if picked and shown == live.model_name(obj) and not _names_for(obj, picked):
         return picked
     return mode_of(live.model_name(obj))
 
@@ -94,31 +103,30 @@ def _get_mode(self):
 
 
 def _set_mode(self, value):
-    """Show the mode's default model (its largest; GPU: its smallest), or note that it has none."""
+    """Show the mode's default model (its largest; GPU: its smallest), or note that it has
+    none; picking the shown model's mode again keeps it."""
     obj = self.id_data
     mode = MODES[value][0]
     names = _names_for(obj, mode)
     if not names:
-        obj[_MODE_PICK] = mode
+        obj[_MODE_PICK] = f"{mode}\t{live.model_name(obj)}"
         obj["pvrt_live_status"] = f"no fitted model for mode {mode}"
         return
     obj.pop(_MODE_PICK, None)
-    if obj.get("pvrt_live_model", "") not in {n for n, _ in names}:   # again: keep the order
-        _show(obj, names[0][0] if mode == "GPU" else names[-1][0])
+    shown = live.model_name(obj)
+    _show(obj, shown if shown in {n for n, _ in names} else
+          names[0][0] if mode == "GPU" else names[-1][0])
 
 
 def _get_order(self):
     obj = self.id_data
     shown = live.model_name(obj)
-    for n, _label, _desc, number in _order_items(self, None):
-        if n == shown:
-            return number
-    return 0
+    return next((number for n, _, _, number in _order_entries(obj) if n == shown), 0)
 
 
 def _set_order(self, value):
     obj = self.id_data
-    for n, _label, _desc, number in _order_items(self, None):
+    for n, _label, _desc, number in _order_entries(obj):
         if number == value and n != _NOT_SHOWN:
             obj.pop(_MODE_PICK, None)
             _show(obj, n)

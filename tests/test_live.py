@@ -676,8 +676,11 @@ def test_sidebar_properties_and_toggle_operator():
     live.attach_model(obj, _sh_model(v, 49))
     bpy.context.view_layer.objects.active = obj
     props = obj.pvrt_preview
-    props.mode = "SH"
-    assert props.order == "sh49" and obj["pvrt_live_model"] == "sh49"
+    assert (props.mode, props.order) == ("SH", "sh9")     # what Start would show first
+    props.mode = "SH"                                     # and picking its mode shows it
+    assert props.order == "sh9" and obj["pvrt_live_model"] == "sh9"
+    props.order = "sh49"
+    assert obj["pvrt_live_model"] == "sh49"
     props.order = "sh9"
     assert obj["pvrt_live_model"] == "sh9"
     props.mode = "GPU"
@@ -720,6 +723,11 @@ def test_sidebar_mode_and_order_name_the_shown_model_after_a_refit():
     props.mode = "INTERP"                                 # nothing fitted: said, not shown
     assert (props.mode, props.order) == ("INTERP", "NONE")
     assert obj["pvrt_live_model"] == "sh49" and "no fitted model" in obj["pvrt_live_status"]
+    live.set_model(obj, "sh16")                           # a refit shows another model:
+    assert (props.mode, props.order) == ("SH", "sh16")    # the pick is over
+    props.mode = "INTERP"
+    assert props.mode == "INTERP"
+    live.set_model(obj, "sh49")
     props.mode = "PCA"
     assert (props.mode, props.order, obj["pvrt_live_model"]) == ("PCA",) + ("pca2x3sh16",) * 2
     props.mode = "SH"                                     # its largest, as before
