@@ -565,6 +565,9 @@ def _frames(path, ds) -> int:
         raise _error(path, f"NumberOfFrames cannot be read ({exc})") from None
 
 
+#: The largest share of a series' slices that may lack ImagePositionPatient and be skipped;
+#: with more, every slice is stacked by InstanceNumber instead.
+MAX_UNPLACED_SHARE = 0.25
 #: Suffixes of files that say they are DICOM: one that cannot be read is named in a warning
 #: (other unreadable files in a series folder, a LICENSE.txt say, are passed over silently).
 DICOM_SUFFIXES = (".dcm", ".dicom", ".ima")
@@ -580,15 +583,20 @@ def _dicom_headers(folder, series=None) -> tuple[list, list]:
     for file in sorted(p for p in folder.iterdir() if p.is_file()):
         try:
             ds = pydicom.dcmread(file, stop_before_pixels=True)
-            if "Rows" not in ds:
-                if _is_image_file(file, ds):
-                    unreadable.append(file.name)    # a slice cut short before its size
-                continue                            # a DICOMDIR, report or plan
-            _geometry_tags(ds)
+            has_size = "Rows" in ds
         except Exception:   # noqa: BLE001 - pydicom parses lazily: any error, any tag
             if file.suffix.lower() in DICOM_SUFFIXES:
                 unreadable.append(file.name)    # named as DICOM: a slice may be missing
             continue  # LICENSE.txt, metadata.csv ...
+        if not has_size:
+            if _is_image_file(file, ds):
+                unreadable.append(file.name)    # a slice cut short before its size
+            continue                            # a DICOMDIR, report or plan
+        try:
+            _geometry_tags(ds)
+        except Exception:   # noqa: BLE001 - a damaged slice, whatever its name
+            unreadable.append(file.name)
+            continue
         groups.setdefault(str(ds.get("SeriesInstanceUID", "?")), []).append((file, ds))
     if not groups:
         if (folder / "DICOMDIR").is_file():
@@ -691,7 +699,8 @@ def _dicom_series(path, headers, warnings) -> _Decoded:
                                "orientation or pixel spacing")
     positions = [ds.get("ImagePositionPatient") for _, ds in headers]
     lacking = [i for i, p in enumerate(positions) if p is None]
-    if lacking and len(headers) - len(lacking) >= 2:
+    if lacking and len(lacking) <= MAX_UNPLACED_SHARE * len(headers) and \
+            len(headers) - len(lacking) >= 2:
         names = ", ".join(headers[i][0].name for i in lacking[:5])
         warnings.append(f"skipped {len(lacking)} slice(s) without ImagePositionPatient "
                         f"({names}{', ...' if len(lacking) > 5 else ''}): the others' "

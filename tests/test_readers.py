@@ -482,14 +482,29 @@ def test_a_slice_without_a_position_is_skipped_and_the_others_place_the_volume(t
     np.testing.assert_array_equal(vol.data[:, :, 3], slices[6.0].T * 2.0 - 1024.0)
     (warning,) = vol.metadata["warnings"]
     assert "skipped 1 slice(s) without ImagePositionPatient (lost.dcm)" in warning
+    # most slices without one: all stacked by InstanceNumber, none thrown away
+    folder = tmp_path / "mostly_lost"
+    folder.mkdir()
+    for n in range(6):
+        place = {"ImagePositionPatient": [0.0, 0.0, 2.0 * n]} if n < 2 else {}
+        _dicom(folder / f"s{n}", _random(rng, (5, 4)), "1.2.3.10", InstanceNumber=n + 1,
+               ImageOrientationPatient=[1, 0, 0, 0, 1, 0], PixelSpacing=[0.5, 0.7], **place)
+    vol = read_volume(folder)
+    assert vol.shape == (4, 5, 6)
+    assert any("stacked by InstanceNumber" in w for w in vol.metadata["warnings"])
 
 
-@pytest.mark.parametrize("damage", ["cut", "spacing", "position"])
+@pytest.mark.parametrize("damage, suffix", [("cut", ".dcm"), ("spacing", ".dcm"),
+                                            ("position", ".dcm"), ("position", "")])
 def test_a_damaged_slice_is_named_in_a_warning_not_a_traceback_nor_silently_lost(
-        tmp_path, rng, damage):
+        tmp_path, rng, damage, suffix):
     folder = tmp_path / "ct"
     _ct_series(rng, folder, [0.0, 2.0, 4.0, 6.0])
     bad = folder / "s0.dcm"                          # the slice at z = 6
+    if not suffix:                                   # clinical exports often have none
+        for file in sorted(folder.iterdir()):
+            file.rename(file.with_suffix(""))
+        bad = folder / "s0"
     data = bad.read_bytes()
     if damage == "cut":                              # cut short before its image size
         data = data[:300]
@@ -501,7 +516,7 @@ def test_a_damaged_slice_is_named_in_a_warning_not_a_traceback_nor_silently_lost
     vol = read_volume(folder)
     assert vol.shape == (4, 5, 3)
     (warning,) = vol.metadata["warnings"]
-    assert "skipped 1 unreadable DICOM file(s) of the folder (s0.dcm)" in warning
+    assert f"skipped 1 unreadable DICOM file(s) of the folder ({bad.name})" in warning
 
 
 def test_multiframe_frames_of_other_planes_are_refused(tmp_path, rng):
