@@ -13,10 +13,10 @@ from the edge of its faced directions instead of falling to zero there (a consta
 the sphere: 0.92 just past its edge, against 0.33 with the ridge, and less ringing inside):
 the base of the clustered PCA (:mod:`.pca`), whose clusters and components then need not
 spend themselves on each vertex's edge. Vertices with the same mask row share one
-matrix ``P = (w B_S^T B_S + lam I)^-1 w B_S^T`` (one K x K inverse per distinct mask; the
-matrix is symmetric positive definite for ``lam > 0``), and the fit of the group is one
-matrix product. The ridge keeps the coefficients bounded where a vertex
-has no data (the back hemisphere of ``directions.faced_mask``).
+matrix ``P = (w B_S^T B_S + lam W)^-1 w B_S^T`` (``W`` the penalty's diagonal weights; one
+K x K solve per distinct mask; the matrix is symmetric positive definite for ``lam > 0``),
+and the fit of the group is one matrix product. The penalty keeps the coefficients bounded
+where a vertex has no data (the back hemisphere of ``directions.faced_mask``).
 """
 
 from __future__ import annotations
@@ -116,10 +116,15 @@ def penalty_weights(L: int, smooth: bool = False) -> np.ndarray:
     return degrees * (degrees + 1.0) + 1.0
 
 
-def ridge_for(n: int, k: int, ridge: float) -> float:
-    """The ridge of a fit of ``k`` coefficients to ``n`` baked directions: raised to
-    ``UNDERDETERMINED_RIDGE`` when ``n < k``."""
-    return max(ridge, UNDERDETERMINED_RIDGE) if n < k else ridge
+def ridge_for(n: int, k: int, ridge: float, smooth: bool = False) -> float:
+    """The penalty's ``lam`` for a fit of ``k`` coefficients to ``n`` baked directions:
+    ``ridge``, raised when ``n < k`` to ``UNDERDETERMINED_RIDGE`` (the ridge) or to as many
+    times ``ridge`` as that is times ``DEFAULT_RIDGE`` (the smoothness penalty, whose weights
+    already grow with the degree: an absolute floor would be a thousand times its ``lam``)."""
+    if n >= k:
+        return ridge
+    return ridge * UNDERDETERMINED_RIDGE / DEFAULT_RIDGE if smooth else \
+        max(ridge, UNDERDETERMINED_RIDGE)
 
 
 def ridge_projector(basis: np.ndarray, row: np.ndarray, ridge: float):
@@ -144,15 +149,15 @@ def ridge_projector(basis: np.ndarray, row: np.ndarray, ridge: float):
     return np.linalg.inv(gram) @ (w * b.T), lam
 
 
-def _fit_warnings(L, k, counts, group_sizes, lams):
+def _fit_warnings(L, k, counts, group_sizes, lams, smooth=False):
     """Messages about groups with fewer baked directions than ``K``, or none at all."""
     out = []
     under = (counts < k) & (counts > 0)
     if under.any():
         out.append(f"SH order L={L} ({k} coefficients) is more than the baked directions "
                    f"support for {int(group_sizes[under].sum())} vertices (as few as "
-                   f"{int(counts[under].min())} directions); regularised with ridge "
-                   f"{lams[under].max():g}")
+                   f"{int(counts[under].min())} directions); regularised with "
+                   f"{'the smoothness penalty' if smooth else 'ridge'} {lams[under].max():g}")
     if (counts == 0).any():
         out.append(f"{int(group_sizes[counts == 0].sum())} vertices have no baked "
                    "direction; their coefficients are zero")
@@ -229,7 +234,7 @@ def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders
     w = 4.0 * np.pi / len(basis)
     for g, gram in _group_grams(basis, rows):
         n = int(rows[g].sum())
-        for lam, group_ks in _ridge_classes(ks, n, ridge):
+        for lam, group_ks in _ridge_classes(ks, n, ridge, smooth):
             _solve_group(values, members[g], rows[g], basis, w * gram, lam * weights,
                          group_ks, out)
             for k in group_ks:
@@ -239,20 +244,20 @@ def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders
         if window == "lanczos":
             out[k] *= lanczos_sigma(L)
         model = SHModel(out[k])
-        model.warnings = _fit_warnings(L, k, rows.sum(axis=1), sizes, lams[k])
+        model.warnings = _fit_warnings(L, k, rows.sum(axis=1), sizes, lams[k], smooth)
         for message in model.warnings:
             log.warning(message)
         models[L] = model
     return models
 
 
-def _ridge_classes(ks, n: int, ridge: float):
+def _ridge_classes(ks, n: int, ridge: float, smooth: bool = False):
     """[(lam, orders' K sharing it)] for a group of ``n`` baked directions (see
     :func:`ridge_projector`: orders with more coefficients than directions get a larger
     ridge, so they cannot share the other orders' factor)."""
     classes: dict[float, list] = {}
     for k in ks:
-        classes.setdefault(ridge_for(n, k, ridge), []).append(k)
+        classes.setdefault(ridge_for(n, k, ridge, smooth), []).append(k)
     return list(classes.items())
 
 
@@ -341,7 +346,7 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
                              ).astype(np.float32)
     group_rows, inverse = mask_groups(mask)
     # A_g of a vertex with no baked direction: its penalty alone
-    unbaked = (max(ridge, UNDERDETERMINED_RIDGE) * weights).astype(np.float32)
+    unbaked = (ridge_for(0, k, ridge, smooth) * weights).astype(np.float32)
 
     normals: dict = {}  # float32 normal matrix of each baked group, built on first use
 
@@ -352,7 +357,7 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
         out = unbaked * r                   # vertices with no baked direction
         if not normals:
             for g, gram in _group_grams(basis, group_rows):
-                lam = ridge_for(group_rows[g].sum(), k, ridge)
+                lam = ridge_for(group_rows[g].sum(), k, ridge, smooth)
                 normals[g] = (w * gram + lam * np.diag(weights)).astype(np.float32)
         groups = inverse[rows]
         for g, members in enumerate(group_members(groups, len(group_rows))):

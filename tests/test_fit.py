@@ -332,9 +332,31 @@ def test_the_smooth_penalty_carries_the_values_past_the_faced_half():
     assert smooth.evaluate_set(DIRS[edge]).min() > 0.9
     assert np.abs(smooth.evaluate_set(DIRS[UPPER]) - 1.0).max() < 2e-3 < \
         np.abs(ridge.evaluate_set(DIRS[UPPER]) - 1.0).max()
-    # and its completion agrees: baked values where baked, the estimate's elsewhere
-    complete = fit.completion(mask, DIRS, 9, 1e-5, smooth=True)
-    np.testing.assert_allclose(complete(smooth.coeffs, smooth.coeffs), smooth.coeffs, atol=1e-5)
+    # its completion is the smooth fit of the baked values where baked and of an estimate's
+    # values elsewhere (all directions baked, so the plain smooth fit gives the reference)
+    estimate = np.random.default_rng(4).normal(0, 0.3, smooth.coeffs.shape).astype(np.float32)
+    completed = fit.completion(mask, DIRS, 9, 1e-5, smooth=True)(smooth.coeffs, estimate)
+    filled = np.where(mask[..., None], values, models.SHModel(estimate).evaluate_set(DIRS))
+    reference = fit.fit_sh(filled.astype(np.float32), np.ones_like(mask), DIRS, 9, ridge=1e-5,
+                           smooth=True)
+    np.testing.assert_allclose(completed, reference.coeffs, atol=1e-4)   # ridge: 4.5e-4 off
+    assert np.abs(completed - estimate).max() > 0.1          # not the estimate back
+
+
+def test_the_smooth_penalty_is_not_a_thousand_times_stronger_just_under_k_directions():
+    pole = np.argsort(-DIRS[:, 2])
+    mask = np.zeros((2, len(DIRS)), bool)
+    mask[0, pole[:104]] = True                   # just over K = 100, and just under
+    mask[1, pole[:98]] = True
+    lobe = np.exp(4 * (DIRS @ np.array([0.3, 0.1, 0.95]) - 1)).astype(np.float32)
+    values = np.tile(lobe[None, :, None], (2, 1, 4))
+    model = fit.fit_sh(values, mask, DIRS, 9, ridge=1e-5, smooth=True)
+    got = model.evaluate_set(DIRS)
+    over, under = (np.sqrt(np.mean((got[v] - values[v])[mask[v]] ** 2)) for v in (0, 1))
+    # an absolute floor of 1e-2 made the fit just under K 100 times worse (0.048 against
+    # 0.0005); the floor in proportion to lam keeps it near the fit just over
+    assert under < 5 * over and under < 0.003
+    assert "regularised with the smoothness penalty 0.0001" in " ".join(model.warnings)
 
 def test_orders_fitted_together_match_each_fitted_alone():
     values = lobes(12)
