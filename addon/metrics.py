@@ -110,12 +110,26 @@ def vertex_mse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> np.ndar
         return np.where(counts > 0, (sq * mask).sum(axis=1) / (3 * counts), np.nan)
 
 
-def median_loss_db(mse: np.ndarray, reference_mse: np.ndarray) -> float:
-    """Median over vertices of ``10 log10(mse / reference_mse)``: what a typical vertex loses
-    (dB of PSNR) against the reference, however large a few vertices' own errors are. Vertices
-    with no error in the reference, or none measured, are left out; 0.0 if that is all."""
+def trimmed_loss_db(mse: np.ndarray, reference_mse: np.ndarray, trim: float = 0.01) -> float:
+    """``10 log10(sum mse / sum reference_mse)`` over the vertices, without the
+    ``ceil(trim * V)`` (never all) whose reference error is largest: what the vertices lose
+    against the reference, pooled like :func:`psnr`, but not hidden by a few vertices whose
+    own errors dominate the pool. Vertices not measured (NaN in either) are left out; 0.0
+    when both sums are 0, ``inf`` when only the reference's is.
+
+    Parameters
+    ----------
+    mse, reference_mse : (V,) float, per-vertex mean squared errors (:func:`vertex_mse`)
+    trim : float in [0, 1)
+    """
     mse, ref = np.asarray(mse, np.float64), np.asarray(reference_mse, np.float64)
-    keep = np.isfinite(mse) & np.isfinite(ref) & (ref > 0)
-    if not keep.any():
-        return 0.0
-    return float(np.median(10.0 * np.log10(np.maximum(mse[keep], 1e-300) / ref[keep])))
+    keep = np.isfinite(mse) & np.isfinite(ref)
+    mse, ref = mse[keep], ref[keep]
+    if ref.size > 1:
+        order = np.argsort(ref, kind="stable")
+        kept = order[:ref.size - min(int(np.ceil(trim * ref.size)), ref.size - 1)]
+        mse, ref = mse[kept], ref[kept]
+    total, reference = float(mse.sum()), float(ref.sum())
+    if reference == 0.0:
+        return 0.0 if total == 0.0 else float("inf")
+    return 10.0 * np.log10(total / reference)

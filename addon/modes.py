@@ -95,7 +95,8 @@ def parse_modes(text) -> list[str]:
 def fit_mode(spec: str, bake, tolerance_db: float = 30.0, sh_cache: dict | None = None):
     """Fit one mode from a ``bake_cache.BakeResult``.
 
-    ``sh_cache`` (kept by :func:`fit_all` across modes) holds the SH fits by order ``L``,
+    ``sh_cache`` (kept by :func:`fit_all` across modes) holds the SH fits by order ``L``
+    (a PCA base's by ``('smooth', L)``),
     the PCA preparations by base order (``('pca', L)``), under ``'wanted'`` every order
     to fit along with the first one missing, under ``'models'`` every mode fitted (the base
     of a sparse mode is fitted once) and under ``'residuals'`` a sparse base's residual.
@@ -284,7 +285,7 @@ def measure(model, bake) -> dict:
             distributions[bits] = bytes_distribution(q)
         row[f"psnr_{bits}bit"], vertex_errors[bits] = _errors(q, held, truth, bake)
         del q  # before the next copy: an interpolated model's is gigabytes
-    row["vertex_loss_8bit_db"] = metrics.median_loss_db(vertex_errors[8], vertex_errors[16])
+    row["trimmed_loss_8bit_db"] = metrics.trimmed_loss_db(vertex_errors[8], vertex_errors[16])
     del vertex_errors
     bits = stored_bits(row)
     row.update(stored_bits=bits, bytes_per_vertex_stored=row[f"bytes_per_vertex_{bits}bit"],
@@ -324,21 +325,23 @@ def _errors(model: models.Model, held: tuple, truth: np.ndarray, bake) -> tuple:
 
 
 #: A mode is stored with 8-bit per-vertex numbers when that costs at most this much held-out
-#: PSNR against 16 bits, both over all vertices and for the median vertex, else with 16-bit
-#: ones. On the Neghip bake 8 bits cost SH 49-400 and clustered PCA 0.005-0.03 dB for half
-#: their per-vertex bytes (SH 400: 3,201 -> 1,601 B; the median vertex 0.007-0.024 dB), the
-#: sparse and interpolated modes 0.07-0.1 dB. The median matters where a few vertices have
-#: large errors of their own: one bright spot sets the 8-bit steps of every vertex and hides,
-#: in the pooled error, what the others lose (tests/test_modes.py: 0.32 dB at the median
-#: vertex, 0.009 dB pooled).
+#: PSNR against 16 bits, both over all vertices and without the 1 % of vertices whose own
+#: error is largest (:func:`metrics.trimmed_loss_db`), else with 16-bit ones. On the Neghip
+#: bake 8 bits cost SH 49-400 and clustered PCA over the ridge base 0.005-0.03 dB for half
+#: their per-vertex bytes (SH 400: 3,201 -> 1,601 B), the sparse and interpolated modes
+#: 0.07-0.1 dB. The trimmed loss matters where a few vertices have large errors of their own:
+#: one bright spot sets the 8-bit steps of every vertex and hides, in the pooled error, what
+#: the others lose (tests/test_modes.py). A byte budget instead takes whichever variant of a
+#: candidate (its stored bits, 8, or coded weights) is the most accurate within it, on the
+#: pooled error alone (:func:`fit_within_bytes`).
 MAX_8BIT_LOSS_DB = 0.05
 
 
 def stored_bits(row: dict) -> int:
     """8 or 16: the bits :func:`save` stores a measured mode's per-vertex numbers in."""
     pooled = row["psnr_16bit"] - row["psnr_8bit"]
-    typical = row.get("vertex_loss_8bit_db", 0.0)     # rows measured before it: pooled only
-    return 8 if max(pooled, typical) <= MAX_8BIT_LOSS_DB else 16
+    trimmed = row.get("trimmed_loss_8bit_db", 0.0)     # rows measured before it: pooled only
+    return 8 if max(pooled, trimmed) <= MAX_8BIT_LOSS_DB else 16
 
 
 #: Bins of the histogram of bytes per vertex in a measured row of a variable-size mode.

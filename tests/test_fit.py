@@ -311,9 +311,14 @@ def test_vertex_errors_and_the_median_vertex_loss():
         assert mse[v] == pytest.approx(np.mean((pred[v, mask[v], :3] - truth[v, mask[v], :3])
                                                ** 2))
     assert np.isnan(mse[2])
-    worse = mse * np.array([100.0, 2.0, 2.0, 2.0, 1.0])  # one vertex far worse: not typical
-    assert metrics.median_loss_db(worse, mse) == pytest.approx(10 * np.log10(2.0))
-    assert metrics.median_loss_db(np.zeros(5), np.zeros(5)) == 0.0
+    # without the vertex of the largest reference error (1 % of 4 vertices: one)
+    ref = np.array([4.0, 1.0, np.nan, 1.0, 2.0])
+    worse = np.array([4.0, 2.0, np.nan, 2.0, 4.0])
+    assert metrics.trimmed_loss_db(worse, ref) == pytest.approx(10 * np.log10(2.0))
+    assert metrics.trimmed_loss_db(worse, ref, trim=0.0) == pytest.approx(
+        10 * np.log10(12 / 8))                              # none left out
+    assert metrics.trimmed_loss_db(np.zeros(5), np.zeros(5)) == 0.0
+    assert metrics.trimmed_loss_db(np.ones(3), np.zeros(3)) == np.inf
     with pytest.raises(ValueError):
         metrics.vertex_mse(pred, truth, mask[:4])
 

@@ -93,16 +93,30 @@ def test_a_mode_is_stored_in_8_bits_only_where_they_cost_next_to_nothing(tmp_pat
 def test_one_bright_spot_cannot_hide_what_8_bits_cost_every_other_vertex():
     bake = _synthetic_bake(order=4)
     (_, plain), = modes.fit_all(["sh16"], bake)
-    assert plain["stored_bits"] == 8 and plain["vertex_loss_8bit_db"] < modes.MAX_8BIT_LOSS_DB
+    assert plain["stored_bits"] == 8 and plain["trimmed_loss_8bit_db"] < modes.MAX_8BIT_LOSS_DB
     packed = bake.packed.copy()
     packed[int(bake.mask[:7].sum()), :3] += 200.0     # vertex 7's first baked direction
     spot = bake_cache.BakeResult(bake.directions, bake.mask, packed, 4, 0, "ray", bake.heldout)
     (_, row), = modes.fit_all(["sh16"], spot)
     # the spot's vertex dominates the pooled error, which hides the loss of 8-bit steps as
-    # wide as its coefficients need; the median vertex shows it
+    # wide as its coefficients need; the other vertices' pooled error shows it
     assert row["psnr_16bit"] - row["psnr_8bit"] < modes.MAX_8BIT_LOSS_DB
-    assert row["vertex_loss_8bit_db"] > 5 * modes.MAX_8BIT_LOSS_DB
+    assert row["trimmed_loss_8bit_db"] > 5 * modes.MAX_8BIT_LOSS_DB
     assert row["stored_bits"] == 16 and row["psnr_stored"] == row["psnr_16bit"]
+
+
+def test_dim_vertices_do_not_cost_a_mode_its_8_bits():
+    bake = _synthetic_bake(order=4)
+    packed, dim = bake.packed.copy(), np.arange(120) % 5 < 3        # 60 % of the vertices
+    packed[np.repeat(dim, bake.mask.sum(axis=1))] *= 0.02
+    held = bake.heldout
+    hpacked = held.packed.copy()
+    hpacked[np.repeat(dim, held.mask.sum(axis=1))] *= 0.02
+    faint = bake_cache.BakeResult(bake.directions, bake.mask, packed, 4, 0, "ray",
+                                  bake_cache.HeldOut(held.directions, held.mask, hpacked, 16))
+    (_, row), = modes.fit_all(["sh16"], faint)
+    # 8-bit steps are far coarser than a dim vertex's own error, but far under the pool's
+    assert row["trimmed_loss_8bit_db"] < modes.MAX_8BIT_LOSS_DB and row["stored_bits"] == 8
 
 def test_a_budget_counts_a_mode_in_the_bits_it_is_stored_in():
     bake = _synthetic_bake(n_vertices=200, order=9)      # beyond every order within it
