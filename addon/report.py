@@ -86,15 +86,21 @@ def _save(plt, fig, path: Path, dpi: int) -> None:
 SPEED_ERROR_PANELS = (
     ("bytes_per_vertex", "psnr_vertex", "bytes per vertex", "per-vertex held-out PSNR (dB)"),
     ("recolours_per_s", "psnr_vertex", "recolours per second", "per-vertex held-out PSNR (dB)"),
-    ("recolours_per_s", "psnr_image", "frames per second (recolour, or EEVEE's render)",
-     "image PSNR (dB, pooled over the views)"))
+    # the views are perspective: a mode's perspective rate beside EEVEE's frames a second
+    ("frames_per_s", "psnr_image", "frames per second (perspective recolour, or EEVEE's "
+     "render)", "image PSNR (dB, pooled over the views)"))
 
 
 def speed_error_points(rows) -> list[list[tuple[str, float, float]]]:
     """``(mode, x, y)`` of each panel of :data:`SPEED_ERROR_PANELS`: every row with both
-    figures (EEVEE's rows have an image PSNR only; Cycles is the reference, so no point)."""
-    return [[(r["mode"], r[x_key], r[y_key]) for r in rows
-             if r.get(x_key) and r.get(y_key) is not None and r["mode"] != "cycles"]
+    figures (EEVEE's rows have an image PSNR only; Cycles is the reference, so no point).
+    ``frames_per_s``: a mode's perspective recolour rate, else the row's own rate."""
+    def value(row, key):
+        if key == "frames_per_s":
+            return row.get("recolours_per_s_perspective") or row.get("recolours_per_s")
+        return row.get(key)
+    return [[(r["mode"], value(r, x_key), r[y_key]) for r in rows
+             if value(r, x_key) and r.get(y_key) is not None and r["mode"] != "cycles"]
             for x_key, y_key, _, _ in SPEED_ERROR_PANELS]
 
 

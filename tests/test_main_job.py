@@ -77,7 +77,7 @@ def test_report_gives_eevee_its_seconds_note_and_a_point_beside_the_modes(tmp_pa
     bytes_panel, rate_panel, image_panel = report.speed_error_points(rows)
     assert bytes_panel == [("pca16x32", 79.1, 40.4)]
     assert rate_panel == [("pca16x32", 900.0, 40.4)]
-    assert image_panel == [("eevee tuned", 0.25, 37.3), ("pca16x32", 900.0, 39.7)]
+    assert image_panel == [("eevee tuned", 0.25, 37.3), ("pca16x32", 120.0, 39.7)]
     assert (tmp_path / "speed_error.png").stat().st_size > 0
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
