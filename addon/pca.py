@@ -29,8 +29,8 @@ DEFAULT_SH_ORDER = 19
 #: and components otherwise spend themselves on. On the Neghip bake, against the ridge 1e-3
 #: of the SH modes (float32 / 8-bit held-out dB): pca96x28sh900 34.10 / 33.76 -> 34.73 /
 #: 34.51, pca256x26sh1600 38.49 / 37.94 -> 39.18 / 38.90; at pca96x28sh900 3e-6 gave 34.49,
-#: 3e-5 34.72 (FIGURES.md, 2026-12-20). With alpha 1 in every faced direction
-#: (tests/test_pca.py's hard cases) pca3x2sh100 went from 23.4 to 36.0 dB.
+#: 3e-5 34.72 (FIGURES.md, 2026-12-20). With alpha 1 in every direction, tests/test_pca.py's
+#: hard case, pca4x2sh100 went from 24.8 to 36.4 dB (37.1 and 37.9 without it).
 BASE_RIDGE = 1e-5
 KMEANS_ITERATIONS = 50
 #: k-means runs on the projection of the centred vectors onto this many global principal

@@ -106,6 +106,8 @@ def test_refine_follows_the_trilinear_field_with_more_vertices():
     budget = isosurface.extract_isosurface(vol, 50.0, refine=2.0,
                                            max_vertices=coarse.stats["vertices"])
     assert budget.stats["vertices"] <= coarse.stats["vertices"]
+    with pytest.raises(isosurface.SurfaceError, match="refine"):
+        isosurface.extract_isosurface(vol, 50.0, refine=0.5)
 
 
 def test_a_vertex_budget_never_marches_the_refined_grid_it_would_cut_back(monkeypatch):
@@ -124,8 +126,6 @@ def test_a_vertex_budget_never_marches_the_refined_grid_it_would_cut_back(monkey
     factors.clear()                                      # a budget it fits: marched as asked
     kept = isosurface.extract_isosurface(vol, 50.0, refine=3.0, max_vertices=2 * fine)
     assert factors == [3.0] and kept.stats["vertices"] == kept.stats["vertices_full"] == fine
-    with pytest.raises(isosurface.SurfaceError, match="refine"):
-        isosurface.extract_isosurface(vol, 50.0, refine=0.5)
 
 
 def test_a_refine_that_would_exhaust_memory_is_refused_before_resampling(monkeypatch):

@@ -632,7 +632,7 @@ def test_clustered_pca_keeps_alpha_one_where_faced_without_costing_the_colours()
     h = opaque.heldout
     alpha = model.quantized(row["stored_bits"]).evaluate_set(h.directions)[..., 3][h.mask]
     # with the ridge base, its edge at each vertex's faced half took the components:
-    # alpha 0.54-1.25 and 10 dB less in colour (2026-12-20)
+    # alpha 0.50-1.18 and 12 dB less in colour (2026-12-20)
     assert np.abs(alpha - 1.0).max() < 0.06
     assert row["psnr"] > _hard_fit(plain)[1]["psnr"] - 3.0
 
