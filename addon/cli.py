@@ -174,6 +174,7 @@ def cmd_import(args) -> dict:
         raise
     return {"output": str(out), "iso": imported.iso, "shape": list(vol.shape),
             "vertices_full": imported.stats["vertices_full"],
+            "vertices_full_estimated": bool(imported.stats["vertices_full_estimated"]),
             "vertices": imported.stats["vertices"], "faces": imported.stats["faces"],
             "specks_removed": imported.stats["specks_removed"],
             "cavity_voxels_filled": imported.stats["cavity_voxels_filled"],

@@ -139,10 +139,10 @@ def extract_isosurface(volume: Volume, iso: float, *, min_component_voxels: int 
     # Cavity voxels are raised above iso and speck voxels lowered, so that marching cubes sees
     # only the reachable boundary while edges that cross it keep their true interpolation.
     work = np.where(mask & (data < iso), hi, np.where(~mask & (data >= iso), lo, data))
-    (verts, faces, grad_normals), full = _march_within(work, iso, volume.spacing, refine,
-                                                       max_vertices)
-    stats = {"vertices_full": full, "specks_removed": specks,
-             "cavity_voxels_filled": cavity_voxels}
+    (verts, faces, grad_normals), full, estimated = _march_within(
+        work, iso, volume.spacing, refine, max_vertices)
+    stats = {"vertices_full": full, "vertices_full_estimated": estimated,
+             "specks_removed": specks, "cavity_voxels_filled": cavity_voxels}
     world = volume.world_matrix()
     index = verts / volume.spacing
     wverts = index @ world[:3, :3].T + world[:3, 3]
@@ -166,10 +166,10 @@ def extract_visible(volume: Volume, tf, iso: float | None = None, **kwargs) -> S
 
 
 def _march_within(work, iso, spacing, refine, max_vertices):
-    """(mesh, vertices before decimation) of marching cubes on ``work`` ``refine`` times finer,
-    decimated to ``max_vertices``. A refined mesh that the budget would cut back is never
-    marched in full: its count is estimated from the volume's own grid (about ``refine**2``
-    times as many vertices), and the decimation starts from there."""
+    """(mesh, vertices before decimation, whether that count is an estimate) of marching cubes
+    on ``work`` ``refine`` times finer, decimated to ``max_vertices``. A refined mesh that the
+    budget would cut back is never marched in full: its count is estimated from the volume's
+    own grid (about ``refine**2`` times as many vertices), and the decimation starts there."""
     if refine == 1.0 or max_vertices is None:
         mesh = _march(work, iso, spacing) if refine == 1.0 else \
             _march_resampled(work, iso, spacing, refine)
@@ -182,10 +182,11 @@ def _march_within(work, iso, spacing, refine, max_vertices):
             full = len(mesh[0])
         else:
             mesh, refine = None, min(refine, np.sqrt(max_vertices / max(coarse, 1)))
+    estimated = mesh is None
     if mesh is None or max_vertices is not None and len(mesh[0]) > max_vertices:
         factor = refine if mesh is None else refine * np.sqrt(max_vertices / len(mesh[0]))
         mesh = _decimate(work, iso, spacing, max_vertices, factor)
-    return mesh, int(round(full))
+    return mesh, int(round(full)), estimated
 
 
 def _march_resampled(work, iso, spacing, factor):

@@ -79,8 +79,9 @@ class PVRT_OT_import_volume(bpy.types.Operator, ImportHelper):
         imported.surface_object.select_set(True)
         context.view_layer.objects.active = imported.surface_object
         stats = imported.stats
+        about = "about " if stats.get("vertices_full_estimated") else ""
         self.report({"INFO"}, f"Isosurface at {imported.iso:g}: {stats['vertices']} vertices "
-                              f"(from {stats['vertices_full']})")
+                              f"(from {about}{stats['vertices_full']})")
         return {"FINISHED"}
 
 

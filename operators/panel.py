@@ -44,8 +44,9 @@ def _draw_facts(layout, context):
     col = layout.column(align=True)
     col.label(text=f"Source: {vol.get('pvrt_source', '?')}")
     col.label(text=f"Preset: {vol.get('pvrt_preset', '?')}, iso {surf.get('pvrt_iso', 0):g}")
+    about = "about " if surf.get("pvrt_vertices_full_estimated") else ""
     col.label(text=f"Vertices: {surf.get('pvrt_vertices', 0):,} "
-                   f"(from {surf.get('pvrt_vertices_full', 0):,})")
+                   f"(from {about}{surf.get('pvrt_vertices_full', 0):,})")
     col.label(text=f"Scale: {vol.get('pvrt_scene_scale', 0):.4g} units/mm")
 
 

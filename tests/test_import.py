@@ -55,6 +55,7 @@ def test_cli_import_writes_a_blend_that_reopens(tmp_path, capsys):
     assert cli.main(["import", "phantom:24", "-o", str(out), "--max-vertices", "800"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["vertices"] <= 800 < summary["vertices_full"]
+    assert summary["vertices_full_estimated"] is False      # refine 1: the count is marched
     bpy.ops.wm.open_mainfile(filepath=str(out))
     vol = scene.find_object("volume")
     assert vol.data.filepath.startswith("//")

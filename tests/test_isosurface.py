@@ -123,9 +123,11 @@ def test_a_vertex_budget_never_marches_the_refined_grid_it_would_cut_back(monkey
     assert factors and max(factors) < 2.0               # never the refined grid (3.0)
     assert 0.7 * budget < cut.stats["vertices"] <= budget
     assert cut.stats["vertices_full"] == pytest.approx(fine, rel=0.2)
+    assert cut.stats["vertices_full_estimated"]
     factors.clear()                                      # a budget it fits: marched as asked
     kept = isosurface.extract_isosurface(vol, 50.0, refine=3.0, max_vertices=2 * fine)
     assert factors == [3.0] and kept.stats["vertices"] == kept.stats["vertices_full"] == fine
+    assert not kept.stats["vertices_full_estimated"]
 
 
 def test_a_refine_that_would_exhaust_memory_is_refused_before_resampling(monkeypatch):
