@@ -96,7 +96,9 @@ def remove_pvrt_objects(scene=None, keep=()) -> list[str]:
 
 
 def bake_dir(blend_path) -> Path:
-    return cache_dir_for(blend_path) / "bake"
+    from . import bake_cache
+
+    return bake_cache.default_cache_dir(blend_path)
 
 
 def fit_dir(blend_path) -> Path:
