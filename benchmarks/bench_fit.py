@@ -2,8 +2,10 @@
 
 - every mode's held-out PSNR over faced directions, bytes per vertex (float32, 16, 8 bit),
   16-bit loss and fit seconds; all modes' total fit time;
-- clustered PCA against SH at the paper's 294 B and 2.4 KB per vertex budgets (16-bit
-  storage, the best of each family that fits the budget);
+- issue 15's per-vertex budgets, 300 B and 1.2 KB: the best of each family's fixed
+  candidates within each (as stored), and the mode ``./pvrt fit --bytes 300,1200`` chooses
+  there from every family (:func:`modes.fit_within_bytes`: its candidates, the storage
+  chosen, bytes, held-out PSNR and fit seconds, and the whole search's seconds);
 - the interpolated mode beside what the direction spacing and bake noise allow it, on
   ``NOISE_VERTICES`` random vertices: those vertices' rays baked again with another seed
   give the bake's noise variance ``sigma^2`` (half the mean squared difference), and baked
@@ -39,7 +41,7 @@ SH_CANDIDATES = ["sh9", "sh16", "sh25", "sh36", "sh49", "sh100", "sh196", "sh289
 SHC_CANDIDATES = ["shc49", "shc100", "shc196", "shc400", "shc900"]
 PCA_CANDIDATES = ["pca16x16", "pca32x16", "pca48x16", "pca64x16", "pca48x32",
                   "pca260x16sh900"]
-BUDGETS = {"294B": 294, "2.4KB": 2400}
+BUDGETS = {"300B": 300, "1.2KB": 1200}
 NOISE_VERTICES = 1500
 CLEAN_SAMPLES = 8
 
@@ -98,6 +100,23 @@ def interp_limit(path: Path, bake, model, n: int = NOISE_VERTICES) -> dict:
     return terms
 
 
+def budget_choices(bake) -> dict:
+    """What ``./pvrt fit --bytes`` chooses at each of ``BUDGETS``, and the search's seconds."""
+    started = time.perf_counter()
+    fitted, chosen = modes.fit_within_bytes(list(BUDGETS.values()), bake)
+    seconds = time.perf_counter() - started
+    rows = {row["spec"]: row for _, row in fitted}
+    out = {"seconds": round(seconds, 1)}
+    for label, pick in zip(BUDGETS, chosen):
+        row = rows.get(pick["spec"], {})
+        out[label] = {**{k: pick[k] for k in ("spec", "stored_bits", "bytes_per_vertex",
+                                              "psnr_vertex")},
+                      "fit_seconds": row.get("fit_seconds"),
+                      "fill_seconds": row.get("fill_seconds"),
+                      "candidates": len(pick["candidates"])}
+    return out
+
+
 def main():
     path, bake_figures, bake = neghip_bake()
     bake.values  # built once, outside the timings
@@ -121,6 +140,14 @@ def main():
     by_spec = {row["spec"]: model for model, row in fitted}
     limit = interp_limit(path, bake, by_spec["interp"])
     limit["psnr_all_vertices"] = interp_row["psnr_16bit"]
+    del fitted, by_spec
+    chosen = budget_choices(bake)
+    for label in BUDGETS:
+        s = budgets[label]["sh"]
+        budgets[label]["chosen"] = chosen[label]
+        budgets[label]["chosen_gain_over_sh_db"] = (
+            chosen[label]["psnr_vertex"] - s["psnr_stored"]
+            if s and chosen[label]["psnr_vertex"] is not None else None)
     out = {
         "benchmark": "fit", "volume": "neghip", "vertices": int(bake.mask.shape[0]),
         "directions": int(bake.mask.shape[1]), "samples": bake.samples,
@@ -132,6 +159,7 @@ def main():
         "default_modes": main_job.DEFAULT_MODES,
         "max_16bit_loss_db": max(r["psnr"] - r["psnr_16bit"] for r in rows),
         "budgets": budgets,
+        "budget_search_seconds": chosen["seconds"],
         "interp": limit,
         "modes": [{k: r[k] for k in ("spec", "coefficients", "bytes_per_vertex",
                                      "bytes_per_vertex_16bit", "bytes_per_vertex_8bit",
