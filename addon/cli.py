@@ -296,7 +296,8 @@ def cmd_estimate(args) -> dict:
         surface, scene.find_object("volume"), n_directions=args.directions,
         samples=args.samples, n_heldout=args.heldout, heldout_samples=args.heldout_samples,
         specs=args.modes, resolution=args.resolution, n_views=args.views,
-        editable_colours=args.editable_colours)
+        editable_colours=args.editable_colours,
+        byte_budgets=_byte_budgets(args.bytes) if args.bytes else None)
     return {"blend": str(path), "estimate": plan}
 
 
@@ -473,6 +474,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("blend")
     _add_sampling_options(p)
     p.add_argument("--modes", default="sh49,sh100,sh196,sh400,pca16x32,pca49x32,interp")
+    p.add_argument("--bytes", help="per-vertex byte budgets instead of --modes, as 'pvrt fit "
+                                   "--bytes' takes them: the fit of every candidate they try")
     p.add_argument("--views", type=_at_least(0), default=0,
                    help="report views to count (./pvrt run renders 8; the sidebar none)")
     p.add_argument("--resolution", type=_at_least(MIN_RESOLUTION), default=512)

@@ -9,7 +9,11 @@ small sizes, then scales what it measured to the whole run:
 - fit: the fit of every mode (measured as the run measures them) of a third of the probe's
   vertices and of all of them, ``a + b * vertices`` through the two; peak memory the same
   way from the two fits' numpy peaks (``tracemalloc``, the dense bake values included),
-  above the process's memory now;
+  above the process's memory now. A clustered PCA is fitted on the probe with its clusters
+  scaled to the probe (:func:`probe_spec`), so that each cluster holds as many vertices as
+  in the run. With byte budgets the modes are every candidate ``./pvrt fit --bytes`` fits
+  for them at the run's size (:func:`.modes.budget_candidates`, the channel energies from
+  the probe's bake), without the re-coding of the best ones' tables after;
 - report: per view one Cycles volume render and one mesh render per mode, each linear in
   pixels (``a + b * pixels`` through the two sizes);
 - disk: the bake cache (16 bytes a ray, the masks) and each mode's stored bytes.
@@ -22,6 +26,7 @@ then vertices, which the memory budget may cut further.
 from __future__ import annotations
 
 import math
+import re
 import shutil
 import sys
 import tempfile
@@ -31,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bake, bake_cache, directions as dirs_mod, modes, render_compare
+from . import bake, bake_cache, directions as dirs_mod, modes, render_compare, shc
 from .scene import surface_arrays
 
 PROBE_VERTICES = 1500
@@ -96,20 +101,42 @@ def _probe_bake(surface, volume, dirs, samples, heldout, heldout_samples, idx, w
                     "setup_s": round(setup, 2)}, seconds_per_work, setup
 
 
-def _probe_fit(result, idx, specs):
-    """Seconds and numpy peak bytes of fitting ``specs`` to the probe vertices ``idx`` (a
-    sorted subset of the baked ones)."""
+_PCA_CLUSTERS = re.compile(r"^pca(\d+)(?:x(\d+))?(.*)$")
+
+
+def probe_spec(spec: str, probe_vertices: int, n_vertices: int) -> str:
+    """``spec`` as a probe of ``probe_vertices`` of the run's ``n_vertices`` fits it: a
+    clustered PCA (or a sparse mode's clustered PCA base) with its clusters scaled by
+    ``probe_vertices / n_vertices``, at least one, so that a cluster holds about as many
+    vertices as in the run and costs about as much a vertex (``pca48x16`` of 16,000
+    vertices is ``pca48x2`` on 1,500); any other spec as it is."""
+    m = _PCA_CLUSTERS.match(spec)
+    if not m:
+        return spec
+    clusters = int(m.group(2) or modes.DEFAULT_CLUSTERS)
+    scaled = max(1, round(clusters * probe_vertices / max(n_vertices, 1)))
+    return f"pca{m.group(1)}x{min(clusters, scaled)}{m.group(3)}"
+
+
+def _probe_subset(result, idx) -> bake_cache.BakeResult:
+    """The bake of the probe vertices ``idx`` (a sorted subset of the baked ones) alone."""
     keep = np.zeros(result.mask.shape[0], bool)
     keep[idx] = True
     rows = np.repeat(keep, np.count_nonzero(result.mask, axis=1))
     held_rows = np.repeat(keep, np.count_nonzero(result.heldout.mask, axis=1))
-    sub = bake_cache.BakeResult(result.directions, result.mask[idx], result.packed[rows],
-                                result.samples, result.seed, result.method,
-                                bake_cache.HeldOut(result.heldout.directions,
-                                                   result.heldout.mask[idx],
-                                                   result.heldout.packed[held_rows],
-                                                   result.heldout.samples),
-                                ramp=result.ramp)
+    return bake_cache.BakeResult(result.directions, result.mask[idx], result.packed[rows],
+                                 result.samples, result.seed, result.method,
+                                 bake_cache.HeldOut(result.heldout.directions,
+                                                    result.heldout.mask[idx],
+                                                    result.heldout.packed[held_rows],
+                                                    result.heldout.samples),
+                                 ramp=result.ramp)
+
+
+def _probe_fit(result, idx, specs):
+    """Seconds and numpy peak bytes of fitting ``specs`` to the probe vertices ``idx`` (a
+    sorted subset of the baked ones)."""
+    sub = _probe_subset(result, idx)
     tracemalloc.start()
     t0 = time.perf_counter()
     fitted = modes.fit_all(specs, sub)
@@ -141,15 +168,19 @@ def _probe_report(surface, volume, render_samples):
 def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout: int,
                  heldout_samples: int | None, specs, resolution: int, n_views: int,
                  render_samples: int = 32, editable_colours: bool = False,
-                 probe_vertices: int = PROBE_VERTICES, seed: int = 0) -> dict:
-    """What ``run_job`` will cost on this machine for the surface and volume in the scene.
+                 probe_vertices: int = PROBE_VERTICES, seed: int = 0,
+                 byte_budgets=None) -> dict:
+    """What ``run_job`` (or ``./pvrt fit --bytes byte_budgets``, given them: then ``specs``
+    is not used) will cost on this machine for the surface and volume in the scene.
 
     Returns a dict: vertices, directions, rays (main, held-out), seconds (bake, fit, report,
     total, each an estimate), bake_parts (the bake's seconds: setup, main, heldout),
-    peak_rss_gb, disk_gb (bake cache, fit), modes (spec and bytes
-    per vertex) and the probe's own figures.
+    peak_rss_gb, disk_gb (bake cache, fit), modes (spec and bytes per vertex; with budgets
+    one row a budget, at most its bytes), budget_candidates (the specs the budgets fit;
+    empty without them) and the probe's own figures.
     """
-    specs = modes.parse_modes(specs)
+    budgets = [float(b) for b in byte_budgets or ()]
+    specs = [] if budgets else modes.parse_modes(specs)
     pos, nrm = surface_arrays(surface)
     n_vertices = len(pos)
     dirs = dirs_mod.fibonacci_sphere(n_directions)
@@ -171,9 +202,19 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     try:
         result, probe, seconds_per_work, setup = _probe_bake(
             surface, volume, dirs, samples, held, hs, idx, work)
+        fitted = specs
+        if budgets:
+            subset = _probe_subset(result, idx)
+            energies, _ = shc.principal_channels(shc.channel_moments(subset.values,
+                                                                     subset.mask))
+            del subset
+            fitted = modes.budget_candidates(budgets, n_directions, n_vertices, channels,
+                                             energies)
         small = idx[::3]
-        fit_small, peak_small = _probe_fit(result, small, specs)
-        fit_s, fit_peak = _probe_fit(result, idx, specs)
+        fit_small, peak_small = _probe_fit(
+            result, small, [probe_spec(s, len(small), n_vertices) for s in fitted])
+        fit_s, fit_peak = _probe_fit(
+            result, idx, [probe_spec(s, len(idx), n_vertices) for s in fitted])
         (va, vb), (ma, mb) = _probe_report(surface, volume, render_samples) if n_views \
             else ((0.0, 0.0), (0.0, 0.0))
     finally:
@@ -185,9 +226,11 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     per_vertex = max((fit_s - fit_small) / (len(idx) - len(small)), fit_s / len(idx) / 4)
     fit_total = max(fit_s - per_vertex * len(idx), 0.0) + per_vertex * n_vertices
     pixels = resolution * resolution
-    report_s = n_views * ((va + vb * pixels) + len(specs) * (ma + mb * pixels))
-    mode_rows = [{"mode": s, "bytes_per_vertex": round(modes.bytes_per_vertex(
-        s, n_directions, n_vertices, channels), 1)} for s in specs]
+    shown = len(budgets) or len(specs)      # a budget's one chosen mode each
+    report_s = n_views * ((va + vb * pixels) + shown * (ma + mb * pixels))
+    mode_rows = [{"mode": f"<= {b:g} B", "bytes_per_vertex": b} for b in budgets] or [
+        {"mode": s, "bytes_per_vertex": round(modes.bytes_per_vertex(
+            s, n_directions, n_vertices, channels), 1)} for s in specs]
     # the fit's numpy peak (the dense bake values included), a + b * vertices like its time
     mem_per_vertex = min(max((fit_peak - peak_small) / (len(idx) - len(small)), 0.0),
                          fit_peak / len(idx))
@@ -203,7 +246,7 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
         "peak_rss_gb": round(max(peak, reached) / 2 ** 30, 2),
         "memory": {"fixed_bytes": float(peak - mem_per_vertex * n_vertices),
                    "per_vertex_bytes": float(mem_per_vertex), "reached_bytes": float(reached)},
-        "report_cost": {"views": n_views, "resolution": resolution, "modes": len(specs),
+        "report_cost": {"views": n_views, "resolution": resolution, "modes": shown,
                         "volume_s": [va, vb], "mesh_s": [ma, mb]},
         "disk_gb": {"bake_cache": round((rays + held_rays) * 16 / 2 ** 30
                                         + n_vertices * (n_directions + (n_heldout or 0))
@@ -211,6 +254,7 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
                     "fit": round(sum(r["bytes_per_vertex"] for r in mode_rows)
                                  * n_vertices / 2 ** 30, 3)},
         "modes": mode_rows,
+        "budget_candidates": fitted if budgets else [],
         "probe": {**probe, "vertices": int(len(idx)), "fit_s": round(fit_s, 2),
                   "fit_s_third": round(fit_small, 2),
                   "fit_peak_mb": round(fit_peak / 2 ** 20, 1),

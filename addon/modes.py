@@ -559,6 +559,17 @@ FILL_MIN_BITS = 0.005
 FILL_ROUNDS = 3
 
 
+def budget_candidates(budgets, n_directions: int, n_vertices: int, channels: int = 4,
+                      energies=None) -> list[str]:
+    """Every spec :func:`fit_within_bytes` fits for ``budgets`` (:func:`candidates_within`
+    of each, once), by base order: so :func:`fit_all` releases each base's SH fit and PCA
+    preparation once its last candidate is fitted."""
+    specs = list(dict.fromkeys(s for b in budgets for s in candidates_within(
+        float(b), n_directions, n_vertices, channels, energies)))
+    specs.sort(key=lambda s: max(sh_orders_needed([s]), default=-1))
+    return specs
+
+
 def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[dict]]:
     """For each per-vertex byte budget, the most accurate mode within it.
 
@@ -587,11 +598,7 @@ def fit_within_bytes(budgets, bake, progress=None) -> tuple[list[tuple], list[di
     budgets = [float(b) for b in budgets]
     cache: dict = {}
     energies, _ = _principal_channels(bake, cache)
-    specs = list(dict.fromkeys(s for b in budgets for s in candidates_within(
-        b, n_directions, n_vertices, channels, energies)))
-    # by base order, so that fit_all releases each base's SH fit and PCA preparation once
-    # its last candidate is fitted
-    specs.sort(key=lambda s: max(sh_orders_needed([s]), default=-1))
+    specs = budget_candidates(budgets, n_directions, n_vertices, channels, energies)
     steps = len(specs) + FILL_CANDIDATES * len(budgets)
     fitted = fit_all(specs, bake, cache=cache, progress=progress and (
         lambda i, n, row: progress(i, steps, row))) if specs else []

@@ -22,8 +22,10 @@ def _fit_args(props, path):
 
 
 def _estimate_args(props, path):
+    budgets = props.byte_budgets.strip()
     return ["estimate", path, "--directions", str(props.directions), "--samples",
-            str(props.samples), "--heldout", str(props.heldout), "--modes", props.modes] + \
+            str(props.samples), "--heldout", str(props.heldout)] + \
+        (["--bytes", budgets] if budgets else ["--modes", props.modes]) + \
         (["--editable-colours"] if props.editable_colours else [])
 
 
@@ -32,8 +34,10 @@ def estimate_status(plan: dict) -> str:
     if not plan:
         return "Estimate: the worker gave no plan"
     sec = plan["seconds"]
+    candidates = len(plan.get("budget_candidates") or ())
+    fits = f" ({candidates} candidates for the byte budgets)" if candidates else ""
     return (f"Estimate: {plan['rays']['total']:,} rays, bake {sec['bake'] / 60:.1f} min, fit "
-            f"{sec['fit'] / 60:.1f} min, peak {plan['peak_rss_gb']:.1f} GB, "
+            f"{sec['fit'] / 60:.1f} min{fits}, peak {plan['peak_rss_gb']:.1f} GB, "
             f"{(plan['disk_gb']['bake_cache'] + plan['disk_gb']['fit']):.2f} GB on disk")
 
 

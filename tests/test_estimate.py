@@ -143,6 +143,44 @@ def test_estimate_prints_the_plan_and_bakes_nothing(tmp_path, capsys):
 
     line = estimate_status(again)
     assert line.startswith("Estimate: ") and f"{again['rays']['total']:,} rays" in line
+    assert again["budget_candidates"] == [] and "candidates" not in line
+    # byte budgets: the fit of every candidate ./pvrt fit --bytes tries, one row a budget
+    # (200 directions support no clustered PCA base: SH and SH per channel; the clustered
+    # PCAs' clusters on a probe: test_probe_fits_each_cluster_of_the_runs_size)
+    assert cli.main(["estimate", str(out), "--directions", "200", "--bytes", "300,1200"]) == 0
+    budgets = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["estimate"]
+    fitted = budgets["budget_candidates"]
+    assert any(s.startswith("shc") for s in fitted)
+    # the same as the run's (SH per channel aside: its orders come from the bake's channels)
+    assert [s for s in fitted if not s.startswith("shc")] == modes.budget_candidates(
+        [300, 1200], 200, plan["vertices"])
+    assert [m["bytes_per_vertex"] for m in budgets["modes"]] == [300, 1200]
+    assert budgets["seconds"]["fit"] > 0
+    assert "candidates for the byte budgets" in estimate_status(budgets)
+
+
+def test_probe_fits_each_cluster_of_the_runs_size():
+    assert estimate.probe_spec("pca48x16", 1500, 16000) == "pca48x2"
+    assert estimate.probe_spec("pca256x26sh1600", 500, 16650) == "pca256x1sh1600"
+    assert estimate.probe_spec("pca8", 8000, 16000) == "pca8x8"           # 16 clusters
+    assert estimate.probe_spec("pca48x16+r400", 4000, 16000) == "pca48x4+r400"
+    assert estimate.probe_spec("pca48x16", 400, 400) == "pca48x16"        # the whole mesh
+    assert estimate.probe_spec("sh400", 1500, 16000) == "sh400"
+    assert estimate.probe_spec("interp", 1500, 16000) == "interp"
+
+
+def test_sidebar_estimate_asks_for_what_its_fit_will_run():
+    from types import SimpleNamespace
+
+    from pvrt.operators.jobs import _estimate_args, _fit_args
+
+    props = SimpleNamespace(directions=500, samples=1, heldout=16, modes="sh49,pca8x4",
+                            byte_budgets=" 300,1200 ", editable_colours=False)
+    for args in (_estimate_args(props, "x.blend"), _fit_args(props, "x.blend")):
+        assert args[args.index("--bytes") + 1] == "300,1200" and "--modes" not in args
+    props.byte_budgets = ""
+    for args in (_estimate_args(props, "x.blend"), _fit_args(props, "x.blend")):
+        assert args[args.index("--modes") + 1] == "sh49,pca8x4" and "--bytes" not in args
 
 
 def test_over_budget_stops_with_the_estimate_when_asked_for(tmp_path, capsys):
