@@ -36,32 +36,30 @@ def _surface(context):
 
 
 def _names_for(obj, mode: str) -> list[tuple[str, str]]:
-    """(model name, label) of the fitted models a mode can show."""
-    names = live.model_names(obj)
+    """(model name, label) of the fitted models a mode can show: those :func:`mode_of` puts
+    in it (GPU: the SH ones, evaluated per pixel), SH orders by their coefficients."""
+    names = [n for n in live.model_names(obj) if mode_of(n) == ("SH" if mode == "GPU" else mode)]
     if mode in ("SH", "GPU"):
-        sh = sorted((n for n in names if n.startswith("sh") and n[2:].isdigit()),
-                    key=lambda n: int(n[2:]))
-        prefix = "gpu" if mode == "GPU" else "sh"
-        return [(prefix + n[2:], f"{n[2:]} coefficients") for n in sh]
+        counts = sorted(int(n[2:]) for n in names)
+        return [(f"{'gpu' if mode == 'GPU' else 'sh'}{k}", f"{k} coefficients") for k in counts]
     if mode == "SHC":
-        shc = sorted((n for n in names if n.startswith("shc") and n[3:].isdigit()),
-                     key=lambda n: int(n[3:]))
-        return [(n, f"{n[3:]} coefficients, first channel") for n in shc]
-    if mode == "PCA":
-        return [(n, n) for n in names if n.startswith("pca") and not modes.split_sparse(n)]
-    if mode == "SPARSE":
-        return [(n, n) for n in names if modes.split_sparse(n)]
-    return [(n, n) for n in names if n == "interp"]
+        return [(f"shc{k}", f"{k} coefficients, first channel")
+                for k in sorted(int(n[3:]) for n in names)]
+    return [(n, n) for n in names]
 
 
-def mode_of(name: str) -> str:
-    """The sidebar mode that shows model ``name`` (``SH`` for an unknown name)."""
+def mode_of(name: str) -> str | None:
+    """The sidebar mode that shows model ``name``: ``SH`` for ``sh<K>``, ``GPU`` for
+    ``gpu<K>``, ``SHC``, ``PCA``, ``SPARSE`` (any ``<base>+r<N>``), ``INTERP``; None for a
+    name of no mode (nothing shown)."""
     if modes.split_sparse(name):
         return "SPARSE"
-    for prefix, mode in (("gpu", "GPU"), ("shc", "SHC"), ("sh", "SH"), ("pca", "PCA")):
-        if name.startswith(prefix):
+    for prefix, mode in (("gpu", "GPU"), ("shc", "SHC"), ("sh", "SH")):
+        if name.startswith(prefix) and name[len(prefix):].isdigit():
             return mode
-    return "INTERP" if name == "interp" else "SH"
+    if name.startswith("pca"):
+        return "PCA"
+    return "INTERP" if name == "interp" else None
 
 
 _NOT_SHOWN = "NONE"
@@ -95,7 +93,7 @@ def _get_mode_name(obj) -> str:
     picked, _, shown = str(obj.get(_MODE_PICK, "")).partition("\t")
     if picked and shown == live.model_name(obj) and not _names_for(obj, picked):
         return picked
-    return mode_of(live.model_name(obj))
+    return mode_of(live.model_name(obj)) or "SH"
 
 
 def _get_mode(self):

@@ -733,6 +733,23 @@ def test_sidebar_mode_and_order_name_the_shown_model_after_a_refit():
     props.mode = "SH"                                     # its largest, as before
     assert (props.mode, props.order, obj["pvrt_live_model"]) == ("SH",) + ("sh49",) * 2
 
+
+def test_each_model_is_listed_under_the_mode_that_shows_it(monkeypatch):
+    from pvrt.operators import live as live_ui
+
+    names = ["sh9", "sh100", "shc49", "pca48x16", "pca8x4sh400", "sh9+r10", "pca8x4+r200",
+             "interp", "auto"]
+    monkeypatch.setattr(live, "model_names", lambda _obj: names)
+    listed = {m: [n for n, _ in live_ui._names_for(None, m)] for m, *_ in live_ui.MODES}
+    assert listed == {"SH": ["sh9", "sh100"], "SHC": ["shc49"],
+                      "PCA": ["pca48x16", "pca8x4sh400"], "INTERP": ["interp"],
+                      "SPARSE": ["sh9+r10", "pca8x4+r200"], "GPU": ["gpu9", "gpu100"]}
+    for n in names:
+        mode = live_ui.mode_of(n)
+        assert [m for m, shown in listed.items() if n in shown] == ([mode] if mode else [])
+    assert live_ui.mode_of("gpu16") == "GPU" and live_ui.mode_of("") is None
+
+
 def _sparse_model(v, seed=12):
     """sh9 plus a few random residual samples per vertex at 200 baked directions."""
     from pvrt.addon import directions as pvrt_directions, sparse
