@@ -290,6 +290,9 @@ def cmd_colours(args) -> dict:
 def cmd_estimate(args) -> dict:
     from . import estimate, scene
 
+    if args.heldout < 1:
+        raise CliError("estimate: the fit it measures needs held-out directions "
+                       "(--heldout 1 or more)")
     path = _open(args.blend)
     surface = _surface(path)
     plan = estimate.estimate_run(

@@ -13,7 +13,9 @@ small sizes, then scales what it measured to the whole run:
   scaled to the probe (:func:`probe_spec`), so that each cluster holds as many vertices as
   in the run. With byte budgets the modes are every candidate ``./pvrt fit --bytes`` fits
   for them at the run's size (:func:`.modes.budget_candidates`, the channel energies from
-  the probe's bake), without the re-coding of the best ones' tables after;
+  the probe's bake), without the re-coding of the best ones' tables after; the probe bakes
+  RGBA, so an editable-colour bake's SH-per-channel candidates (sized by its element
+  channels' energies) are left out;
 - report: per view one Cycles volume render and one mesh render per mode, each linear in
   pixels (``a + b * pixels`` through the two sizes);
 - disk: the bake cache (16 bytes a ray, the masks) and each mode's stored bytes.
@@ -113,9 +115,13 @@ def probe_spec(spec: str, probe_vertices: int, n_vertices: int) -> str:
     m = _PCA_CLUSTERS.match(spec)
     if not m:
         return spec
-    clusters = int(m.group(2) or modes.DEFAULT_CLUSTERS)
-    scaled = max(1, round(clusters * probe_vertices / max(n_vertices, 1)))
-    return f"pca{m.group(1)}x{min(clusters, scaled)}{m.group(3)}"
+    weights, clusters = int(m.group(1)), int(m.group(2) or modes.DEFAULT_CLUSTERS)
+    if probe_vertices >= n_vertices:
+        return spec
+    scaled = round(clusters * probe_vertices / max(n_vertices, 1))
+    if n_vertices / clusters > weights:   # as a budget's candidates (modes.pca_candidates)
+        scaled = min(scaled, (probe_vertices - 1) // weights)   # rounded up, they might not
+    return f"pca{weights}x{max(1, min(clusters, scaled))}{m.group(3)}"
 
 
 def _probe_subset(result, idx) -> bake_cache.BakeResult:
@@ -176,7 +182,8 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     Returns a dict: vertices, directions, rays (main, held-out), seconds (bake, fit, report,
     total, each an estimate), bake_parts (the bake's seconds: setup, main, heldout),
     peak_rss_gb, disk_gb (bake cache, fit), modes (spec and bytes per vertex; with budgets
-    one row a budget, at most its bytes), budget_candidates (the specs the budgets fit;
+    one row a budget, at most its bytes, ``mode`` None where nothing is within it),
+    budget_candidates (the specs the budgets fit;
     empty without them) and the probe's own figures.
     """
     budgets = [float(b) for b in byte_budgets or ()]
@@ -204,10 +211,12 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
             surface, volume, dirs, samples, held, hs, idx, work)
         fitted = specs
         if budgets:
-            subset = _probe_subset(result, idx)
-            energies, _ = shc.principal_channels(shc.channel_moments(subset.values,
-                                                                     subset.mask))
-            del subset
+            energies = None           # the probe's RGBA says nothing of element channels
+            if not editable_colours:
+                subset = _probe_subset(result, idx)
+                energies, _ = shc.principal_channels(shc.channel_moments(subset.values,
+                                                                         subset.mask))
+                del subset
             fitted = modes.budget_candidates(budgets, n_directions, n_vertices, channels,
                                              energies)
         small = idx[::3]
@@ -228,7 +237,10 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     pixels = resolution * resolution
     shown = len(budgets) or len(specs)      # a budget's one chosen mode each
     report_s = n_views * ((va + vb * pixels) + shown * (ma + mb * pixels))
-    mode_rows = [{"mode": f"<= {b:g} B", "bytes_per_vertex": b} for b in budgets] or [
+    # a budget's mode at most its bytes; None (and no bytes) where no candidate is within it
+    mode_rows = [{"mode": f"<= {b:g} B", "budget": b, "bytes_per_vertex": b}
+                 if modes.candidates_within(b, n_directions, n_vertices, channels) else
+                 {"mode": None, "budget": b, "bytes_per_vertex": 0.0} for b in budgets] or [
         {"mode": s, "bytes_per_vertex": round(modes.bytes_per_vertex(
             s, n_directions, n_vertices, channels), 1)} for s in specs]
     # the fit's numpy peak (the dense bake values included), a + b * vertices like its time

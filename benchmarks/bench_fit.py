@@ -4,8 +4,10 @@
   16-bit loss and fit seconds; all modes' total fit time;
 - issue 15's per-vertex budgets, 300 B and 1.2 KB: the best of each family's fixed
   candidates within each (as stored), and the mode ``./pvrt fit --bytes 300,1200`` chooses
-  there from every family (:func:`modes.fit_within_bytes`: its candidates, the storage
-  chosen, bytes, held-out PSNR and fit seconds, and the whole search's seconds);
+  there from every family (:func:`modes.fit_within_bytes`: how many candidates, the
+  storage chosen, bytes, held-out PSNR and fit seconds, and the whole search's seconds;
+  a mode's fit seconds hold the SH fit and PCA preparation it shares with the other
+  candidates over its base only if it was the first of them fitted);
 - the interpolated mode beside what the direction spacing and bake noise allow it, on
   ``NOISE_VERTICES`` random vertices: those vertices' rays baked again with another seed
   give the bake's noise variance ``sigma^2`` (half the mean squared difference), and baked

@@ -36,6 +36,9 @@ def estimate_status(plan: dict) -> str:
     sec = plan["seconds"]
     candidates = len(plan.get("budget_candidates") or ())
     fits = f" ({candidates} candidates for the byte budgets)" if candidates else ""
+    none = [f"{m['budget']:g}" for m in plan.get("modes", ()) if m.get("budget") and
+            m["mode"] is None]
+    fits += f", nothing fits {', '.join(none)} B" if none else ""
     return (f"Estimate: {plan['rays']['total']:,} rays, bake {sec['bake'] / 60:.1f} min, fit "
             f"{sec['fit'] / 60:.1f} min{fits}, peak {plan['peak_rss_gb']:.1f} GB, "
             f"{(plan['disk_gb']['bake_cache'] + plan['disk_gb']['fit']):.2f} GB on disk")

@@ -1,6 +1,7 @@
 """A plan before the work (issue 13): the estimate, the default time budget."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -147,16 +148,22 @@ def test_estimate_prints_the_plan_and_bakes_nothing(tmp_path, capsys):
     # byte budgets: the fit of every candidate ./pvrt fit --bytes tries, one row a budget
     # (200 directions support no clustered PCA base: SH and SH per channel; the clustered
     # PCAs' clusters on a probe: test_probe_fits_each_cluster_of_the_runs_size)
-    assert cli.main(["estimate", str(out), "--directions", "200", "--bytes", "300,1200"]) == 0
+    assert cli.main(["estimate", str(out), "--directions", "200", "--bytes", "5,1200"]) == 0
     budgets = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["estimate"]
     fitted = budgets["budget_candidates"]
     assert any(s.startswith("shc") for s in fitted)
     # the same as the run's (SH per channel aside: its orders come from the bake's channels)
     assert [s for s in fitted if not s.startswith("shc")] == modes.budget_candidates(
-        [300, 1200], 200, plan["vertices"])
-    assert [m["bytes_per_vertex"] for m in budgets["modes"]] == [300, 1200]
-    assert budgets["seconds"]["fit"] > 0
-    assert "candidates for the byte budgets" in estimate_status(budgets)
+        [5, 1200], 200, plan["vertices"])
+    # nothing fits 5 B a vertex: said, and counted neither on disk nor in the report
+    assert [(m["mode"], m["bytes_per_vertex"]) for m in budgets["modes"]] == [
+        (None, 0), ("<= 1200 B", 1200)]
+    assert budgets["disk_gb"]["fit"] == pytest.approx(1200 * plan["vertices"] / 2 ** 30,
+                                                      abs=1e-3)
+    line = estimate_status(budgets)
+    assert "candidates for the byte budgets" in line and "nothing fits 5 B" in line
+    assert cli.main(["estimate", str(out), "--heldout", "0", "--modes", "sh9"]) == cli.EXIT_BAD_INPUT
+    assert "held-out directions" in capsys.readouterr().err
 
 
 def test_probe_fits_each_cluster_of_the_runs_size():
@@ -167,6 +174,15 @@ def test_probe_fits_each_cluster_of_the_runs_size():
     assert estimate.probe_spec("pca48x16", 400, 400) == "pca48x16"        # the whole mesh
     assert estimate.probe_spec("sh400", 1500, 16000) == "sh400"
     assert estimate.probe_spec("interp", 1500, 16000) == "interp"
+    # rounding up never leaves a cluster with fewer vertices than weights (320.2 a cluster
+    # in the run; 5 clusters of 1,500 would hold 300)
+    assert estimate.probe_spec("pca320x52sh400", 1500, 16650) == "pca320x4sh400"
+    for spec in modes.budget_candidates([300, 1200], 4000, 16650):
+        if spec.startswith("pca"):
+            for probe in (500, 1500):
+                weights, clusters = map(int, re.match(
+                    r"pca(\d+)x(\d+)", estimate.probe_spec(spec, probe, 16650)).groups())
+                assert clusters == 1 or probe / clusters > weights, (spec, probe)
 
 
 def test_sidebar_estimate_asks_for_what_its_fit_will_run():
