@@ -66,6 +66,7 @@ class BakeCancelled(BakeError):
 
 # ----------------------------------------------------------------------------- helpers
 
+
 def bundled_modules():
     """Expose Blender's bundled modules (oslquery for the OSL camera, OpenImageIO)."""
     bpy.utils.expose_bundled_modules()
@@ -186,6 +187,7 @@ def input_hashes(surface_obj, volume_obj, method: str, settings: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- renderer
+
 
 class _Renderer:
     """A private scene with only the volume, a camera and a black world."""
@@ -456,6 +458,7 @@ def ortho_basis(d) -> tuple[np.ndarray, np.ndarray]:
 
 # ----------------------------------------------------------------------------- ortho helpers
 
+
 def _zbuffer(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, res: int) -> np.ndarray:
     """Front-most depth (largest z) of the mesh at each pixel centre, -inf where empty.
 
@@ -550,6 +553,7 @@ class _OrthoSetup:
 
 
 # ----------------------------------------------------------------------------- the bake
+
 
 def _call_progress(progress, done, total, info):
     if progress is None:

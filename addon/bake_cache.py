@@ -55,6 +55,7 @@ class BakeCacheError(RuntimeError):
 
 # ----------------------------------------------------------------------------- hashing
 
+
 def array_hash(*arrays) -> str:
     """SHA-256 (hex, 16 chars) of arrays' dtypes, shapes and bytes, and of plain values."""
     h = hashlib.sha256()
@@ -84,6 +85,7 @@ def default_cache_dir(blend_path) -> Path:
 
 
 # ----------------------------------------------------------------------------- layout
+
 
 @dataclass
 class Part:
@@ -222,6 +224,7 @@ def direction_bounds(n_directions: int, per_chunk: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- results
 
+
 @dataclass
 class HeldOut:
     """Held-out directions baked at a higher sample count, for the fit's error measurement."""
@@ -294,6 +297,7 @@ def _dense(mask: np.ndarray, packed: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- the cache
+
 
 def _os_message(exc: OSError, path: Path, doing: str) -> str:
     reason = exc.strerror or str(exc)

@@ -82,6 +82,7 @@ def _dask():
 
 # ----------------------------------------------------------------------------- paths
 
+
 def map_path(path, mapping: str | None = None) -> str:
     """``path`` as this machine sees it, after ``PVRT_PATH_MAP`` ("CLIENT=WORKER;...")."""
     path = str(path)
@@ -94,6 +95,7 @@ def map_path(path, mapping: str | None = None) -> str:
 
 
 # ----------------------------------------------------------------------------- Dask side
+
 
 def _detached(fn):
     """A copy of ``fn`` that cloudpickle sends by value, with no module globals: it runs in a
@@ -251,6 +253,7 @@ _ENTRY = _detached(_entry)
 
 # ----------------------------------------------------------------------------- Blender side
 
+
 def serve(fd_in: int, fd_out: int):
     """The Blender process of one Dask worker: render the chunks it is sent until EOF.
 
@@ -383,6 +386,7 @@ def render_here(job, part: str, i: int) -> dict:
 
 
 # ----------------------------------------------------------------------------- client side
+
 
 def parse_cluster(spec) -> tuple[str, object]:
     """("client", Client) | ("local", N) | ("address", "tcp://...") from ``--cluster``."""

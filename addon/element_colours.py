@@ -98,6 +98,7 @@ def mix(channels: np.ndarray, colours) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- the ramp
 
+
 @dataclass(frozen=True)
 class Ramp:
     """What an editable bake depends on in the colour ramp, and the colours it had.

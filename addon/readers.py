@@ -184,6 +184,7 @@ def _inflated_size(path, stream, cap: int) -> int:
 
 # --- raw and .npy ------------------------------------------------------------------------------
 
+
 def _raw_dtype(path, dtype, endian) -> np.dtype:
     try:
         dt = np.dtype(dtype)
@@ -237,6 +238,7 @@ def _read_npy(path, spacing) -> _Decoded:
 
 # --- NIfTI -------------------------------------------------------------------------------------
 
+
 def _read_nifti(path) -> _Decoded:
     import nibabel as nib
 
@@ -282,6 +284,7 @@ def _in_mm(affine: np.ndarray, unit: str) -> np.ndarray:
 
 
 # --- NRRD --------------------------------------------------------------------------------------
+
 
 def _read_nrrd(path) -> _Decoded:
     import nrrd
@@ -350,6 +353,7 @@ def _nrrd_affine(header) -> tuple[np.ndarray, list]:
 
 
 # --- MetaImage ---------------------------------------------------------------------------------
+
 
 def _metaimage_header(path) -> tuple[dict, int]:
     """``key = value`` fields (keys lower-cased) up to ElementDataFile, and the header length."""
@@ -439,6 +443,7 @@ def _metaimage_voxels(path, fields, header_end, dims, dt) -> np.ndarray:
 
 # --- TIFF --------------------------------------------------------------------------------------
 
+
 def _read_tiff(path, spacing) -> _Decoded:
     import tifffile
 
@@ -461,6 +466,7 @@ def _read_tiff(path, spacing) -> _Decoded:
 
 
 # --- DICOM -------------------------------------------------------------------------------------
+
 
 def _read_dicom(path, series=None) -> _Decoded:
     if path.is_dir():
@@ -929,6 +935,7 @@ def _dicom_decoded(ds, data, affine, dtype, warnings) -> _Decoded:
 
 
 # --- common ------------------------------------------------------------------------------------
+
 
 def _volume_shape(path, shape) -> tuple[int, int, int]:
     """``shape`` without trailing singleton axes past the third; refuse anything not 3-D."""

@@ -23,6 +23,7 @@ def _release():
 
 # ----------------------------------------------------------------------------- numpy
 
+
 @pytest.mark.parametrize("n, passes", [(1, 1), (2, 1), (4, 1), (5, 2), (6, 2), (7, 2), (8, 3)])
 def test_a_ramp_of_e_elements_bakes_e_minus_one_channels(n, passes):
     assert element_colours.n_passes(n) == passes
@@ -138,6 +139,7 @@ def test_editable_models_save_and_load_with_their_ramp(tmp_path):
 
 # ----------------------------------------------------------------------------- the bake
 
+
 def _scene(tmp_path, n=20, max_vertices=120, preset="electron_density"):
     vol = volume.phantom(n)
     tf = transfer.preset_for(vol, preset)
@@ -211,6 +213,7 @@ def test_editable_bake_refuses_a_non_linear_ramp_and_a_foreign_material(tmp_path
 
 
 # ----------------------------------------------------------------------------- fit and live
+
 
 def _fitted(tmp_path, specs="sh16,interp"):
     blend = tmp_path / "edit.blend"

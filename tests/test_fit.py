@@ -299,7 +299,6 @@ def test_pooled_psnr_pools_squared_errors_not_decibels():
                      np.concatenate([truths[0], truths[1][:40]])))
 
 
-
 def test_vertex_errors_and_the_median_vertex_loss():
     rng = np.random.default_rng(1)
     truth = rng.uniform(0, 1, (5, 6, 4))
@@ -362,6 +361,7 @@ def test_the_smooth_penalty_is_not_a_thousand_times_stronger_just_under_k_direct
     # 0.0005); the floor in proportion to lam keeps it near the fit just over
     assert under < 5 * over and under < 0.003
     assert "regularised with the smoothness penalty 0.0001" in " ".join(model.warnings)
+
 
 def test_orders_fitted_together_match_each_fitted_alone():
     values = lobes(12)

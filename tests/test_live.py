@@ -695,7 +695,6 @@ def test_sidebar_properties_and_toggle_operator():
     assert not live.is_live(obj) and not live.watcher_running()
 
 
-
 def test_sidebar_mode_and_order_name_the_shown_model_after_a_refit():
     """Mode and order are read from the shown model: a refit that shows another model (or a
     mode with nothing fitted) cannot leave them naming the one shown before."""

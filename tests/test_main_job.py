@@ -80,6 +80,7 @@ def test_report_gives_eevee_its_seconds_note_and_a_point_beside_the_modes(tmp_pa
     assert image_panel == [("eevee tuned", 0.25, 37.3), ("pca16x32", 120.0, 39.7)]
     assert (tmp_path / "speed_error.png").stat().st_size > 0
 
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
 def test_the_command_line_keeps_freed_memory_for_its_next_arrays():
     import resource

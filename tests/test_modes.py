@@ -89,7 +89,6 @@ def test_a_mode_is_stored_in_8_bits_only_where_they_cost_next_to_nothing(tmp_pat
         row["bytes_per_vertex_stored"])
 
 
-
 def test_one_bright_spot_cannot_hide_what_8_bits_cost_every_other_vertex():
     bake = _synthetic_bake(order=4)
     (_, plain), = modes.fit_all(["sh16"], bake)
@@ -117,6 +116,7 @@ def test_dim_vertices_do_not_cost_a_mode_its_8_bits():
     (_, row), = modes.fit_all(["sh16"], faint)
     # 8-bit steps are far coarser than a dim vertex's own error, but far under the pool's
     assert row["trimmed_loss_8bit_db"] < modes.MAX_8BIT_LOSS_DB and row["stored_bits"] == 8
+
 
 def test_a_budget_counts_a_mode_in_the_bits_it_is_stored_in():
     bake = _synthetic_bake(n_vertices=200, order=9)      # beyond every order within it

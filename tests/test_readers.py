@@ -87,6 +87,7 @@ def _nifti_bytes(data, affine=np.eye(4)):
 
 # --- real files --------------------------------------------------------------------------------
 
+
 def test_neghip_raw_shape_and_dtype_from_name(shared_data):
     vol = read_volume(shared_data / "neghip_64x64x64_uint8.raw")
     assert vol.shape == (64, 64, 64)
@@ -148,6 +149,7 @@ def test_dicom_folder_sorted_by_position(shared_data):
 
 
 # --- generated files ---------------------------------------------------------------------------
+
 
 def test_nrrd_ras_space_is_flipped_to_lps(tmp_path, rng):
     data = _random(rng, (4, 5, 6), np.uint8, 255)
@@ -287,6 +289,7 @@ def test_volume_info_is_json(tmp_path, rng):
 
 
 # --- bad input ---------------------------------------------------------------------------------
+
 
 def test_refuses_missing_file(tmp_path):
     _refuses(tmp_path / "absent.nii", "does not exist")
@@ -446,7 +449,6 @@ def test_gantry_tilt_keeps_the_slices_where_they_are_with_a_warning(tmp_path, rn
     assert any("gantry tilt of 12.0 degrees" in w for w in vol.metadata["warnings"])
 
 
-
 def test_a_far_off_slice_is_refused_before_the_gap_is_filled(tmp_path, rng):
     _ct_series(rng, tmp_path / "ct", [0.0, 0.5, 1.0, 1.5, 2.0, 5000.0])
     message = _refuses(tmp_path / "ct", "a gap of 4998 mm between s1.dcm and s0.dcm",
@@ -549,6 +551,7 @@ def test_nifti_distance_units_are_converted_to_mm(tmp_path, rng, unit, scale):
     nib.save(img, tmp_path / "v.nii")
     vol = read_volume(tmp_path / "v.nii")
     np.testing.assert_allclose(vol.spacing, np.array([0.5, 0.5, 2.0]) * scale)
+
 
 def test_refuses_corrupt_gzip(tmp_path, rng):
     raw = bytearray(gzip.compress(_nifti_bytes(_random(rng, (16, 16, 16), np.float32))))
