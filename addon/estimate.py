@@ -183,8 +183,8 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     total, each an estimate), bake_parts (the bake's seconds: setup, main, heldout),
     peak_rss_gb, disk_gb (bake cache, fit), modes (spec and bytes per vertex; with budgets
     one row a budget, at most its bytes, ``mode`` None where nothing is within it),
-    budget_candidates (the specs the budgets fit;
-    empty without them) and the probe's own figures.
+    budget_candidates (the specs the budgets fit; empty without them) and the probe's own
+    figures.
     """
     budgets = [float(b) for b in byte_budgets or ()]
     specs = [] if budgets else modes.parse_modes(specs)
@@ -209,7 +209,7 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     try:
         result, probe, seconds_per_work, setup = _probe_bake(
             surface, volume, dirs, samples, held, hs, idx, work)
-        fitted = specs
+        fitted, fits_any = specs, []          # fits_any: whether anything is within each budget
         if budgets:
             energies = None           # the probe's RGBA says nothing of element channels
             if not editable_colours:
@@ -219,6 +219,8 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
                 del subset
             fitted = modes.budget_candidates(budgets, n_directions, n_vertices, channels,
                                              energies)
+            fits_any = [bool(modes.candidates_within(b, n_directions, n_vertices, channels,
+                                                     energies)) for b in budgets]
         small = idx[::3]
         fit_small, peak_small = _probe_fit(
             result, small, [probe_spec(s, len(small), n_vertices) for s in fitted])
@@ -238,9 +240,9 @@ def estimate_run(surface, volume, *, n_directions: int, samples: int, n_heldout:
     shown = len(budgets) or len(specs)      # a budget's one chosen mode each
     report_s = n_views * ((va + vb * pixels) + shown * (ma + mb * pixels))
     # a budget's mode at most its bytes; None (and no bytes) where no candidate is within it
-    mode_rows = [{"mode": f"<= {b:g} B", "budget": b, "bytes_per_vertex": b}
-                 if modes.candidates_within(b, n_directions, n_vertices, channels) else
-                 {"mode": None, "budget": b, "bytes_per_vertex": 0.0} for b in budgets] or [
+    mode_rows = [{"mode": f"<= {b:g} B" if within else None, "budget": b,
+                  "bytes_per_vertex": b if within else 0.0}
+                 for b, within in zip(budgets, fits_any)] or [
         {"mode": s, "bytes_per_vertex": round(modes.bytes_per_vertex(
             s, n_directions, n_vertices, channels), 1)} for s in specs]
     # the fit's numpy peak (the dense bake values included), a + b * vertices like its time
