@@ -195,7 +195,7 @@ def fit_sh(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, L: int,
 
 def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders,
                   ridge: float = DEFAULT_RIDGE, window: str | None = None,
-                  smooth: bool = False) -> dict:
+                  smooth: bool = False, normals: dict | None = None) -> dict:
     """:func:`fit_sh` at several orders at once, for little more than the cost of the highest.
 
     The normal matrix of order ``L'`` is the leading block of that of order ``L`` (the SH
@@ -210,6 +210,11 @@ def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders
         the orders' common coefficients are the same, so each is the leading block of the
         highest order's)
     orders : iterable of int, SH orders ``L``
+    normals : optional dict, filled with the float32 normal matrix at the highest order of
+        each mask group with a baked direction, by the group's index in
+        :func:`mask_groups`: what :func:`completion` of the same mask, directions, order,
+        ridge and penalty needs (``completion(..., normals=normals)``), so that the Gram
+        matrices are not built twice (8 s at SH 1,600 on the Neghip bake)
 
     Returns
     -------
@@ -232,11 +237,14 @@ def fit_sh_orders(values: np.ndarray, mask: np.ndarray, dirs: np.ndarray, orders
     out = {k: np.zeros((values.shape[0], values.shape[2], k), dtype) for k in ks}
     lams = {k: np.zeros(len(rows)) for k in ks}
     w = 4.0 * np.pi / len(basis)
+    scratch = np.empty((ks[-1], ks[-1]))
     for g, gram in _group_grams(basis, rows):
         n = int(rows[g].sum())
         for lam, group_ks in _ridge_classes(ks, n, ridge, smooth):
-            _solve_group(values, members[g], rows[g], basis, w * gram, lam * weights,
-                         group_ks, out)
+            normal = normal_matrix(gram, w, lam * weights, out=scratch)
+            if normals is not None and ks[-1] in group_ks:
+                normals[g] = normal.astype(np.float32)
+            _solve_group(values, members[g], rows[g], basis, normal, group_ks, out)
             for k in group_ks:
                 lams[k][g] = lam
     models = {}
@@ -261,8 +269,21 @@ def _ridge_classes(ks, n: int, ridge: float, smooth: bool = False):
     return list(classes.items())
 
 
+def normal_matrix(gram: np.ndarray, w: float, penalty: np.ndarray,
+                  out: np.ndarray | None = None) -> np.ndarray:
+    """``w * gram + diag(penalty)``, (K, K) float64, written into ``out`` when given.
+
+    In place: at K = 1,600 a new K x K array here took ten times its arithmetic (18.8 of
+    the 70 s SH 1,600 fit of the Neghip bake, FIGURES.md, 2026-12-20 night)."""
+    out = np.multiply(gram, w, out=out)
+    diagonal = np.arange(len(out))
+    out[diagonal, diagonal] += penalty
+    return out
+
+
 def _group_grams(basis: np.ndarray, rows: np.ndarray, max_chain: int = 4096):
-    """Yield ``(g, B_g^T B_g)`` for every mask row ``g`` with a baked direction.
+    """Yield ``(g, B_g^T B_g)`` for every mask row ``g`` with a baked direction; the
+    matrix is updated in place for the next row, so it is valid until the next.
 
     Rows are visited along a greedy nearest-neighbour path (by Hamming distance) and each
     Gram matrix is updated from the previous one by the directions that differ, when fewer
@@ -275,7 +296,8 @@ def _group_grams(basis: np.ndarray, rows: np.ndarray, max_chain: int = 4096):
         row = rows[g]
         if prev is not None and np.count_nonzero(row != prev) < row.sum():
             add, rem = basis[row & ~prev], basis[prev & ~row]
-            gram = gram + add.T @ add - rem.T @ rem
+            gram += add.T @ add
+            gram -= rem.T @ rem
         else:
             gram = basis[row].T @ basis[row]
         prev = row
@@ -295,29 +317,31 @@ def _greedy_path(rows: np.ndarray) -> np.ndarray:
     return np.array(path, dtype=np.int64)
 
 
-def _solve_group(values, idx, row, basis, normal, penalty, ks, out):
+def _solve_group(values, idx, row, basis, normal, ks, out):
     """Coefficients of the vertices ``idx`` (sharing mask ``row``) at every order in ``ks``.
 
-    ``normal`` is ``w B^T B`` of the row at the highest order and ``penalty`` (K,) the
-    diagonal added to it; ``out[k][idx]`` is written.
+    ``normal`` is the row's normal matrix at the highest order (:func:`normal_matrix`),
+    whose leading blocks are the lower orders'; ``out[k][idx]`` is written.
     numpy's LAPACK only: scipy's links its own BLAS, whose threads fight numpy's.
     """
     kmax = max(ks)
     cols = np.flatnonzero(row)
-    b = 4.0 * np.pi / len(basis) * basis[cols, :kmax]
+    b = basis[cols, :kmax]
     c = values.shape[2]
     for start in range(0, len(idx), CHUNK):
         ci = idx[start:start + CHUNK]
-        # float64: rounding in the right-hand side is amplified up to 1 / lam by the solve
-        x = values[ci[:, None], cols].astype(np.float64)
-        rhs = np.tensordot(x, b, axes=([1], [0])).reshape(-1, kmax).T  # (K, n * C)
+        # float64: rounding in the right-hand side is amplified up to 1 / lam by the solve;
+        # gathered direction-major, so that the product is (K, n * C) as the solve takes it
+        x = values[ci[None, :], cols[:, None]].astype(np.float64).reshape(len(cols), -1)
+        rhs = b.T @ x
+        rhs *= 4.0 * np.pi / len(basis)
         for k in ks:
-            coef = np.linalg.solve(normal[:k, :k] + np.diag(penalty[:k]), rhs[:k])
+            coef = np.linalg.solve(normal[:k, :k], rhs[:k])
             out[k][ci] = coef.T.reshape(len(ci), c, k)
 
 
 def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAULT_RIDGE,
-               smooth: bool = False):
+               smooth: bool = False, normals: dict | None = None):
     """The E step of fitting a model to order-``L`` coefficients on baked directions only.
 
     For a vertex with ridge fit ``x`` (:func:`fit_sh`) and a model's estimate ``x_hat``, the
@@ -331,6 +355,8 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     Parameters
     ----------
     mask : (V, D) bool; dirs : (D, 3); L, ridge, smooth : those of the fit of ``x``
+    normals : optional, the groups' normal matrices that :func:`fit_sh_orders` filled in
+        fitting ``x`` (order ``L`` its highest); else built on first use
 
     Returns
     -------
@@ -348,7 +374,7 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     # A_g of a vertex with no baked direction: its penalty alone
     unbaked = (ridge_for(0, k, ridge, smooth) * weights).astype(np.float32)
 
-    normals: dict = {}  # float32 normal matrix of each baked group, built on first use
+    normals = {} if normals is None else normals   # of each baked group, float32
 
     def complete(x, x_hat, rows=slice(None)):
         shape = np.shape(x)
@@ -356,9 +382,10 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
         r = (np.asarray(x, np.float32) - x_hat).reshape(-1, k)
         out = unbaked * r                   # vertices with no baked direction
         if not normals:
+            scratch = np.empty((k, k))
             for g, gram in _group_grams(basis, group_rows):
                 lam = ridge_for(group_rows[g].sum(), k, ridge, smooth)
-                normals[g] = (w * gram + lam * np.diag(weights)).astype(np.float32)
+                normals[g] = normal_matrix(gram, w, lam * weights, scratch).astype(np.float32)
         groups = inverse[rows]
         for g, members in enumerate(group_members(groups, len(group_rows))):
             if len(members) and g in normals:

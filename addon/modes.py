@@ -143,8 +143,12 @@ def _fit_new(spec: str, bake, tolerance_db: float, sh_cache: dict):
         clusters = int(m.group(4) or DEFAULT_CLUSTERS)
         shared = sh_cache.setdefault(("pca", L), {})
         if "complete" not in shared:
+            # the base's normal matrices, if it is fitted now, for its completion
+            normals: dict = {}
+            _sh(bake, L, sh_cache, smooth=True, normals=normals)
             shared["complete"] = fit.completion(bake.mask, bake.directions, L,
-                                                pca.BASE_RIDGE, smooth=True)
+                                                pca.BASE_RIDGE, smooth=True,
+                                                normals=normals or None)
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
                            sh_model=_sh(bake, L, sh_cache, smooth=True), shared=shared,
                            complete=shared["complete"], em_rounds=pca_em_rounds(L, bake))
@@ -238,15 +242,20 @@ def sh_orders_needed(specs) -> set[int]:
     return {key[1] if isinstance(key, tuple) else key for key in sh_fits_needed(specs)}
 
 
-def _sh(bake, L: int, cache: dict, smooth: bool = False):
+def _sh(bake, L: int, cache: dict, smooth: bool = False, normals: dict | None = None):
     """The order-``L`` SH fit of ``bake`` (a PCA base's with ``smooth``); a miss also fits
-    the other orders of its kind in ``cache['wanted']`` (keys of :func:`sh_fits_needed`)."""
+    the other orders of its kind in ``cache['wanted']`` (keys of :func:`sh_fits_needed`).
+
+    ``normals``: filled as :func:`fit.fit_sh_orders` fills it when this call fits ``L`` as
+    its highest order (else left empty)."""
     key = ("smooth", L) if smooth else L
     if key not in cache:
         orders = {L} | {(w[1] if smooth else w) for w in cache.get("wanted", ())
                         if isinstance(w, tuple) == smooth and w not in cache}
-        penalty = {"ridge": pca.BASE_RIDGE, "smooth": True} if smooth else {}
-        fits = fit.fit_sh_orders(bake.values, bake.mask, bake.directions, orders, **penalty)
+        options = {"ridge": pca.BASE_RIDGE, "smooth": True} if smooth else {}
+        if normals is not None and L == max(orders):
+            options["normals"] = normals
+        fits = fit.fit_sh_orders(bake.values, bake.mask, bake.directions, orders, **options)
         cache.update({(("smooth", k) if smooth else k): model for k, model in fits.items()})
     return cache[key]
 

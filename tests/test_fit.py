@@ -392,3 +392,23 @@ def test_completion_is_the_fit_of_baked_values_filled_by_the_estimate():
     direct = fit.fit_sh(filled, np.ones_like(mask), DIRS, 5).coeffs
     np.testing.assert_allclose(fit.completion(mask, DIRS, 5)(x, x_hat), direct,
                                rtol=1e-4, atol=1e-4 * np.abs(direct).max())
+
+
+def test_a_completion_given_the_fits_normal_matrices_completes_as_one_building_its_own():
+    values = lobes(9)
+    mask = np.stack([UPPER if v % 3 else ~UPPER for v in range(9)])
+    mask[4, ::2] = False                                 # a third mask group
+    mask[7] = False                                      # and a vertex with none baked
+    normals = {}
+    fits = fit.fit_sh_orders(values, mask, DIRS, [3, 5], ridge=1e-4, smooth=True,
+                             normals=normals)
+    x = fits[5].coeffs
+    np.testing.assert_array_equal(
+        x, fit.fit_sh_orders(values, mask, DIRS, [3, 5], ridge=1e-4, smooth=True)[5].coeffs)
+    assert len(normals) == 3 and all(n.shape == (36, 36) and n.dtype == np.float32
+                                     for n in normals.values())
+    x_hat = x + np.random.default_rng(2).normal(scale=0.1, size=x.shape).astype(np.float32)
+    own = fit.completion(mask, DIRS, 5, 1e-4, smooth=True)(x, x_hat)
+    given = fit.completion(mask, DIRS, 5, 1e-4, smooth=True, normals=normals)(x, x_hat)
+    np.testing.assert_array_equal(given, own)
+    assert not np.allclose(own, x_hat)
