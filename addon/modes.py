@@ -32,10 +32,13 @@ from . import element_colours, fit, interp, metrics, models, pca, sh, shc, spars
 
 DEFAULT_CLUSTERS = 16
 #: Rounds of fitting the PCA to the baked directions only (``pca.fit_pca``'s ``em_rounds``,
-#: over-relaxed by ``pca.EM_RELAXATION``): on the Neghip bake 6 rounds gained 1.1 dB over one
-#: at pca32x64sh400 (29.34 -> 30.41) and pca128x32sh900 (34.04 -> 35.16), for about 3 and
-#: 8 s a round; more rounds gain less (plain EM: +0.2 dB from 8 to 12 rounds).
-PCA_EM_ROUNDS = 6
+#: over-relaxed by ``pca.EM_RELAXATION``): on the Neghip bake 6 rounds over-relaxed 1.5
+#: gained 1.1 dB over one at pca32x64sh400 (29.34 -> 30.41) and pca128x32sh900 (34.04 ->
+#: 35.16), for about 3 and 8 s a round; more rounds gain less (plain EM: +0.2 dB from 8 to
+#: 12 rounds). 5 rounds at 1.8 reach what 6 at 1.5 did: pca256x26sh1600 39.175 against
+#: 39.176 dB, pca96x28sh900 34.727 against 34.729 (4 rounds: 39.139, 34.659; FIGURES.md,
+#: 2026-12-20 night).
+PCA_EM_ROUNDS = 5
 _SPEC = re.compile(
     r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp|shc(\d+)|auto)$")
 #: ``<base>+r<N>``: the sparse residual samples over a base spec.

@@ -42,9 +42,10 @@ REFINEMENTS = 0
 #: Over-relaxation of the EM rounds of :func:`fit_pca`: each round moves the completed
 #: coefficients this many times the plain EM step. Plain EM (1.0) converges slowly here
 #: (half of a vertex's directions are never baked); on the Neghip bake 1.5-1.8 reached in 5
-#: rounds about what plain EM reached in 8, and 2.2 diverged, so a round whose step outgrows
-#: the one before falls back to plain EM for the rest.
-EM_RELAXATION = 1.5
+#: rounds about what plain EM reached in 8, 1.8 in 5 rounds what 1.5 did in 6
+#: (``modes.PCA_EM_ROUNDS``), and 2.2 diverged, so a round whose step outgrows the one
+#: before falls back to plain EM for the rest.
+EM_RELAXATION = 1.8
 #: Precision of :func:`fit_pca`'s cluster PCAs (the model keeps float32 tables). On the
 #: Neghip bake's 1.2 KB mode, ``pca256x26sh1600`` (7 cluster PCAs of 26 clusters), float32
 #: fitted in 73.8 and 76.8 s against 84.7 s in float64, its held-out PSNR the same to 5e-7 dB.
