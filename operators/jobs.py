@@ -15,17 +15,19 @@ def _bake_args(props, path, editable: bool = False):
         (["--editable-colours"] if editable or props.editable_colours else []) + cluster_args()
 
 
-def _fit_args(props, path):
+def _what_to_fit(props) -> list[str]:
+    """The panel's choice of what the fit fits: its byte budgets if set, else its modes."""
     budgets = props.byte_budgets.strip()
-    return ["fit", path, "--no-save"] + (["--bytes", budgets] if budgets else
-                                         ["--modes", props.modes])
+    return ["--bytes", budgets] if budgets else ["--modes", props.modes]
+
+
+def _fit_args(props, path):
+    return ["fit", path, "--no-save"] + _what_to_fit(props)
 
 
 def _estimate_args(props, path):
-    budgets = props.byte_budgets.strip()
     return ["estimate", path, "--directions", str(props.directions), "--samples",
-            str(props.samples), "--heldout", str(props.heldout)] + \
-        (["--bytes", budgets] if budgets else ["--modes", props.modes]) + \
+            str(props.samples), "--heldout", str(props.heldout)] + _what_to_fit(props) + \
         (["--editable-colours"] if props.editable_colours else [])
 
 
