@@ -274,7 +274,7 @@ def normal_matrix(gram: np.ndarray, w: float, penalty: np.ndarray,
     """``w * gram + diag(penalty)``, (K, K) float64, written into ``out`` when given.
 
     In place: at K = 1,600 a new K x K array here took ten times its arithmetic (18.8 of
-    the 70 s SH 1,600 fit of the Neghip bake, FIGURES.md, 2026-12-20 night)."""
+    the 70 s SH 1,600 fit of the Neghip bake, FIGURES.md, 2026-12-21)."""
     out = np.multiply(gram, w, out=out)
     diagonal = np.arange(len(out))
     out[diagonal, diagonal] += penalty
@@ -356,7 +356,8 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     ----------
     mask : (V, D) bool; dirs : (D, 3); L, ridge, smooth : those of the fit of ``x``
     normals : optional, the groups' normal matrices that :func:`fit_sh_orders` filled in
-        fitting ``x`` (order ``L`` its highest); else built on first use
+        fitting ``x`` (order ``L`` its highest, with the same mask, directions, ridge and
+        penalty: the caller's to ensure, as they are not checked); else built on first use
 
     Returns
     -------

@@ -37,7 +37,7 @@ DEFAULT_CLUSTERS = 16
 #: 35.16), for about 3 and 8 s a round; more rounds gain less (plain EM: +0.2 dB from 8 to
 #: 12 rounds). 5 rounds at 1.8 reach what 6 at 1.5 did: pca256x26sh1600 39.175 against
 #: 39.176 dB, pca96x28sh900 34.727 against 34.729 (4 rounds: 39.139, 34.659; FIGURES.md,
-#: 2026-12-20 night).
+#: 2026-12-21).
 PCA_EM_ROUNDS = 5
 _SPEC = re.compile(
     r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp|shc(\d+)|auto)$")
@@ -145,16 +145,17 @@ def _fit_new(spec: str, bake, tolerance_db: float, sh_cache: dict):
         L = _pca_order(m)
         clusters = int(m.group(4) or DEFAULT_CLUSTERS)
         shared = sh_cache.setdefault(("pca", L), {})
+        rounds = pca_em_rounds(L, bake)
         if "complete" not in shared:
-            # the base's normal matrices, if it is fitted now, for its completion
-            normals: dict = {}
+            # the base's normal matrices, if it is fitted now, for its completion's rounds
+            normals: dict | None = {} if rounds else None
             _sh(bake, L, sh_cache, smooth=True, normals=normals)
             shared["complete"] = fit.completion(bake.mask, bake.directions, L,
                                                 pca.BASE_RIDGE, smooth=True,
                                                 normals=normals or None)
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
                            sh_model=_sh(bake, L, sh_cache, smooth=True), shared=shared,
-                           complete=shared["complete"], em_rounds=pca_em_rounds(L, bake))
+                           complete=shared["complete"], em_rounds=rounds)
     fill = None if bake.mask.all() else _sh(bake, interp.DEFAULT_FILL_ORDER, sh_cache)
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
 
@@ -164,7 +165,7 @@ def pca_em_rounds(L: int, bake) -> int:
     directions determine the order (at most half as many coefficients as directions, as a
     vertex faces about half), else one. Below that the completion's normal matrix over all
     directions is singular but for its ridge, and repeated rounds amplify its null space
-    (a 40-direction bake at order 19 fell from 9.9 to -10 dB in 6 rounds)."""
+    (a 40-direction bake at order 19 fell from 9.9 to -10 dB in 6 rounds at 1.5)."""
     return PCA_EM_ROUNDS if (L + 1) ** 2 <= len(bake.directions) // 2 else min(PCA_EM_ROUNDS, 1)
 
 

@@ -378,9 +378,10 @@ def test_orders_beyond_a_groups_directions_get_their_own_ridge():
     values = lobes(2)[:, ::20][:, :30]
     together = fit.fit_sh_orders(values, np.ones((2, 30), bool), few, [3, 6])
     assert together[3].warnings == [] and "L=6" in together[6].warnings[0]
-    np.testing.assert_allclose(together[6].coeffs,
-                               fit.fit_sh(values, np.ones((2, 30), bool), few, 6).coeffs,
-                               rtol=1e-5, atol=1e-7)
+    for L in (3, 6):
+        np.testing.assert_allclose(together[L].coeffs,
+                                   fit.fit_sh(values, np.ones((2, 30), bool), few, L).coeffs,
+                                   rtol=1e-5, atol=1e-7)
 
 
 def test_completion_is_the_fit_of_baked_values_filled_by_the_estimate():
@@ -398,14 +399,16 @@ def test_a_completion_given_the_fits_normal_matrices_completes_as_one_building_i
     values = lobes(9)
     mask = np.stack([UPPER if v % 3 else ~UPPER for v in range(9)])
     mask[4, ::2] = False                                 # a third mask group
-    mask[7] = False                                      # and a vertex with none baked
+    mask[7] = False                                      # a vertex with none baked
+    mask[2] = False                                      # and one whose 25 directions are
+    mask[2, np.flatnonzero(UPPER)[:25]] = True           # under order 5's 36 coefficients
     normals = {}
     fits = fit.fit_sh_orders(values, mask, DIRS, [3, 5], ridge=1e-4, smooth=True,
                              normals=normals)
     x = fits[5].coeffs
     np.testing.assert_array_equal(
         x, fit.fit_sh_orders(values, mask, DIRS, [3, 5], ridge=1e-4, smooth=True)[5].coeffs)
-    assert len(normals) == 3 and all(n.shape == (36, 36) and n.dtype == np.float32
+    assert len(normals) == 4 and all(n.shape == (36, 36) and n.dtype == np.float32
                                      for n in normals.values())
     x_hat = x + np.random.default_rng(2).normal(scale=0.1, size=x.shape).astype(np.float32)
     own = fit.completion(mask, DIRS, 5, 1e-4, smooth=True)(x, x_hat)
