@@ -357,7 +357,8 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     mask : (V, D) bool; dirs : (D, 3); L, ridge, smooth : those of the fit of ``x``
     normals : optional, the groups' normal matrices that :func:`fit_sh_orders` filled in
         fitting ``x`` (order ``L`` its highest, with the same mask, directions, ridge and
-        penalty: the caller's to ensure, as they are not checked); else built on first use
+        penalty: the caller's to ensure, as they are not checked); if None or empty, built on
+        first use
 
     Returns
     -------

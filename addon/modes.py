@@ -148,11 +148,11 @@ def _fit_new(spec: str, bake, tolerance_db: float, sh_cache: dict):
         rounds = pca_em_rounds(L, bake)
         if "complete" not in shared:
             # the base's normal matrices, if it is fitted now, for its completion's rounds
-            normals: dict | None = {} if rounds else None
-            _sh(bake, L, sh_cache, smooth=True, normals=normals)
+            # (left empty, the completion builds them on first use)
+            normals: dict = {}
+            _sh(bake, L, sh_cache, smooth=True, normals=normals if rounds else None)
             shared["complete"] = fit.completion(bake.mask, bake.directions, L,
-                                                pca.BASE_RIDGE, smooth=True,
-                                                normals=normals or None)
+                                                pca.BASE_RIDGE, smooth=True, normals=normals)
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
                            sh_model=_sh(bake, L, sh_cache, smooth=True), shared=shared,
                            complete=shared["complete"], em_rounds=rounds)
