@@ -139,18 +139,18 @@ def principal_components(x: np.ndarray, m: int, seed: int = 0) -> np.ndarray:
 
     Parameters
     ----------
-    x : (N, F) float64, centred
+    x : (N, F) float32 or float64, centred (computed in its precision)
     m : int
 
     Returns
     -------
-    (m, F) float64 with orthonormal non-zero rows
+    (m, F) float64 with orthonormal non-zero rows (to ``x``'s precision)
     """
     p = m + 10
     if min(x.shape) <= GRAM_MAX_RATIO * p:
         vt = _gram_components(x, m)
     else:
-        y = x @ np.random.default_rng(seed).normal(size=(x.shape[1], p))
+        y = x @ np.random.default_rng(seed).normal(size=(x.shape[1], p)).astype(x.dtype)
         for _ in range(2):
             y = x @ (x.T @ np.linalg.qr(y)[0])
         vt = _gram_components(np.linalg.qr(y)[0].T @ x, m)
@@ -288,7 +288,8 @@ def cluster_pca(x: np.ndarray, labels: np.ndarray, n_clusters: int, m: int, seed
 
     Parameters
     ----------
-    x : (V, F) float64; labels : (V,) int in ``0..n_clusters-1``, every cluster non-empty
+    x : (V, F) float32 or float64; labels : (V,) int in ``0..n_clusters-1``, every cluster
+        non-empty
     dtype : float64 or float32, the precision the components are computed in (float32:
         where it resolves them, else float64 for that cluster; see :func:`_gram_components`)
 
@@ -301,21 +302,21 @@ def cluster_pca(x: np.ndarray, labels: np.ndarray, n_clusters: int, m: int, seed
     bases = np.empty((n_clusters, m, x.shape[1]))
     for q in range(n_clusters):
         rows = x[labels == q]                # a copy, centred in place
-        means[q] = rows.mean(axis=0)
+        means[q] = rows.mean(axis=0, dtype=np.float64)
         rows -= means[q]
         bases[q] = _components_in(rows, m, seed, np.dtype(dtype))
     return means, bases
 
 
 def _components_in(rows: np.ndarray, m: int, seed: int, dtype: np.dtype) -> np.ndarray:
-    """:func:`principal_components` of float64 ``rows`` computed in ``dtype``, or in float64
-    where ``dtype`` does not resolve them."""
-    if dtype != rows.dtype:
+    """:func:`principal_components` of ``rows`` computed in ``dtype``, or in float64 where
+    ``dtype`` does not resolve them."""
+    if dtype != np.float64:
         try:
-            return principal_components(rows.astype(dtype), m, seed)
+            return principal_components(rows.astype(dtype, copy=False), m, seed)
         except np.linalg.LinAlgError:
             pass
-    return principal_components(rows, m, seed)
+    return principal_components(rows.astype(np.float64, copy=False), m, seed)
 
 
 def reconstruction_errors(x: np.ndarray, means: np.ndarray, bases: np.ndarray) -> np.ndarray:
@@ -374,14 +375,15 @@ def fit_pca(values, mask, dirs, n_components: int, n_clusters: int,
     means, bases = cluster_pca(x, labels, n_clusters, n_components, seed, COMPONENT_DTYPE)
     rounds = em_rounds if complete is not None else 0
     target, last_step = (x.copy() if rounds else x), np.inf
-    x32 = x.astype(np.float32) if rounds else None    # what the completion takes, once
+    # what the completion takes, once (the coefficients themselves in a float32 fit)
+    x32 = x.astype(np.float32, copy=False) if rounds else None
     for _ in range(rounds):
         step = np.empty(x.shape, np.float32)
         # the E step in float32, as the completion computes: half the time of float64
         means32, bases32 = means.astype(np.float32), bases.astype(np.float32)
         for rows in _vertex_blocks(v, c * k):    # in blocks: its temporaries are small
             t = target[rows]
-            recon = _reconstruct(t.astype(np.float32), labels[rows], means32,
+            recon = _reconstruct(t.astype(np.float32, copy=False), labels[rows], means32,
                                  bases32).reshape(-1, c, k)
             step[rows] = complete(x32[rows].reshape(-1, c, k), recon, rows).reshape(-1, c * k) - t
         size = float(np.linalg.norm(step))
@@ -419,7 +421,8 @@ def _vertex_blocks(n: int, width: int):
 
 
 def _weights(x, labels, means, bases):
-    """Every row of ``x`` on its cluster's basis: (V, M) weights, in ``x``'s dtype."""
+    """Every row of ``x`` on its cluster's basis: (V, M) weights, computed in ``x``'s dtype."""
+    means, bases = means.astype(x.dtype, copy=False), bases.astype(x.dtype, copy=False)
     out = np.zeros((len(x), bases.shape[1]), x.dtype)
     for q in range(len(means)):
         idx = np.flatnonzero(labels == q)
@@ -438,14 +441,16 @@ def _reconstruct(x, labels, means, bases):
 
 
 def _shared_for(sh_model, shared: dict, seed: int) -> dict:
-    """Fill ``shared`` with the (V, C*K) float64 coefficients of ``sh_model`` and their
-    k-means features (projection on the leading global principal components)."""
+    """Fill ``shared`` with the (V, C*K) coefficients of ``sh_model`` (a read-only view, in
+    their own precision) and their k-means features (projection on the leading global
+    principal components)."""
     if shared.setdefault("model", sh_model) is not sh_model:
         raise ValueError("the shared dict belongs to another SH model")
     if "x" not in shared:
         v, c, k = sh_model.coeffs.shape
-        x = sh_model.coeffs.astype(np.float64).reshape(v, c * k)
-        centred = x - x.mean(axis=0)
-        comps = principal_components(centred, min(KMEANS_FEATURES, c * k), seed)
+        x = sh_model.coeffs.reshape(v, c * k)
+        x.flags.writeable = False
+        centred = x - x.mean(axis=0, dtype=np.float64).astype(x.dtype)
+        comps = _components_in(centred, min(KMEANS_FEATURES, c * k), seed, x.dtype)
         shared.update(x=x, features=centred @ comps.T)
     return shared

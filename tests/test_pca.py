@@ -234,6 +234,22 @@ def test_shared_preparation_is_reused_and_tied_to_its_model():
         pca.fit_pca(None, None, None, 2, 3, sh_model=models.SHModel(high.coeffs), shared=shared)
 
 
+def test_a_float32_fit_works_on_the_coefficients_themselves_and_leaves_them_unchanged():
+    # no float64 copy of the (V, C*K) coefficients (852 MB at SH 1,600 on Neghip), and the
+    # EM rounds' target is a copy: the SH model the PCA was fitted over stays as it was
+    values = low_rank_sharp(40, DIRS)
+    mask = np.ones(values.shape[:2], bool)
+    mask[:, ::3] = False
+    high = fit.fit_sh(values, mask, DIRS, 6, smooth=True)
+    before = high.coeffs.copy()
+    shared = {}
+    model = pca.fit_pca(None, None, None, 2, 3, sh_model=high, shared=shared,
+                        complete=fit.completion(mask, DIRS, 6, smooth=True), em_rounds=2)
+    assert high.coeffs.dtype == np.float32 and shared["x"].dtype == np.float32
+    assert np.shares_memory(shared["x"], high.coeffs) and not shared["x"].flags.writeable
+    np.testing.assert_array_equal(high.coeffs, before)
+    assert model.weights.dtype == np.float32 and np.isfinite(model.weights).all()
+
 def _half_faced_fit():
     """Sharp radiance on 80 vertices that each face about half of ``DIRS``: values, mask,
     its order-8 SH fit and that fit's completion."""
