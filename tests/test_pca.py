@@ -478,7 +478,7 @@ def test_a_model_saved_with_fixed_rate_tables_still_loads():
         streams = {}
         for g, (lo, hi) in enumerate([(0, 4), (4, 16), (16, 49)]):
             low, span = rows[:, lo:hi].min(1), np.ptp(rows[:, lo:hi], axis=1)
-            scale[:, g] = np.where(span > 0, span / (2 ** bits[0, g] - 1), 1)
+            scale[:, g] = np.where(span > 0, span / (2 ** int(bits[0, g]) - 1), 1)
             offset[:, g] = low
             streams[g] = np.rint((rows[:, lo:hi] - low[:, None]) / scale[:, g:g + 1])
         packed = [_pack(streams[g].reshape(-1), int(bits[0, g])) for g in (2, 1, 0)]  # bits 5, 6, 8
