@@ -452,5 +452,5 @@ def _shared_for(sh_model, shared: dict, seed: int) -> dict:
         x.flags.writeable = False
         centred = x - x.mean(axis=0, dtype=np.float64).astype(x.dtype)
         comps = _components_in(centred, min(KMEANS_FEATURES, c * k), seed, x.dtype)
-        shared.update(x=x, features=centred @ comps.T)
+        shared.update(x=x, features=centred @ comps.T.astype(x.dtype))
     return shared
