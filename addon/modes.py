@@ -411,9 +411,10 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
 
 def _release(cache: dict, later: list[str]) -> None:
     """Drop from :func:`fit_mode`'s ``cache`` what no spec in ``later`` uses: a sparse
-    base's residual (the size of the bake's values), a PCA base's preparation (its float64
-    coefficients and completion: over 4 GB at SH 1600 on the refined Neghip mesh) and the SH
-    fits of the orders no later spec needs. Nothing when an ``auto`` or ``sh:auto`` spec
+    base's residual (the size of the bake's values), a PCA base's preparation (its k-means
+    features and labels, its view of the base's coefficients, which keeps them alive, and its
+    completion, whose normal matrices take 2.6 GB at SH 1,600 on Neghip) and the SH fits of
+    the orders no later spec needs. Nothing when an ``auto`` or ``sh:auto`` spec
     follows (it may try any order) or an SH-per-channel one (the data set its orders). The
     fitted modes stay (``cache['models']``)."""
     later_bases = {(split_sparse(s) or (None,))[0] for s in later}

@@ -86,6 +86,19 @@ def test_float32_components_match_float64_and_keep_only_the_rank():
     assert means.dtype == bases.dtype == np.float64
 
 
+def test_float32_components_from_the_range_finder_match_float64():
+    # more rows and columns than GRAM_MAX_RATIO * (m + 10): the randomised range finder,
+    # which runs in the rows' own precision
+    rng = np.random.default_rng(5)
+    x = (rng.normal(size=(600, 30)) * np.logspace(0, -2, 30)) @ rng.normal(size=(30, 400))
+    x -= x.mean(axis=0)
+    assert min(x.shape) > pca.GRAM_MAX_RATIO * (20 + 10)
+    exact = pca.principal_components(x, 20)
+    single = pca.principal_components(x.astype(np.float32), 20)
+    np.testing.assert_allclose(single @ single.T, np.eye(20), atol=1e-5)
+    np.testing.assert_allclose(np.abs(single @ exact.T), np.eye(20), atol=1e-3)
+
+
 def test_rows_too_near_dependent_for_float32_fall_back_to_float64(monkeypatch):
     rng = np.random.default_rng(4)
     y = rng.normal(size=(3, 50))
@@ -234,21 +247,32 @@ def test_shared_preparation_is_reused_and_tied_to_its_model():
         pca.fit_pca(None, None, None, 2, 3, sh_model=models.SHModel(high.coeffs), shared=shared)
 
 
-def test_a_float32_fit_works_on_the_coefficients_themselves_and_leaves_them_unchanged():
-    # no float64 copy of the (V, C*K) coefficients (852 MB at SH 1,600 on Neghip), and the
-    # EM rounds' target is a copy: the SH model the PCA was fitted over stays as it was
-    values = low_rank_sharp(40, DIRS)
-    mask = np.ones(values.shape[:2], bool)
+def test_a_fit_keeps_no_copy_of_its_coefficients_in_another_precision():
+    """The PCA works on the SH model's float32 coefficients themselves (a read-only view):
+    a float64 copy of them, and of the EM rounds' target, cost 852 MB each on Neghip at SH
+    1,600. Traced peak over the coefficients' bytes, with no EM round / with two: 1.72 /
+    7.43 here, 4.69 / 11.75 with those copies."""
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    L, dirs = 6, directions.fibonacci_sphere(200)
+    degrees = sh.sh_degrees(L)
+    high = models.SHModel((rng.normal(size=(4000, 4, 49)) / (1.0 + degrees)).astype(np.float32))
+    mask = np.ones((4000, len(dirs)), bool)
     mask[:, ::3] = False
-    high = fit.fit_sh(values, mask, DIRS, 6, smooth=True)
-    before = high.coeffs.copy()
-    shared = {}
-    model = pca.fit_pca(None, None, None, 2, 3, sh_model=high, shared=shared,
-                        complete=fit.completion(mask, DIRS, 6, smooth=True), em_rounds=2)
-    assert high.coeffs.dtype == np.float32 and shared["x"].dtype == np.float32
-    assert np.shares_memory(shared["x"], high.coeffs) and not shared["x"].flags.writeable
-    np.testing.assert_array_equal(high.coeffs, before)
-    assert model.weights.dtype == np.float32 and np.isfinite(model.weights).all()
+    complete = fit.completion(mask, dirs, L, smooth=True)
+    for rounds, bound in ((0, 2.5), (2, 9.0)):
+        shared = {}
+        tracemalloc.start()
+        try:
+            pca.fit_pca(None, None, None, 8, 3, sh_model=high, shared=shared,
+                        complete=complete, em_rounds=rounds)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak < bound * high.coeffs.nbytes, (rounds, peak / high.coeffs.nbytes)
+        assert np.shares_memory(shared["x"], high.coeffs) and not shared["x"].flags.writeable
+
 
 def _half_faced_fit():
     """Sharp radiance on 80 vertices that each face about half of ``DIRS``: values, mask,
