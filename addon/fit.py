@@ -274,7 +274,7 @@ def normal_matrix(gram: np.ndarray, w: float, penalty: np.ndarray,
     """``w * gram + diag(penalty)``, (K, K) float64, written into ``out`` when given.
 
     In place: at K = 1,600 a new K x K array here took ten times its arithmetic (18.8 of
-    the 70 s SH 1,600 fit of the Neghip bake, FIGURES.md, 2026-12-21)."""
+    the 70 s SH 1,600 fit of the Neghip bake, FIGURES.md, 2026-12-21 small hours)."""
     out = np.multiply(gram, w, out=out)
     diagonal = np.arange(len(out))
     out[diagonal, diagonal] += penalty

@@ -37,7 +37,7 @@ DEFAULT_CLUSTERS = 16
 #: 35.16), for about 3 and 8 s a round; more rounds gain less (plain EM: +0.2 dB from 8 to
 #: 12 rounds). 5 rounds at 1.8 reach what 6 at 1.5 did: pca256x26sh1600 39.175 against
 #: 39.176 dB, pca96x28sh900 34.727 against 34.729 (4 rounds: 39.139, 34.659; FIGURES.md,
-#: 2026-12-21).
+#: 2026-12-21 small hours).
 PCA_EM_ROUNDS = 5
 _SPEC = re.compile(
     r"^(sh(\d+)|sh:auto|pca(\d+)(?:x(\d+))?(?:sh(\d+))?|interp|shc(\d+)|auto)$")
