@@ -67,7 +67,7 @@ _models: dict[int, dict[str, object]] = {}       # obj.session_uid -> {name: mod
 _recolourers: dict[tuple[int, str], recolour.Recolourer] = {}
 _positions: dict[int, tuple[tuple, np.ndarray]] = {}  # uid -> (matrix key, (V, 3))
 _triangles: dict[int, tuple] = {}   # uid -> (topology, triangles, closed, positions, planes+box)
-_watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0}
+_watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0, "editing": set()}
 _stats: dict[int, dict] = {}                      # uid -> {"times": deque, "ms": float}
 _blas = {}                                        # "libs": threadpoolctl's BLAS controllers
 _editable: dict[int, dict[str, element_colours.EditableModel]] = {}   # uid -> {name: model}
@@ -357,18 +357,30 @@ def read_colours(obj, evaluated: bool = False, depsgraph=None) -> np.ndarray:
 
 
 # -------------------------------------------------------------------------- recolour
-def world_positions(obj) -> np.ndarray:
-    """(V, 3) world-space vertex positions, cached until the object's matrix changes."""
-    key = tuple(v for row in obj.matrix_world for v in row)
-    cached = _positions.get(_uid(obj))
-    if cached is not None and cached[0] == key and len(cached[1]) == len(obj.data.vertices):
-        return cached[1]
-    mesh = obj.data
+def _local_positions(mesh) -> np.ndarray:
+    """(3 V,) float32 object-space vertex positions, from the mesh's ``position`` attribute
+    where it has one (7 us on Neghip's 16,650 vertices, against 0.8 ms through
+    ``mesh.vertices``)."""
     co = np.empty(3 * len(mesh.vertices), np.float32)
-    mesh.vertices.foreach_get("co", co)
+    attr = mesh.attributes.get("position")
+    if attr is not None and attr.domain == "POINT" and attr.data_type == "FLOAT_VECTOR":
+        attr.data.foreach_get("vector", co)
+    else:
+        mesh.vertices.foreach_get("co", co)
+    return co
+
+
+def world_positions(obj) -> np.ndarray:
+    """(V, 3) world-space vertex positions; the same array while neither the object's matrix
+    nor its vertices' positions change (an edit, an undo of one, another mesh)."""
+    key = tuple(v for row in obj.matrix_world for v in row)
+    co = _local_positions(obj.data)
+    cached = _positions.get(_uid(obj))
+    if cached is not None and cached[0] == key and np.array_equal(cached[1], co):
+        return cached[2]
     m = np.array(obj.matrix_world, dtype=np.float64)
     pos = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    _positions[_uid(obj)] = (key, pos)
+    _positions[_uid(obj)] = (key, co, pos)
     return pos
 
 
@@ -463,6 +475,9 @@ def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
     """
     t0 = time.perf_counter()
     rec = recolourer(obj, name)
+    if rec.n_vertices != len(obj.data.vertices):
+        raise ValueError(f"{rec.name} was fitted to {rec.n_vertices} vertices, the mesh has "
+                         f"{len(obj.data.vertices)}: undo the edit, or bake and fit again")
     with _blas_threads(rec.stored_values):
         colours = rec.colours(dirs, seen)
     if seen is not None:
@@ -747,6 +762,12 @@ def watch_tick(views=None) -> float | None:
     if not surfaces:
         _watch["last"].clear()
         return None
+    # in Edit Mode the mesh's data is not the edited one (and cannot be written): skipped,
+    # then recoloured for the view it comes back to
+    editing = {_uid(obj) for obj in surfaces if obj.mode == "EDIT"}
+    if _watch["editing"] - editing:
+        _watch["last"].clear()
+    _watch["editing"] = editing
     moved = None
     seen = set()
     for key, sig, vm, persp in (views if views is not None else _view_signatures()):
@@ -763,9 +784,11 @@ def watch_tick(views=None) -> float | None:
     vm, persp = moved
     forget_removed_objects()
     for obj in surfaces:
+        if _uid(obj) in editing:
+            continue
         try:
             recolour_view(obj, vm, persp)
-        except (KeyError, ValueError) as exc:
+        except Exception as exc:       # noqa: BLE001 - a timer that raises is not called again
             obj["pvrt_live_status"] = str(exc.args[0]) if exc.args else type(exc).__name__
     _watch["recolours"] += 1
     _watch["interval"] = MIN_INTERVAL
@@ -838,6 +861,7 @@ def on_save_pre(*_args):
 
 @persistent
 def on_save_post(*_args):
+    """After a save (or a failed one): the live surfaces' native modifiers hidden again."""
     for obj in live_surfaces():
         mod = obj.modifiers.get(MODIFIER)
         if mod is not None:
@@ -857,7 +881,8 @@ def on_frame_change_post(scene, depsgraph=None, *_args):
     if depsgraph is not None:
         camera = camera.evaluated_get(depsgraph)
     for obj in live_surfaces():
-        if obj.modifiers.get(MODIFIER) is not None or model_name(obj).startswith("gpu"):
+        if obj.modifiers.get(MODIFIER) is not None or model_name(obj).startswith("gpu") or \
+                obj.mode == "EDIT":
             continue
         try:
             recolour_camera(obj, camera, scene)
@@ -869,7 +894,8 @@ def on_frame_change_post(scene, depsgraph=None, *_args):
 
 
 _HANDLERS = (("load_post", on_load_post), ("save_pre", on_save_pre),
-             ("save_post", on_save_post), ("frame_change_post", on_frame_change_post),
+             ("save_post", on_save_post), ("save_post_fail", on_save_post),
+             ("frame_change_post", on_frame_change_post),
              ("undo_post", on_undo_redo_post), ("redo_post", on_undo_redo_post))
 
 

@@ -151,7 +151,7 @@ class PVRT_OT_live_toggle(bpy.types.Operator):
 
     bl_idname = "pvrt.live_toggle"
     bl_label = "Live Preview"
-    bl_options = {"REGISTER"}
+    bl_options = {"REGISTER", "UNDO"}
 
     @classmethod
     def poll(cls, context):

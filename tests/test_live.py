@@ -1095,3 +1095,98 @@ def test_a_model_fitted_to_another_mesh_is_refused_with_a_message():
     assert not live.set_model(obj, "sh9")
     assert "fitted to" in obj["pvrt_live_status"] and "bake and fit it again" in \
         obj["pvrt_live_status"]
+
+
+def test_perspective_recolour_follows_an_edit_of_the_mesh():
+    """The cached world positions follow the vertices, not only the object's matrix."""
+    obj = _surface(subdivisions=1)
+    model = _sh_model(len(obj.data.vertices), 16)
+    live.attach_model(obj, model)
+    eye = np.array([0.5, -6.0, 2.0])
+    live.recolour_eye(obj, eye)
+    co = np.empty(3 * len(obj.data.vertices), np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    obj.data.vertices.foreach_set("co", 2.0 * co)           # the mesh scaled in place
+    obj.data.update()
+    got = live.recolour_eye(obj, eye)
+    want = model.evaluate(recolour.normalize(eye[None, :] - _world_positions(obj)))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_the_watcher_skips_a_surface_in_edit_mode_and_recolours_it_after():
+    """In Edit Mode the colour attribute cannot be written: the timer must not raise (Blender
+    drops a timer that raises), and the surface is recoloured for the view it comes back to."""
+    obj = _surface(subdivisions=1)
+    model = _sh_model(len(obj.data.vertices), 9)
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh9")
+    live._set_native(obj, None)
+    live.set_live(obj, True)
+    live.watch_tick(_view()[1])
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    side = np.eye(4)
+    side[:3, :3] = [[0, 0, 1], [1, 0, 0], [0, 1, 0]]           # looking along -X
+    side[:3, 3] = (6.0, 0.0, 0.0)
+    vm = np.linalg.inv(side)
+    views = [((1, 2), (tuple(np.round(vm, 7).ravel()), False), vm, False)]
+    try:
+        assert live.watch_tick(views) == live.MIN_INTERVAL
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    assert live.watch_tick(views) == live.MIN_INTERVAL        # the same view, coloured now
+    np.testing.assert_allclose(live.read_colours(obj), model.evaluate(side[:3, 2]),
+                               rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("perspective", [False, True])
+def test_a_vertex_count_changed_after_the_fit_is_a_status_not_a_dead_watcher(perspective):
+    import bmesh
+
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    live.set_model(obj, "sh9")
+    live._set_native(obj, None)
+    live.set_live(obj, True)
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    bm.verts.ensure_lookup_table()
+    bm.verts.remove(bm.verts[0])
+    bm.to_mesh(obj.data)
+    bm.free()
+    n = len(obj.data.vertices)
+    cam, views = _view()
+    views = [(k, (sig[0], perspective), vm, perspective) for k, sig, vm, _ in views]
+    assert live.watch_tick(views) == live.MIN_INTERVAL
+    assert f"fitted to {n + 1} vertices, the mesh has {n}" in obj["pvrt_live_status"]
+
+
+def test_a_failed_save_hides_the_native_modifier_of_a_live_surface_again(tmp_path):
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    live.set_model(obj, "sh9")
+    live.set_live(obj, True)
+    assert not obj.modifiers[live.MODIFIER].show_viewport
+    blocked = tmp_path / "file"
+    blocked.write_text("")                                  # a file where a folder must be
+    with pytest.raises(RuntimeError):
+        bpy.ops.wm.save_as_mainfile(filepath=str(blocked / "x.blend"), copy=True)
+    assert not obj.modifiers[live.MODIFIER].show_viewport
+
+
+def test_the_live_toggle_is_an_undo_step_of_its_own():
+    """Undoing what came after the toggle keeps the preview on."""
+    obj = _surface(subdivisions=1)
+    name = obj.name
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.ed.undo_push(message="attached")
+    # as the sidebar's button calls it: Python's calls push no undo step unless asked to
+    assert bpy.ops.pvrt.live_toggle("EXEC_DEFAULT", True) == {"FINISHED"}
+    assert live.is_live(obj)
+    obj.location.x += 1.0
+    bpy.ops.ed.undo_push(message="moved")
+    bpy.ops.ed.undo()                                        # back to just after the toggle
+    assert live.is_live(bpy.data.objects[name]) and live.watcher_running()
+    bpy.ops.ed.undo()                                        # and before it
+    assert not live.is_live(bpy.data.objects[name]) and not live.watcher_running()
