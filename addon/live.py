@@ -65,7 +65,7 @@ BACKOFF = 1.5
 
 _models: dict[int, dict[str, object]] = {}       # obj.session_uid -> {name: model}
 _recolourers: dict[tuple[int, str], recolour.Recolourer] = {}
-_positions: dict[int, tuple[tuple, np.ndarray]] = {}  # uid -> (matrix key, (V, 3))
+_positions: dict[int, tuple] = {}       # uid -> (matrix key, (3 V,) object space, (V, 3) world)
 _triangles: dict[int, tuple] = {}   # uid -> (topology, triangles, closed, positions, planes+box)
 _watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0, "editing": set()}
 _stats: dict[int, dict] = {}                      # uid -> {"times": deque, "ms": float}
@@ -73,6 +73,7 @@ _blas = {}                                        # "libs": threadpoolctl's BLAS
 _editable: dict[int, dict[str, element_colours.EditableModel]] = {}   # uid -> {name: model}
 _mixed: dict[tuple[int, str], tuple] = {}         # (uid, name) -> colours its model was mixed with
 _last_dirs: dict[int, tuple] = {}                 # uid -> (dirs, seen) of the last recolour
+_records_before_save: dict[str, dict] = {}        # object name -> its model record before a save
 
 
 # ------------------------------------------------------------------------- models
@@ -853,19 +854,59 @@ def on_undo_redo_post(*_args):
 
 
 @persistent
-def on_save_pre(*_args):
-    """Save native modifiers visible in the viewport: without the add-on the file shows them."""
+def on_save_pre(filepath="", *_args):
+    """Save native modifiers visible in the viewport: without the add-on the file shows them.
+    Model files recorded relative to the .blend are recorded relative to where it is saved
+    (:func:`rebase_model_paths`)."""
     for _obj, mod in native_surfaces():
         mod.show_viewport = True
+    rebase_model_paths(filepath)
 
 
 @persistent
-def on_save_post(*_args):
-    """After a save (or a failed one): the live surfaces' native modifiers hidden again."""
+def on_save_post(filepath="", *_args):
+    """After a save (or a failed one): the live surfaces' native modifiers hidden again, and
+    the model records of a copy or a failed save back as they were."""
     for obj in live_surfaces():
         mod = obj.modifiers.get(MODIFIER)
         if mod is not None:
             mod.show_viewport = False
+    if not filepath or os.path.abspath(bpy.data.filepath) != os.path.abspath(filepath):
+        for name, rec in _records_before_save.items():
+            obj = bpy.data.objects.get(name)
+            if obj is not None:
+                obj["pvrt_live_models"] = rec
+    _records_before_save.clear()
+
+
+def rebase_model_paths(filepath: str) -> None:
+    """Record every model file that is recorded relative to the open .blend (``//``)
+    relative to ``filepath`` instead, the file about to be written (a Save As to another
+    folder would otherwise lose them); the records before are kept for
+    :func:`on_save_post`. Absolute paths, and paths a relative one cannot reach (another
+    drive), stay absolute."""
+    _records_before_save.clear()
+    if not filepath or not bpy.data.filepath:
+        return
+    start = os.path.dirname(os.path.abspath(filepath))
+    if start == os.path.dirname(os.path.abspath(bpy.data.filepath)):
+        return
+    for obj in bpy.data.objects:
+        before = _record(obj)
+        if not before or obj.library is not None:
+            continue
+        after = {}
+        for name, path in before.items():
+            if path.startswith("//"):
+                full = bpy.path.abspath(path)
+                try:
+                    path = bpy.path.relpath(full, start=start)
+                except ValueError:
+                    path = full
+            after[name] = path
+        if after != before:
+            _records_before_save[obj.name] = before
+            obj["pvrt_live_models"] = after
 
 
 @persistent

@@ -1190,3 +1190,28 @@ def test_the_live_toggle_is_an_undo_step_of_its_own():
     assert live.is_live(bpy.data.objects[name]) and live.watcher_running()
     bpy.ops.ed.undo()                                        # and before it
     assert not live.is_live(bpy.data.objects[name]) and not live.watcher_running()
+
+
+def test_save_as_to_another_folder_keeps_the_model_files_found(tmp_path):
+    """Model files recorded relative to the .blend are recorded relative to where it goes;
+    a copy saved elsewhere, and a failed save, leave the open file's records as they were."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    obj = _surface(subdivisions=1)
+    name = obj.name
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "a" / "x.blend"))
+    obj = bpy.data.objects[name]
+    model = _sh_model(len(obj.data.vertices), 256)
+    live.attach_model(obj, model, path=str(tmp_path / "a" / "x_pvrt" / "sh256.npz"))
+    assert dict(obj["pvrt_live_models"]) == {"sh256": "//x_pvrt/sh256.npz"}
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "b" / "copy.blend"), copy=True)
+    assert dict(bpy.data.objects[name]["pvrt_live_models"]) == {"sh256": "//x_pvrt/sh256.npz"}
+    with pytest.raises(RuntimeError):
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "a" / "x.blend" / "no.blend"))
+    assert dict(bpy.data.objects[name]["pvrt_live_models"]) == {"sh256": "//x_pvrt/sh256.npz"}
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "b" / "y.blend"))
+    for path in (tmp_path / "b" / "copy.blend", tmp_path / "b" / "y.blend"):
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+        obj = bpy.data.objects[name]
+        assert dict(obj["pvrt_live_models"]) == {"sh256": "//../a/x_pvrt/sh256.npz"}
+        np.testing.assert_array_equal(live.get_model(obj, "sh256").coeffs, model.coeffs)
