@@ -40,13 +40,16 @@ def _blocks(a: np.ndarray):
     return (slice(i, i + rows) for i in range(0, len(a), rows))
 
 
-def quantize(array: np.ndarray, bits: int = 16):
+def quantize(array: np.ndarray, bits: int = 16, keep_zero: bool = False):
     """Uniform quantisation with one scale and offset per coefficient (column).
 
     Parameters
     ----------
     array : (V, ...) float array; quantised along axis 0 (vertices)
     bits : 16 or 8
+    keep_zero : a column with values of both signs gets a level at exactly 0 (one level of
+        its range given up for it): where most values are near 0 and a few large (sparse
+        residual samples), those near 0 then come back no farther from it than they were
 
     Returns
     -------
@@ -62,6 +65,13 @@ def quantize(array: np.ndarray, bits: int = 16):
     lo = a.min(axis=0).astype(np.float32)
     span = a.max(axis=0).astype(np.float64) - lo
     scale = np.where(span > 0, span / (2 ** bits - 1), 1.0).astype(np.float32)
+    if keep_zero:
+        both = (lo < 0) & (lo + span > 0)
+        wide = np.where(both, span / (2 ** bits - 2), scale).astype(np.float32)
+        # offset -k * scale at or below lo, k whole: level k is 0, and the top level reaches
+        # the maximum (one level was given up for the shift)
+        zeroed = (-np.ceil(-lo.astype(np.float64) / wide) * wide).astype(np.float32)
+        scale, lo = np.where(both, wide, scale), np.where(both, zeroed, lo)
     q = np.empty(a.shape, np.uint16 if bits == 16 else np.uint8)
     for part in _blocks(a):
         q[part] = np.clip(np.rint((a[part] - lo) / scale), 0, 2 ** bits - 1)

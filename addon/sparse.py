@@ -197,7 +197,8 @@ class SparseResidualModel(Model):
 
     def quantized_arrays(self, bits: int = 16) -> dict[str, np.ndarray]:
         """The base at ``bits``, the samples at ``min(bits, SAMPLE_BITS)``."""
-        q, scale, offset = quantize(self.values, min(bits, SAMPLE_BITS))
+        # one bright sample must not move every other vertex's small ones off zero
+        q, scale, offset = quantize(self.values, min(bits, SAMPLE_BITS), keep_zero=True)
         out = self._fields(q)
         out.update(values_scale=scale, values_offset=offset)
         out.update({BASE_PREFIX + k: a for k, a in self.base.quantized_arrays(bits).items()})

@@ -209,3 +209,33 @@ def test_specs_bytes_and_fit_all(tmp_path):
     np.testing.assert_allclose(
         loaded.evaluate(DIRS[3]),
         fitted_modes[1][0].quantized(row["stored_bits"]).evaluate(DIRS[3]), atol=1e-6)
+
+
+def test_one_huge_sample_leaves_the_other_vertices_samples_in_8_bits():
+    """The samples share one 8-bit scale a channel: a bright spot of 1e4 makes its step
+    about 40, so every other vertex's residuals round to 0, and 0 is a level: they keep
+    their stored base's accuracy (before: each moved by up to half a step)."""
+    values = smooth_signal()
+    values[7, 123] += 1e4
+    values[3, 50] -= 30.0                 # and a dark one: samples of both signs
+    model, base = fitted(values, n=20.0, order=1)      # every vertex keeps samples
+    others = ~np.isin(np.arange(len(values)), (3, 7))
+    stored = model.quantized(8)
+
+    def error(m):
+        return np.abs(m.evaluate_set(DIRS)[others] - values[others]).max()
+
+    assert error(stored) <= error(base.quantized(8)) + 1e-4
+    np.testing.assert_allclose(stored.evaluate(DIRS[123])[7], values[7, 123], rtol=1e-2)
+
+
+def test_quantize_keeps_an_exact_zero_and_the_range():
+    from pvrt.addon.models import dequantize, quantize
+
+    a = np.array([[-3.7, 0.2, 5.0], [0.0, 0.0, 1.0], [10.1, 0.7, 0.0], [0.01, 0.5, 2.0]],
+                 np.float32)
+    q, scale, offset = quantize(a, 8, keep_zero=True)
+    back = dequantize(q, scale, offset)
+    assert back[1, 0] == 0.0                    # both signs: 0 exactly
+    assert np.all(np.abs(back - a) <= scale / 2 + 1e-6)
+    np.testing.assert_array_equal(quantize(a, 8)[0][:, 1:], q[:, 1:])   # one sign: as before
