@@ -18,6 +18,7 @@ the stored table is complete.
 from __future__ import annotations
 
 import hashlib
+import math
 
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
@@ -31,6 +32,14 @@ from .models import Model, SHModel, check_dirs
 #: the directions with n . d > 0). Order 19 is SH 400's fit, shared with that mode when
 #: both are fitted (else an extra order-19 fit: 450 MB of float32 at 70k vertices).
 DEFAULT_FILL_ORDER = 19
+
+
+def fill_order(n_directions: int) -> int:
+    """The SH order of the fill of a bake of ``n_directions``: ``DEFAULT_FILL_ORDER``, lower
+    where that has more coefficients than half the directions (about what a vertex faces):
+    an underdetermined fill extrapolates wildly at the edge of the faced directions, which
+    the samples there interpolate (200 directions: 21.8 dB held out at order 19, 40.8 at 3)."""
+    return max(1, min(DEFAULT_FILL_ORDER, math.isqrt(n_directions // 2) - 1))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

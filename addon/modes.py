@@ -156,7 +156,8 @@ def _fit_new(spec: str, bake, tolerance_db: float, sh_cache: dict):
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
                            sh_model=_sh(bake, L, sh_cache, smooth=True), shared=shared,
                            complete=shared["complete"], em_rounds=rounds)
-    fill = None if bake.mask.all() else _sh(bake, interp.DEFAULT_FILL_ORDER, sh_cache)
+    fill = None if bake.mask.all() else _sh(bake, interp.fill_order(len(bake.directions)),
+                                            sh_cache)
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
 
 
@@ -224,10 +225,10 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
     return cols * each + n_directions * 3 * 8 / max(n_vertices, 1)
 
 
-def sh_fits_needed(specs) -> set:
+def sh_fits_needed(specs, n_directions: int | None = None) -> set:
     """The SH fits that fitting ``specs`` uses, by their keys in :func:`fit_mode`'s cache:
-    order ``L`` for the ridge fit of an SH mode or the interpolation fill, ``('smooth', L)``
-    for a PCA base's."""
+    order ``L`` for the ridge fit of an SH mode or the interpolation fill (of a bake of
+    ``n_directions``: :func:`interp.fill_order`), ``('smooth', L)`` for a PCA base's."""
     out = set()
     for spec in parse_modes(specs):
         spec = base_spec(spec)
@@ -237,7 +238,8 @@ def sh_fits_needed(specs) -> set:
         elif m.group(3):
             out.add(("smooth", _pca_order(m)))
         elif spec == "interp":
-            out.add(interp.DEFAULT_FILL_ORDER)
+            out.add(interp.DEFAULT_FILL_ORDER if n_directions is None else
+                    interp.fill_order(n_directions))
     return out
 
 
@@ -392,7 +394,8 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
     """
     specs = parse_modes(specs)
     cache = {} if cache is None else cache
-    cache["wanted"] = sh_fits_needed(specs)
+    cache["wanted"] = sh_fits_needed(specs, len(bake.directions))
+    cache["n_directions"] = len(bake.directions)
     out = []
     for i, spec in enumerate(specs):
         started = time.perf_counter()
@@ -422,7 +425,7 @@ def _release(cache: dict, later: list[str]) -> None:
         del cache["residuals"][base]
     if any(s in ("auto", "sh:auto") or base_spec(s).startswith("shc") for s in later):
         return
-    needed = sh_fits_needed(later)
+    needed = sh_fits_needed(later, cache.get("n_directions"))
     pca_bases = {key[1] for key in needed if isinstance(key, tuple)}
     for key in [k for k in cache if isinstance(k, tuple) and k[0] == "pca"
                 and k[1] not in pca_bases]:
@@ -747,7 +750,7 @@ def fit_auto(bake, tolerance_db: float, cache: dict | None = None):
         new = [s for s in candidates_within(budget, n_directions, n_vertices, channels,
                                             energies, every_order=True) if s not in tried]
         # every SH order this round needs in one fit, not one fit per candidate
-        cache.setdefault("wanted", set()).update(sh_fits_needed(new))
+        cache.setdefault("wanted", set()).update(sh_fits_needed(new, n_directions))
         for spec in new:
             model = fit_mode(spec, bake, tolerance_db, cache)
             tried[spec] = (model, measure(model, bake))

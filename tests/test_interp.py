@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pvrt.addon import directions, fit, interp, metrics, modes
+from pvrt.addon import bake_cache, directions, fit, interp, metrics, modes, sh
 
 DIRS = directions.fibonacci_sphere(400)
 
@@ -102,3 +102,32 @@ def test_bytes_round_trip_and_quantisation():
     q = model.quantized(16)
     held = directions.heldout_directions(100)
     assert metrics.psnr(q.evaluate_set(held), model.evaluate_set(held)) > 80
+
+
+def test_the_fill_of_a_bake_of_few_directions_is_not_underdetermined():
+    """The fill's order follows the directions: at 200, SH 400 for about 110 baked
+    directions a vertex extrapolated wildly at the edge of the faced ones, which the samples
+    there interpolate."""
+    assert interp.fill_order(4000) == interp.DEFAULT_FILL_ORDER
+    assert interp.fill_order(200) == 9 and (9 + 1) ** 2 <= 200 // 2
+    assert interp.fill_order(4) == 1
+    dirs = directions.fibonacci_sphere(200)
+    held = directions.heldout_directions(40)
+    rng = np.random.default_rng(3)
+    normals = rng.normal(size=(30, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    coeffs = 0.1 * rng.normal(size=(30, 4, 16))
+    coeffs[:, :, 0] += 1.0
+
+    def part(d):
+        mask = directions.faced_mask(normals, d)
+        values = np.einsum("vck,dk->vdc", coeffs, sh.sh_basis(d, 3)).astype(np.float32)
+        return mask, values[mask]
+
+    bake = bake_cache.BakeResult(dirs, *part(dirs), 4, 0, "ray",
+                                 bake_cache.HeldOut(held, *part(held), 16))
+    assert modes.sh_fits_needed(["interp"], 200) == {9}
+    psnr = modes.measure(modes.fit_mode("interp", bake), bake)["psnr"]
+    old = interp.fit_interpolated(bake.values, bake.mask, dirs,
+                                  fill_order=interp.DEFAULT_FILL_ORDER)
+    assert psnr > modes.measure(old, bake)["psnr"] + 5.0
