@@ -111,13 +111,17 @@ def _kmeans_pp(x: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def _refill_empty(labels: np.ndarray, dist: np.ndarray, k: int) -> np.ndarray:
-    """Give every empty cluster the point farthest from its current centre."""
+    """Give every empty cluster the point farthest from its current centre among those of
+    clusters with more than one (with duplicate rows many are at distance 0: taking any
+    could empty another cluster)."""
     labels = labels.copy()
-    own = dist[np.arange(len(labels)), labels]
-    for j in np.flatnonzero(np.bincount(labels, minlength=k) == 0):
-        far = int(own.argmax())
-        labels[far] = j
-        own[far] = -1.0
+    counts = np.bincount(labels, minlength=k)
+    own = dist[np.arange(len(labels)), labels].astype(np.float64)
+    for j in np.flatnonzero(counts == 0):
+        far = int(np.where(counts[labels] > 1, own, -np.inf).argmax())
+        counts[labels[far]] -= 1
+        labels[far], counts[j] = j, 1
+        own[far] = -np.inf
     return labels
 
 

@@ -36,6 +36,16 @@ def test_kmeans_never_leaves_a_cluster_empty():
     x = np.repeat(np.eye(2), 10, axis=0)
     labels = pca.kmeans(x, 4, seed=1)
     assert set(labels) == {0, 1, 2, 3}
+    # duplicate rows, clusters up to the rows: refilling an empty cluster must not take the
+    # only point of another (a review found 7 of these 1,860 with an empty one)
+    for n_distinct in range(1, 6):
+        for reps in (1, 2, 3, 5):
+            for k in range(2, min(8, n_distinct * reps) + 1):
+                for seed in range(20):
+                    rng = np.random.default_rng(seed)
+                    x = np.repeat(rng.normal(size=(n_distinct, 3)), reps, axis=0)
+                    labels = pca.kmeans(x[rng.permutation(len(x))], k, seed)
+                    assert np.all(np.bincount(labels, minlength=k) > 0), (n_distinct, reps, k)
 
 
 def test_randomised_components_span_the_exact_subspace():
