@@ -207,11 +207,14 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     log_c = _bisect_log_step(
         lambda lc: _entropy_bytes(_table_integers(*sampled, lc)[1], len(rows)) > aim, start)
     best, tried = None, []
+    over_budget = None                     # the smallest coding tried that is over it
     fits, over = np.inf, -np.inf           # the finest step that fits, the coarsest over
     for _ in range(CODING_ROUNDS * (1 if rows.size > CHEAP_CODING_NUMBERS else 4)):
         step, coded, pieces, empty = _code_at(rows, root, least, log_c)
         if coded.size <= budget and (best is None or coded.size > best[1].size):
             best = step, coded, pieces
+        elif not empty and (over_budget is None or coded.size < over_budget[1].size):
+            over_budget = step, coded, pieces
         if (1 - 5 * CODING_MARGIN) * budget <= coded.size <= budget or empty:
             break
         if coded.size <= budget:
@@ -226,8 +229,14 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
     while best is None:                # the rare table the coder does worse on: coarser
         log_c += 1.0 / 32
         step, coded, pieces, empty = _code_at(rows, root, least, log_c)
-        if coded.size <= budget or empty:
+        if empty and over_budget is not None:
+            # a table so small that the coder's own bytes exceed its budget: over the budget
+            # by a few bytes, rather than coded as zeros
+            best = over_budget
+        elif coded.size <= budget or empty:
             best = step, coded, pieces
+        elif over_budget is None or coded.size < over_budget[1].size:
+            over_budget = step, coded, pieces
     step, coded, pieces = best
     if len(step) and np.all(step == step[0]):
         step = step[:1]              # equal weights: one step for every row

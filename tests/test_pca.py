@@ -391,6 +391,18 @@ def test_hard_tables_round_trip():
     assert np.all(np.abs(models.dequantize_shared(parts) - wide) <= 0.6 * step * (1 + 1e-5))
 
 
+def test_a_table_smaller_than_the_coder_s_own_bytes_is_not_coded_as_zeros():
+    """36 numbers at 3 bits are a 13.5-byte budget, and the coder's bytes for zeros alone
+    are more: the table goes a byte or two over it, rather than losing every number (a
+    ``pca4x1sh9``'s cluster means came back all zero)."""
+    means = (np.array([1.0, 0.98, 1.01, 0.97])[:, None] * np.eye(1, 9)
+             + 0.01 * np.random.default_rng(4).normal(size=(4, 9))).astype(np.float32)
+    parts = models.quantize_shared(means[None], mean_bits=3)
+    back = models.dequantize_shared(parts)[0]
+    assert parts[""].size <= 2 * 3 * means.size / 8
+    assert np.abs(back - means).max() <= 0.6 * parts["_step"].max() < 0.5
+
+
 def _pack(values: np.ndarray, bits: int) -> np.ndarray:
     """``values`` (n,) of at most ``bits`` bits each as a little-endian bit stream (uint8): how
     models saved with fixed-rate tables stored them."""
