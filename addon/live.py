@@ -371,15 +371,19 @@ def _local_positions(mesh) -> np.ndarray:
     return co
 
 
-def world_positions(obj) -> np.ndarray:
+def world_positions(obj, matrix=None) -> np.ndarray:
     """(V, 3) world-space vertex positions; the same array while neither the object's matrix
-    nor its vertices' positions change (an edit, an undo of one, another mesh)."""
-    key = tuple(v for row in obj.matrix_world for v in row)
+    nor its vertices' positions change (an edit, an undo of one, another mesh).
+
+    ``matrix``: the object's world matrix when not its ``matrix_world`` (a render's own
+    depsgraph: the original object's is not updated there)."""
+    matrix = obj.matrix_world if matrix is None else matrix
+    key = tuple(float(v) for row in matrix for v in row)
     co = _local_positions(obj.data)
     cached = _positions.get(_uid(obj))
     if cached is not None and cached[0] == key and np.array_equal(cached[1], co):
         return cached[2]
-    m = np.array(obj.matrix_world, dtype=np.float64)
+    m = np.array(matrix, dtype=np.float64)
     pos = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
     _positions[_uid(obj)] = (key, co, pos)
     return pos
@@ -426,13 +430,13 @@ def _corner_vertices(mesh) -> np.ndarray:
     return out
 
 
-def _triangle_planes(obj):
+def _triangle_planes(obj, matrix=None):
     """``(triangles, (normals, corners, bounds))`` of ``obj``'s mesh in world space, with
     ``bounds`` the (2, 3) corners of its vertices' box; the planes are None when the mesh is
     not closed (:data:`recolour.MAX_OPEN_EDGE_SHARE`). The triangles and whether they close
     are kept while the mesh and its faces' corners stay (a flip or an edge rotation changes
     them), the planes while :func:`world_positions` does."""
-    pos = world_positions(obj)
+    pos = world_positions(obj, matrix)
     mesh = obj.data
     corners = _corner_vertices(mesh)
     topology = (mesh.session_uid, len(mesh.vertices), len(mesh.polygons), corners)
@@ -448,19 +452,20 @@ def _triangle_planes(obj):
         mesh.loop_triangles.foreach_get("vertices", tri)
         tri = tri.reshape(-1, 3)
         closed = recolour.open_edge_share(tri) <= recolour.MAX_OPEN_EDGE_SHARE
-    mirrored = np.linalg.det(np.array(obj.matrix_world)[:3, :3]) < 0
+    mirrored = np.linalg.det(np.array(obj.matrix_world if matrix is None else matrix)
+                             [:3, :3]) < 0
     planes = (*recolour.triangle_planes(tri, pos, mirrored), np.stack([pos.min(0), pos.max(0)])
               ) if closed else None
     _triangles[_uid(obj)] = (topology, tri, closed, pos, planes)
     return tri, planes
 
 
-def facing_vertices(obj, eye) -> np.ndarray | None:
+def facing_vertices(obj, eye, matrix=None) -> np.ndarray | None:
     """(V,) bool: the vertices of ``obj``'s triangles that face ``eye`` (world space), the
     only ones a perspective view of its closed surface from outside shows
     (:func:`recolour.facing_vertices`); None (every vertex) when the mesh is not closed or
     ``eye`` is inside its bounds (from inside, back faces show)."""
-    tri, planes = _triangle_planes(obj)
+    tri, planes = _triangle_planes(obj, matrix)
     eye = np.asarray(eye, np.float64)
     if planes is None or np.all((planes[2][0] <= eye) & (eye <= planes[2][1])):
         return None
@@ -492,12 +497,13 @@ def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
     return colours
 
 
-def recolour_eye(obj, eye, name: str | None = None) -> np.ndarray:
+def recolour_eye(obj, eye, name: str | None = None, matrix=None) -> np.ndarray:
     """Recolour ``obj`` for a perspective view from ``eye`` (world space): per-vertex
     directions, only the vertices that face it (:func:`facing_vertices`) where that saves
     work."""
-    dirs = recolour.normalize(np.asarray(eye, np.float64)[None, :] - world_positions(obj))
-    seen = facing_vertices(obj, eye) if recolourer(obj, name).culls else None
+    dirs = recolour.normalize(np.asarray(eye, np.float64)[None, :] -
+                              world_positions(obj, matrix))
+    seen = facing_vertices(obj, eye, matrix) if recolourer(obj, name).culls else None
     return recolour_direction(obj, dirs, name, seen=seen)
 
 
@@ -509,15 +515,17 @@ def recolour_view(obj, view_matrix, perspective: bool, name: str | None = None) 
     return recolour_direction(obj, recolour.camera_directions(to_world, None, False), name)
 
 
-def recolour_camera(obj, camera=None, scene=None, name: str | None = None) -> np.ndarray:
-    """Recolour for a camera object (default: the scene camera)."""
+def recolour_camera(obj, camera=None, scene=None, name: str | None = None,
+                    matrix=None) -> np.ndarray:
+    """Recolour for a camera object (default: the scene camera); ``matrix``: as
+    :func:`world_positions`."""
     scene = scene or bpy.context.scene
     camera = camera or scene.camera
     if camera is None:
         raise ValueError("the scene has no camera")
     m = np.array(camera.matrix_world)
     if getattr(camera.data, "type", "PERSP") != "ORTHO":
-        return recolour_eye(obj, m[:3, 3], name)
+        return recolour_eye(obj, m[:3, 3], name, matrix)
     return recolour_direction(obj, recolour.camera_directions(m, None, False), name)
 
 
@@ -909,9 +917,20 @@ def rebase_model_paths(filepath: str) -> None:
             obj["pvrt_live_models"] = after
 
 
+def scene_camera_surfaces() -> list:
+    """The surfaces a frame change recolours for the scene camera: the live ones, and while
+    rendering (a render job, or Blender in the background: ``blender -b -a``) every one
+    showing a model, live or not (a render follows its camera whatever the viewport does)."""
+    rendering = bpy.app.background or bpy.app.is_job_running("RENDER")
+    return [o for o in bpy.data.objects
+            if o.get("pvrt_role") == "surface" and o.type == "MESH" and
+            (is_live(o) or rendering and o.get("pvrt_live_model"))]
+
+
 @persistent
 def on_frame_change_post(scene, depsgraph=None, *_args):
-    """Animation with the add-on: recolour non-native live surfaces for the scene camera.
+    """Animation with the add-on: recolour non-native surfaces (:func:`scene_camera_surfaces`)
+    for the scene camera.
 
     The camera is read from ``depsgraph`` (a render's own depsgraph during an animation
     render: the original object's matrix is not updated there).
@@ -921,12 +940,13 @@ def on_frame_change_post(scene, depsgraph=None, *_args):
     camera = scene.camera
     if depsgraph is not None:
         camera = camera.evaluated_get(depsgraph)
-    for obj in live_surfaces():
+    for obj in scene_camera_surfaces():
         if obj.modifiers.get(MODIFIER) is not None or model_name(obj).startswith("gpu") or \
                 obj.mode == "EDIT":
             continue
         try:
-            recolour_camera(obj, camera, scene)
+            recolour_camera(obj, camera, scene, matrix=None if depsgraph is None else
+                            obj.evaluated_get(depsgraph).matrix_world)
         except (KeyError, ValueError):
             pass
         else:

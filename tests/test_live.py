@@ -647,9 +647,10 @@ def test_display_and_gpu_materials_render_the_colour_in_cycles(tmp_path):
     np.testing.assert_allclose(per_pixel[inside], per_vertex[inside], atol=2e-3)
 
 
-def _assert_follows_the_scene_camera(obj, model):
-    """Live on, a keyframed camera: at each frame the colours are the model's for it."""
-    live.set_live(obj, True)
+def _assert_follows_the_scene_camera(obj, model, live_on=True):
+    """Live on (or off: the tests run Blender in the background, as ``blender -b -a``
+    does), a keyframed camera: at each frame the colours are the model's for it."""
+    live.set_live(obj, live_on)
     cam = _keyframed_camera()
     for frame in (1, 7):
         bpy.context.scene.frame_set(frame)
@@ -667,6 +668,9 @@ def test_frame_change_recolours_non_native_modes_for_the_scene_camera():
     live.set_model(obj, "sh225")
     assert live.MODIFIER not in obj.modifiers
     _assert_follows_the_scene_camera(obj, model)
+    # Blender in the background renders: its frames follow the camera with the preview off
+    _assert_follows_the_scene_camera(obj, model, live_on=False)
+    assert bpy.app.background and live.scene_camera_surfaces() == [obj]
 
 
 def test_sidebar_properties_and_toggle_operator():
@@ -1215,3 +1219,38 @@ def test_save_as_to_another_folder_keeps_the_model_files_found(tmp_path):
         obj = bpy.data.objects[name]
         assert dict(obj["pvrt_live_models"]) == {"sh256": "//../a/x_pvrt/sh256.npz"}
         np.testing.assert_array_equal(live.get_model(obj, "sh256").coeffs, model.coeffs)
+
+
+def test_an_animation_render_recolours_a_moving_surface_where_it_is(tmp_path):
+    """A render's own depsgraph moves the surface, not its original object: the frame
+    handler takes the evaluated object's matrix for the per-vertex directions."""
+    obj = _surface(subdivisions=1, location=(0, 0, 0), scale=(1, 1, 1))
+    model = _sh_model(len(obj.data.vertices), 225, seed=3)
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh225")
+    assert live.MODIFIER not in obj.modifiers
+    cam = _camera(location=(0.0, -6.0, 0.0), rotation=(np.pi / 2, 0.0, 0.0))
+    for frame, z in ((1, 0.0), (2, 1.5)):
+        obj.location.z = z
+        obj.keyframe_insert("location", frame=frame)
+    sc = bpy.context.scene
+    sc.frame_set(1)
+    sc.render.engine = "CYCLES"
+    sc.cycles.samples = 1
+    sc.render.resolution_x = sc.render.resolution_y = 8
+    sc.frame_start = sc.frame_end = 2
+    sc.render.filepath = str(tmp_path / "moving_")
+    written = {}
+
+    def after_live(scene, *_args):         # runs after the add-on's handler, before the frame
+        written[scene.frame_current] = live.read_colours(obj).copy()
+
+    bpy.app.handlers.frame_change_post.append(after_live)
+    try:
+        bpy.ops.render.render(animation=True)
+    finally:
+        bpy.app.handlers.frame_change_post.remove(after_live)
+    sc.frame_set(2)
+    eye = np.array(cam.matrix_world)[:3, 3]
+    want = model.evaluate(recolour.normalize(eye[None, :] - _world_positions(obj)))
+    np.testing.assert_allclose(written[2], recolour.rgba(want), rtol=1e-5, atol=1e-5)
