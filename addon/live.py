@@ -771,6 +771,11 @@ def watch_tick(views=None) -> float | None:
     if not surfaces:
         _watch["last"].clear()
         return None
+    if render_running():
+        # the render's frame handler writes the same meshes from its own thread: the views
+        # are compared again once it is done
+        _watch["last"].clear()
+        return MAX_INTERVAL
     # in Edit Mode the mesh's data is not the edited one (and cannot be written): skipped,
     # then recoloured for the view it comes back to
     editing = {_uid(obj) for obj in surfaces if obj.mode == "EDIT"}
@@ -917,11 +922,16 @@ def rebase_model_paths(filepath: str) -> None:
             obj["pvrt_live_models"] = after
 
 
+def render_running() -> bool:
+    """Whether a render job runs (its frame handler then runs on the render's thread)."""
+    return bpy.app.is_job_running("RENDER")
+
+
 def scene_camera_surfaces() -> list:
     """The surfaces a frame change recolours for the scene camera: the live ones, and while
     rendering (a render job, or Blender in the background: ``blender -b -a``) every one
     showing a model, live or not (a render follows its camera whatever the viewport does)."""
-    rendering = bpy.app.background or bpy.app.is_job_running("RENDER")
+    rendering = bpy.app.background or render_running()
     return [o for o in bpy.data.objects
             if o.get("pvrt_role") == "surface" and o.type == "MESH" and
             (is_live(o) or rendering and o.get("pvrt_live_model"))]
@@ -950,7 +960,7 @@ def on_frame_change_post(scene, depsgraph=None, *_args):
         except (KeyError, ValueError):
             pass
         else:
-            if not bpy.app.is_job_running("RENDER"):
+            if not render_running():
                 _watch["last"].clear()      # the viewport shows its view: the watcher redoes it
 
 
@@ -979,12 +989,15 @@ def remove_handlers(handlers) -> None:
 
 def register() -> None:
     install_handlers(_HANDLERS)
-    if live_surfaces():
-        start_watcher()
+    resume_live_surfaces()
 
 
 def unregister() -> None:
     stop_watcher()
+    for obj in live_surfaces():         # without the add-on the native path shows them
+        mod = obj.modifiers.get(MODIFIER)
+        if mod is not None:
+            mod.show_viewport = True
     remove_handlers(_HANDLERS)
     forget_models()
     recolour.stop_threads()

@@ -61,8 +61,9 @@ def apply_colours(obj, force: bool = False) -> float | None:
     uid = obj.session_uid
     if not force and _applied.get(uid) == colours:
         return None
+    if obj.mode == "EDIT":         # its colour attribute cannot be written: on leaving it
+        return None
     t0 = time.perf_counter()
-    _applied[uid] = colours
     live.recolourer(obj, name).set_colours(colours)
     if obj.modifiers.get(live.MODIFIER) is not None or live.model_name(obj).startswith("gpu"):
         live.write_packed_coefficients(obj, live.get_model(obj, name).coeffs)
@@ -71,6 +72,7 @@ def apply_colours(obj, force: bool = False) -> float | None:
         live.recolour_for_scene_or_last(obj)
     else:
         live.recolour_direction(obj, last[0], name, seen=last[1])
+    _applied[uid] = colours            # only once written: a failed write is tried again
     return time.perf_counter() - t0
 
 

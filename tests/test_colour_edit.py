@@ -377,3 +377,23 @@ def test_live_box_shows_the_ramp_and_offers_a_rebake_when_stale(tmp_path):
     ops_live.draw_live(_RampLayout(log), ctx)
     assert ("operator", "Bake Again") in log
     assert any(k == "label" and "positions changed" in t for k, t in log)
+
+
+def test_a_colour_edit_made_in_edit_mode_is_applied_on_leaving_it(tmp_path):
+    """The surface's colour attribute cannot be written in Edit Mode: the edit is not marked
+    applied there (before, it was, and never came), but on the next update after it."""
+    blend, vobj, sobj, rows = _fitted(tmp_path, "sh16")
+    d = recolour.normalize([0.3, -0.8, 0.5])
+    live.recolour_direction(sobj, d)
+    bpy.context.view_layer.objects.active = sobj
+    bpy.ops.object.mode_set(mode="EDIT")
+    new = np.random.default_rng(8).uniform(0.0, 1.0, (6, 3))
+    try:
+        volume_material.set_element_colours(_ramp_node(vobj), new)
+        bpy.context.view_layer.update()
+        assert live_colours.apply_all() == 0
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    bpy.context.view_layer.update()
+    np.testing.assert_allclose(live.read_colours(sobj), _expected(sobj, "sh16", new, d),
+                               rtol=1e-4, atol=1e-5)

@@ -1254,3 +1254,34 @@ def test_an_animation_render_recolours_a_moving_surface_where_it_is(tmp_path):
     eye = np.array(cam.matrix_world)[:3, 3]
     want = model.evaluate(recolour.normalize(eye[None, :] - _world_positions(obj)))
     np.testing.assert_allclose(written[2], recolour.rgba(want), rtol=1e-5, atol=1e-5)
+
+
+def test_disabling_the_addon_shows_the_native_path_and_enabling_hides_it_again():
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    live.set_model(obj, "sh9")
+    live.set_live(obj, True)
+    mod = obj.modifiers[live.MODIFIER]
+    assert not mod.show_viewport
+    live.unregister()
+    try:
+        assert mod.show_viewport and not live.watcher_running()
+    finally:
+        live.register()
+    assert not mod.show_viewport and live.watcher_running()
+    live.set_live(obj, False)
+
+
+def test_the_watcher_leaves_the_meshes_to_a_running_render(monkeypatch):
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    live.set_model(obj, "sh9")
+    live._set_native(obj, None)
+    live.set_live(obj, True)
+    before = live.read_colours(obj).copy()
+    monkeypatch.setattr(live, "render_running", lambda: True)
+    assert live.watch_tick(_view()[1]) == live.MAX_INTERVAL
+    np.testing.assert_array_equal(live.read_colours(obj), before)
+    monkeypatch.undo()
+    assert live.watch_tick(_view()[1]) == live.MIN_INTERVAL      # the same view, after it
+    live.set_live(obj, False)
