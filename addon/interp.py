@@ -34,11 +34,12 @@ from .models import Model, SHModel, check_dirs
 DEFAULT_FILL_ORDER = 19
 
 
-def fill_order(n_directions: int) -> int:
+def default_fill_order(n_directions: int) -> int:
     """The SH order of the fill of a bake of ``n_directions``: ``DEFAULT_FILL_ORDER``, lower
     where that has more coefficients than half the directions (about what a vertex faces):
     an underdetermined fill extrapolates wildly at the edge of the faced directions, which
-    the samples there interpolate (200 directions: 21.8 dB held out at order 19, 40.8 at 3)."""
+    the samples there interpolate (on a 200-direction test bake, held out 21.6 dB with the
+    fill at order 19, 34.4 dB at this order, 9)."""
     return max(1, min(DEFAULT_FILL_ORDER, math.isqrt(n_directions // 2) - 1))
 
 
@@ -195,14 +196,15 @@ class InterpModel(Model):
 
 
 def fit_interpolated(values, mask, dirs, fill: SHModel | None = None,
-               fill_order: int = DEFAULT_FILL_ORDER, ridge: float = fit.DEFAULT_RIDGE):
+                     fill_order: int | None = None, ridge: float = fit.DEFAULT_RIDGE):
     """Interpolated model of baked radiance, unbaked entries filled by SH.
 
     Parameters
     ----------
     values, mask, dirs : as :func:`fit.fit_sh`
     fill : optional SHModel of the same vertices used to fill unbaked entries; else one is
-        fitted at ``fill_order`` with ``ridge`` (only when some entry is unbaked)
+        fitted at ``fill_order`` (default :func:`default_fill_order` of the directions) with
+        ``ridge`` (only when some entry is unbaked)
 
     Returns
     -------
@@ -213,7 +215,8 @@ def fit_interpolated(values, mask, dirs, fill: SHModel | None = None,
     samples = values.astype(np.float32)
     if not mask.all():
         if fill is None:
-            fill = fit.fit_sh(values, mask, dirs, fill_order, ridge=ridge)
+            order = default_fill_order(len(dirs)) if fill_order is None else fill_order
+            fill = fit.fit_sh(values, mask, dirs, order, ridge=ridge)
         # Vertices of one normal bin share a mask row: evaluate the fill at their unbaked
         # directions only (a third of the entries on Neghip).
         rows, inverse = fit.mask_groups(mask)

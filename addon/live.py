@@ -896,8 +896,8 @@ def rebase_model_paths(filepath: str) -> None:
     """Record every model file that is recorded relative to the open .blend (``//``)
     relative to ``filepath`` instead, the file about to be written (a Save As to another
     folder would otherwise lose them); the records before are kept for
-    :func:`on_save_post`. Absolute paths, and paths a relative one cannot reach (another
-    drive), stay absolute."""
+    :func:`on_save_post`. Absolute paths stay as they are; one that no relative path reaches
+    from there (another drive) is recorded absolute."""
     _records_before_save.clear()
     if not filepath or not bpy.data.filepath:
         return
@@ -927,12 +927,12 @@ def render_running() -> bool:
     return bpy.app.is_job_running("RENDER")
 
 
-def scene_camera_surfaces() -> list:
-    """The surfaces a frame change recolours for the scene camera: the live ones, and while
-    rendering (a render job, or Blender in the background: ``blender -b -a``) every one
+def scene_camera_surfaces(scene) -> list:
+    """The surfaces of ``scene`` a frame change recolours for its camera: the live ones, and
+    while rendering (a render job, or Blender in the background: ``blender -b -a``) every one
     showing a model, live or not (a render follows its camera whatever the viewport does)."""
     rendering = bpy.app.background or render_running()
-    return [o for o in bpy.data.objects
+    return [o for o in scene.objects
             if o.get("pvrt_role") == "surface" and o.type == "MESH" and
             (is_live(o) or rendering and o.get("pvrt_live_model"))]
 
@@ -950,7 +950,7 @@ def on_frame_change_post(scene, depsgraph=None, *_args):
     camera = scene.camera
     if depsgraph is not None:
         camera = camera.evaluated_get(depsgraph)
-    for obj in scene_camera_surfaces():
+    for obj in scene_camera_surfaces(scene):
         if obj.modifiers.get(MODIFIER) is not None or model_name(obj).startswith("gpu") or \
                 obj.mode == "EDIT":
             continue
@@ -989,6 +989,17 @@ def remove_handlers(handlers) -> None:
 
 def register() -> None:
     install_handlers(_HANDLERS)
+    if isinstance(bpy.data, bpy.types.BlendData):
+        resume_live_surfaces()
+    else:
+        # enabling an add-on runs its register() with bpy.data restricted (Blender's
+        # RestrictBlend): the open file's surfaces are matched once it is back
+        bpy.app.timers.register(_resume_after_register, first_interval=0.0)
+
+
+def _resume_after_register() -> None:
+    """The timer :func:`register` leaves when it could not read the file's surfaces (runs
+    once)."""
     resume_live_surfaces()
 
 

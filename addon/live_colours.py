@@ -64,6 +64,7 @@ def apply_colours(obj, force: bool = False) -> float | None:
     if obj.mode == "EDIT":         # its colour attribute cannot be written: on leaving it
         return None
     t0 = time.perf_counter()
+    _applied[uid] = colours            # a write that fails is said once, not at every update
     live.recolourer(obj, name).set_colours(colours)
     if obj.modifiers.get(live.MODIFIER) is not None or live.model_name(obj).startswith("gpu"):
         live.write_packed_coefficients(obj, live.get_model(obj, name).coeffs)
@@ -72,7 +73,6 @@ def apply_colours(obj, force: bool = False) -> float | None:
         live.recolour_for_scene_or_last(obj)
     else:
         live.recolour_direction(obj, last[0], name, seen=last[1])
-    _applied[uid] = colours            # only once written: a failed write is tried again
     return time.perf_counter() - t0
 
 
@@ -82,7 +82,7 @@ def apply_all() -> int:
     for obj in editable_surfaces():
         try:
             done += apply_colours(obj) is not None
-        except (KeyError, ValueError, ReferenceError) as exc:
+        except (KeyError, ValueError, ReferenceError, RuntimeError) as exc:
             obj["pvrt_live_status"] = f"colour edit: {exc}"
     return done
 

@@ -213,7 +213,8 @@ def quantize_shared(a: np.ndarray, row_weights: np.ndarray | None = None,
         step, coded, pieces, empty = _code_at(rows, root, least, log_c)
         if coded.size <= budget and (best is None or coded.size > best[1].size):
             best = step, coded, pieces
-        elif not empty and (over_budget is None or coded.size < over_budget[1].size):
+        elif coded.size > budget and not empty and (over_budget is None or
+                                                    coded.size < over_budget[1].size):
             over_budget = step, coded, pieces
         if (1 - 5 * CODING_MARGIN) * budget <= coded.size <= budget or empty:
             break

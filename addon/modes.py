@@ -156,7 +156,7 @@ def _fit_new(spec: str, bake, tolerance_db: float, sh_cache: dict):
         return pca.fit_pca(None, None, None, int(m.group(3)), clusters,
                            sh_model=_sh(bake, L, sh_cache, smooth=True), shared=shared,
                            complete=shared["complete"], em_rounds=rounds)
-    fill = None if bake.mask.all() else _sh(bake, interp.fill_order(len(bake.directions)),
+    fill = None if bake.mask.all() else _sh(bake, interp.default_fill_order(len(bake.directions)),
                                             sh_cache)
     return interp.fit_interpolated(bake.values, bake.mask, bake.directions, fill=fill)
 
@@ -228,7 +228,7 @@ def bytes_per_vertex(spec: str, n_directions: int, n_vertices: int,
 def sh_fits_needed(specs, n_directions: int | None = None) -> set:
     """The SH fits that fitting ``specs`` uses, by their keys in :func:`fit_mode`'s cache:
     order ``L`` for the ridge fit of an SH mode or the interpolation fill (of a bake of
-    ``n_directions``: :func:`interp.fill_order`), ``('smooth', L)`` for a PCA base's."""
+    ``n_directions``: :func:`interp.default_fill_order`), ``('smooth', L)`` for a PCA base's."""
     out = set()
     for spec in parse_modes(specs):
         spec = base_spec(spec)
@@ -239,7 +239,7 @@ def sh_fits_needed(specs, n_directions: int | None = None) -> set:
             out.add(("smooth", _pca_order(m)))
         elif spec == "interp":
             out.add(interp.DEFAULT_FILL_ORDER if n_directions is None else
-                    interp.fill_order(n_directions))
+                    interp.default_fill_order(n_directions))
     return out
 
 

@@ -76,7 +76,9 @@ def test_unbaked_entries_are_filled_from_the_sh_fit():
     mask = directions.faced_mask(directions.heldout_directions(6, seed=9), DIRS)
     holes = values.copy()
     holes[~mask] = np.nan
-    sh_fill = fit.fit_sh(holes, mask, DIRS, interp.DEFAULT_FILL_ORDER)
+    # 400 directions: SH 196 (order 13), not the default order 19's 400 coefficients
+    assert interp.default_fill_order(len(DIRS)) == 13
+    sh_fill = fit.fit_sh(holes, mask, DIRS, 13)
     model = interp.fit_interpolated(holes, mask, DIRS, fill=sh_fill)
     np.testing.assert_array_equal(model.samples[mask], values[mask].astype(np.float32))
     np.testing.assert_allclose(model.samples[~mask], sh_fill.evaluate_set(DIRS)[~mask],
@@ -108,9 +110,9 @@ def test_the_fill_of_a_bake_of_few_directions_is_not_underdetermined():
     """The fill's order follows the directions: at 200, SH 400 for about 110 baked
     directions a vertex extrapolated wildly at the edge of the faced ones, which the samples
     there interpolate."""
-    assert interp.fill_order(4000) == interp.DEFAULT_FILL_ORDER
-    assert interp.fill_order(200) == 9 and (9 + 1) ** 2 <= 200 // 2
-    assert interp.fill_order(4) == 1
+    assert interp.default_fill_order(4000) == interp.DEFAULT_FILL_ORDER
+    assert interp.default_fill_order(200) == 9 and (9 + 1) ** 2 <= 200 // 2
+    assert interp.default_fill_order(4) == 1
     dirs = directions.fibonacci_sphere(200)
     held = directions.heldout_directions(40)
     rng = np.random.default_rng(3)

@@ -670,7 +670,7 @@ def test_frame_change_recolours_non_native_modes_for_the_scene_camera():
     _assert_follows_the_scene_camera(obj, model)
     # Blender in the background renders: its frames follow the camera with the preview off
     _assert_follows_the_scene_camera(obj, model, live_on=False)
-    assert bpy.app.background and live.scene_camera_surfaces() == [obj]
+    assert bpy.app.background and live.scene_camera_surfaces(bpy.context.scene) == [obj]
 
 
 def test_sidebar_properties_and_toggle_operator():
@@ -1284,4 +1284,30 @@ def test_the_watcher_leaves_the_meshes_to_a_running_render(monkeypatch):
     np.testing.assert_array_equal(live.read_colours(obj), before)
     monkeypatch.undo()
     assert live.watch_tick(_view()[1]) == live.MIN_INTERVAL      # the same view, after it
+    live.set_live(obj, False)
+
+
+def test_enabling_the_addon_with_its_data_restricted_resumes_the_file_after():
+    """Blender runs an add-on's register() with bpy.data restricted (RestrictBlend, at
+    startup and when it is enabled in the Preferences): reading the file's surfaces there
+    raised, and the add-on failed to enable. The pip module does not restrict, so the
+    restriction is put in place by hand here."""
+    import _bpy_restrict_state
+
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
+    live.set_model(obj, "sh9")
+    live.set_live(obj, True)
+    live.unregister()
+    real = bpy.data
+    bpy.data = _bpy_restrict_state._data_restrict
+    try:
+        live.register()
+    finally:
+        bpy.data = real
+    assert bpy.app.timers.is_registered(live._resume_after_register)
+    assert obj.modifiers[live.MODIFIER].show_viewport and not live.watcher_running()
+    bpy.app.timers.unregister(live._resume_after_register)
+    live._resume_after_register()                     # what the timer does once data is back
+    assert not obj.modifiers[live.MODIFIER].show_viewport and live.watcher_running()
     live.set_live(obj, False)
