@@ -1292,7 +1292,10 @@ def test_enabling_the_addon_with_its_data_restricted_resumes_the_file_after():
     startup and when it is enabled in the Preferences): reading the file's surfaces there
     raised, and the add-on failed to enable. The pip module does not restrict, so the
     restriction is put in place by hand here."""
-    import _bpy_restrict_state
+    try:
+        import _bpy_restrict_state as restrict
+    except ImportError:                     # its name before Blender 5.0
+        import bpy_restrict_state as restrict
 
     obj = _surface(subdivisions=1)
     live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
@@ -1300,7 +1303,7 @@ def test_enabling_the_addon_with_its_data_restricted_resumes_the_file_after():
     live.set_live(obj, True)
     live.unregister()
     real = bpy.data
-    bpy.data = _bpy_restrict_state._data_restrict
+    bpy.data = restrict._data_restrict
     try:
         live.register()
     finally:
