@@ -358,15 +358,23 @@ def read_colours(obj, evaluated: bool = False, depsgraph=None) -> np.ndarray:
 
 
 # -------------------------------------------------------------------------- recolour
+def _read_attribute(mesh, name: str, domain: str, data_type: str, field: str,
+                    out: np.ndarray) -> bool:
+    """Fill ``out`` from the mesh's attribute ``name`` if it has one of that domain and
+    type (much faster than the per-element collections); whether it did."""
+    attr = mesh.attributes.get(name)
+    if attr is None or attr.domain != domain or attr.data_type != data_type:
+        return False
+    attr.data.foreach_get(field, out)
+    return True
+
+
 def _local_positions(mesh) -> np.ndarray:
     """(3 V,) float32 object-space vertex positions, from the mesh's ``position`` attribute
     where it has one (7 us on Neghip's 16,650 vertices, against 0.8 ms through
-    ``mesh.vertices``)."""
+    ``mesh.vertices``; in Edit Mode it has none)."""
     co = np.empty(3 * len(mesh.vertices), np.float32)
-    attr = mesh.attributes.get("position")
-    if attr is not None and attr.domain == "POINT" and attr.data_type == "FLOAT_VECTOR":
-        attr.data.foreach_get("vector", co)
-    else:
+    if not _read_attribute(mesh, "position", "POINT", "FLOAT_VECTOR", "vector", co):
         mesh.vertices.foreach_get("co", co)
     return co
 
@@ -422,10 +430,7 @@ def _corner_vertices(mesh) -> np.ndarray:
     attribute where it has one (0.02 ms on Neghip's 99,900 corners, against 6.6 ms through
     ``mesh.loops``)."""
     out = np.empty(len(mesh.loops), np.int32)
-    attr = mesh.attributes.get(".corner_vert")
-    if attr is not None and attr.domain == "CORNER" and attr.data_type == "INT":
-        attr.data.foreach_get("value", out)
-    else:
+    if not _read_attribute(mesh, ".corner_vert", "CORNER", "INT", "value", out):
         mesh.loops.foreach_get("vertex_index", out)
     return out
 
@@ -843,15 +848,20 @@ def on_load_post(*_args):
     resume_live_surfaces()
 
 
+def _show_native(surfaces, shown: bool) -> None:
+    """Show or hide the native modifiers of ``surfaces`` in the viewport."""
+    for obj in surfaces:
+        mod = obj.modifiers.get(MODIFIER)
+        if mod is not None:
+            mod.show_viewport = shown
+
+
 def resume_live_surfaces() -> None:
     """Match the session to the file's live surfaces: their native modifiers hidden in the
     viewport (numpy recolours it) and the watcher running, or stopped when none is live."""
     _watch["last"].clear()
     surfaces = live_surfaces()
-    for obj in surfaces:
-        mod = obj.modifiers.get(MODIFIER)
-        if mod is not None:
-            mod.show_viewport = False
+    _show_native(surfaces, False)
     if surfaces:
         start_watcher()
     else:
@@ -880,10 +890,7 @@ def on_save_pre(filepath="", *_args):
 def on_save_post(filepath="", *_args):
     """After a save (or a failed one): the live surfaces' native modifiers hidden again, and
     the model records of a copy or a failed save back as they were."""
-    for obj in live_surfaces():
-        mod = obj.modifiers.get(MODIFIER)
-        if mod is not None:
-            mod.show_viewport = False
+    _show_native(live_surfaces(), False)
     if not filepath or os.path.abspath(bpy.data.filepath) != os.path.abspath(filepath):
         for name, rec in _records_before_save.items():
             obj = bpy.data.objects.get(name)
@@ -1005,10 +1012,7 @@ def _resume_after_register() -> None:
 
 def unregister() -> None:
     stop_watcher()
-    for obj in live_surfaces():         # without the add-on the native path shows them
-        mod = obj.modifiers.get(MODIFIER)
-        if mod is not None:
-            mod.show_viewport = True
+    _show_native(live_surfaces(), True)      # without the add-on the native path shows them
     remove_handlers(_HANDLERS)
     forget_models()
     recolour.stop_threads()

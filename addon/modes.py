@@ -395,12 +395,11 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
     specs = parse_modes(specs)
     cache = {} if cache is None else cache
     cache["wanted"] = sh_fits_needed(specs, len(bake.directions))
-    cache["n_directions"] = len(bake.directions)
     out = []
     for i, spec in enumerate(specs):
         started = time.perf_counter()
         model = fit_mode(spec, bake, tolerance_db, cache)
-        _release(cache, specs[i + 1:])
+        _release(cache, specs[i + 1:], len(bake.directions))
         if bake.ramp is not None:
             model = element_colours.EditableModel(model, bake.ramp)
         seconds = time.perf_counter() - started
@@ -412,20 +411,21 @@ def fit_all(specs, bake, tolerance_db: float = 30.0, progress=None,
     return out
 
 
-def _release(cache: dict, later: list[str]) -> None:
+def _release(cache: dict, later: list[str], n_directions: int) -> None:
     """Drop from :func:`fit_mode`'s ``cache`` what no spec in ``later`` uses: a sparse
     base's residual (the size of the bake's values), a PCA base's preparation (its k-means
     features and labels, its view of the base's coefficients, which keeps them alive, and its
     completion, whose normal matrices take 2.6 GB at SH 1,600 on Neghip) and the SH fits of
     the orders no later spec needs. Nothing when an ``auto`` or ``sh:auto`` spec
     follows (it may try any order) or an SH-per-channel one (the data set its orders). The
-    fitted modes stay (``cache['models']``)."""
+    fitted modes stay (``cache['models']``). ``n_directions``: the bake's (the interpolation
+    fill's order follows it)."""
     later_bases = {(split_sparse(s) or (None,))[0] for s in later}
     for base in set(cache.get("residuals", {})) - later_bases:
         del cache["residuals"][base]
     if any(s in ("auto", "sh:auto") or base_spec(s).startswith("shc") for s in later):
         return
-    needed = sh_fits_needed(later, cache.get("n_directions"))
+    needed = sh_fits_needed(later, n_directions)
     pca_bases = {key[1] for key in needed if isinstance(key, tuple)}
     for key in [k for k in cache if isinstance(k, tuple) and k[0] == "pca"
                 and k[1] not in pca_bases]:

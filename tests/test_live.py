@@ -1101,6 +1101,19 @@ def test_a_model_fitted_to_another_mesh_is_refused_with_a_message():
         obj["pvrt_live_status"]
 
 
+def _live_sh9_surface(native=True):
+    """``(obj, model)``: a live surface showing an sh9 model; without ``native`` recoloured
+    by numpy alone, as modes beyond the native path are."""
+    obj = _surface(subdivisions=1)
+    model = _sh_model(len(obj.data.vertices), 9)
+    live.attach_model(obj, model)
+    live.set_model(obj, "sh9")
+    if not native:
+        live._set_native(obj, None)
+    live.set_live(obj, True)
+    return obj, model
+
+
 def test_perspective_recolour_follows_an_edit_of_the_mesh():
     """The cached world positions follow the vertices, not only the object's matrix."""
     obj = _surface(subdivisions=1)
@@ -1120,12 +1133,7 @@ def test_perspective_recolour_follows_an_edit_of_the_mesh():
 def test_the_watcher_skips_a_surface_in_edit_mode_and_recolours_it_after():
     """In Edit Mode the colour attribute cannot be written: the timer must not raise (Blender
     drops a timer that raises), and the surface is recoloured for the view it comes back to."""
-    obj = _surface(subdivisions=1)
-    model = _sh_model(len(obj.data.vertices), 9)
-    live.attach_model(obj, model)
-    live.set_model(obj, "sh9")
-    live._set_native(obj, None)
-    live.set_live(obj, True)
+    obj, model = _live_sh9_surface(native=False)
     live.watch_tick(_view()[1])
     bpy.context.view_layer.objects.active = obj
     bpy.ops.object.mode_set(mode="EDIT")
@@ -1147,11 +1155,7 @@ def test_the_watcher_skips_a_surface_in_edit_mode_and_recolours_it_after():
 def test_a_vertex_count_changed_after_the_fit_is_a_status_not_a_dead_watcher(perspective):
     import bmesh
 
-    obj = _surface(subdivisions=1)
-    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
-    live.set_model(obj, "sh9")
-    live._set_native(obj, None)
-    live.set_live(obj, True)
+    obj, _ = _live_sh9_surface(native=False)
     bm = bmesh.new()
     bm.from_mesh(obj.data)
     bm.verts.ensure_lookup_table()
@@ -1166,10 +1170,7 @@ def test_a_vertex_count_changed_after_the_fit_is_a_status_not_a_dead_watcher(per
 
 
 def test_a_failed_save_hides_the_native_modifier_of_a_live_surface_again(tmp_path):
-    obj = _surface(subdivisions=1)
-    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
-    live.set_model(obj, "sh9")
-    live.set_live(obj, True)
+    obj, _ = _live_sh9_surface()
     assert not obj.modifiers[live.MODIFIER].show_viewport
     blocked = tmp_path / "file"
     blocked.write_text("")                                  # a file where a folder must be
@@ -1257,10 +1258,7 @@ def test_an_animation_render_recolours_a_moving_surface_where_it_is(tmp_path):
 
 
 def test_disabling_the_addon_shows_the_native_path_and_enabling_hides_it_again():
-    obj = _surface(subdivisions=1)
-    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
-    live.set_model(obj, "sh9")
-    live.set_live(obj, True)
+    obj, _ = _live_sh9_surface()
     mod = obj.modifiers[live.MODIFIER]
     assert not mod.show_viewport
     live.unregister()
@@ -1273,11 +1271,7 @@ def test_disabling_the_addon_shows_the_native_path_and_enabling_hides_it_again()
 
 
 def test_the_watcher_leaves_the_meshes_to_a_running_render(monkeypatch):
-    obj = _surface(subdivisions=1)
-    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
-    live.set_model(obj, "sh9")
-    live._set_native(obj, None)
-    live.set_live(obj, True)
+    obj, _ = _live_sh9_surface(native=False)
     before = live.read_colours(obj).copy()
     monkeypatch.setattr(live, "render_running", lambda: True)
     assert live.watch_tick(_view()[1]) == live.MAX_INTERVAL
@@ -1297,10 +1291,7 @@ def test_enabling_the_addon_with_its_data_restricted_resumes_the_file_after():
     except ImportError:                     # its name before Blender 5.0
         import bpy_restrict_state as restrict
 
-    obj = _surface(subdivisions=1)
-    live.attach_model(obj, _sh_model(len(obj.data.vertices), 9))
-    live.set_model(obj, "sh9")
-    live.set_live(obj, True)
+    obj, _ = _live_sh9_surface()
     live.unregister()
     real = bpy.data
     bpy.data = restrict._data_restrict
