@@ -716,7 +716,8 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
     if method == "ortho":
         settings.update(ortho_res=ortho.res, ortho_scale=round(ortho.scale, 9))
     inputs = input_hashes(surface_obj, volume_obj, method, settings)
-    cache = BakeCache(cache_dir, inputs, parts, ramp=ramp)
+    cache = BakeCache(cache_dir, inputs, parts, ramp=ramp,
+                       surface_matrix=world_matrix(surface_obj))
     status = cache.open(resume=resume)
     if status in ("stale", "resumed") or resume:
         log(cache.message)

@@ -320,13 +320,17 @@ class BakeCache:
     parts : list of Part
     ramp : element_colours.Ramp of an editable-colours bake (written into the index, not part
         of its key: the colours it records may change without making the cache stale)
+    surface_matrix : (4, 4) world matrix of the surface when baked (written into the index,
+        not part of its key: the mesh's hash has its world positions), read back by
+        :func:`surface_matrix`
     """
 
-    def __init__(self, path, inputs: dict, parts: list[Part], ramp=None):
+    def __init__(self, path, inputs: dict, parts: list[Part], ramp=None, surface_matrix=None):
         self.path = Path(path)
         self.inputs = {str(k): str(v) for k, v in inputs.items()}
         self.parts = {p.name: p for p in parts}
         self.ramp = ramp
+        self.surface_matrix = surface_matrix
         self.status = None        # "new", "resumed", "restarted", "stale"
         self.message = ""
 
@@ -439,6 +443,8 @@ class BakeCache:
         index["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         if self.ramp is not None:
             index["ramp"] = json.loads(self.ramp.to_json())
+        if self.surface_matrix is not None:
+            index["surface_matrix"] = np.asarray(self.surface_matrix, np.float64).tolist()
         self._atomic_write(INDEX, json.dumps(index, indent=1).encode())
 
     # -- files
@@ -557,6 +563,17 @@ def load_result(path, *, stats: dict | None = None) -> BakeResult:
     return BakeResult(main.directions, main.mask, packed, main.samples, main.seed,
                       index.get("inputs", {}).get("method", ""), heldout, path,
                       dict(stats or {}), ramp=ramp)
+
+
+def surface_matrix(path) -> np.ndarray | None:
+    """(4, 4) float64 world matrix the surface had when the bake in ``path`` was made (the
+    frame of its directions); None for a bake that did not record it, or no bake."""
+    try:
+        with open(Path(path) / INDEX) as f:
+            m = json.load(f).get("surface_matrix")
+    except (OSError, ValueError):
+        return None
+    return None if m is None else np.array(m, np.float64).reshape(4, 4)
 
 
 def _element_channels(parts: dict, ramp, path) -> dict:

@@ -74,6 +74,20 @@ def modifier_input_path(modifier_name: str, identifier: str) -> str:
     return legacy_modifier_input_path(modifier_name, identifier)
 
 
+def modifier_input(mod, identifier: str):
+    """The value of a Geometry Nodes modifier's input ``identifier``."""
+    return getattr(mod.properties.inputs, identifier).value if GN_INPUTS_ARE_RNA \
+        else mod[identifier]
+
+
+def set_modifier_input(mod, identifier: str, value) -> None:
+    """Set a Geometry Nodes modifier's input ``identifier`` to ``value``."""
+    if GN_INPUTS_ARE_RNA:
+        getattr(mod.properties.inputs, identifier).value = value
+    else:
+        mod[identifier] = value
+
+
 def exit_process(code: int) -> None:
     """End the process with ``code`` once output is flushed, where exit may hang (4.5)."""
     if not EXIT_MAY_HANG:

@@ -8,6 +8,11 @@ registered class to be read:
   ``gpu9`` / ``gpu16`` for the GPU per-pixel material over ``sh9`` / ``sh16``;
 - ``obj["pvrt_live_models"]``: ``{name: path of its .npz ('' if in memory only)}``;
 - ``obj["pvrt_live_status"]``: what the panel shows (e.g. a mode that cannot fit);
+- ``obj["pvrt_frame_x"]``, ``["pvrt_frame_y"]``, ``["pvrt_frame_z"]``: the model frame, the
+  columns of the object's world matrix (3 x 3 part) when it was baked. The models' directions
+  are world directions of that time; every path maps a view direction through the object's
+  matrix now into that frame (:func:`set_model_frame`), so moving, turning or scaling the
+  surface after the bake turns its colours with it, as a baked texture would;
 - ``obj["pvrt_editable_colours"]`` (0/1): some attached model was fitted to an
   editable-colours bake (:mod:`.element_colours`): it is shown mixed with the current colours
   of the volume's Transfer Function ramp (:func:`display_colours`; edits are followed by
@@ -67,16 +72,70 @@ _models: dict[int, dict[str, object]] = {}       # obj.session_uid -> {name: mod
 _recolourers: dict[tuple[int, str], recolour.Recolourer] = {}
 _positions: dict[int, tuple] = {}       # uid -> (matrix key, (3 V,) object space, (V, 3) world)
 _triangles: dict[int, tuple] = {}   # uid -> (topology, triangles, closed, positions, planes+box)
-_watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0, "editing": set()}
+_watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0, "editing": set(),
+          "placed": {}, "view": None}
 _stats: dict[int, dict] = {}                      # uid -> {"times": deque, "ms": float}
 _blas = {}                                        # "libs": threadpoolctl's BLAS controllers
 _editable: dict[int, dict[str, element_colours.EditableModel]] = {}   # uid -> {name: model}
 _mixed: dict[tuple[int, str], tuple] = {}         # (uid, name) -> colours its model was mixed with
 _last_dirs: dict[int, tuple] = {}                 # uid -> (dirs, seen) of the last recolour
+_frame_maps: dict[int, tuple] = {}                # uid -> (frame and matrix, their map)
 _records_before_save: dict[str, dict] = {}        # object name -> its model record before a save
 
 
 # ------------------------------------------------------------------------- models
+FRAME_PROPERTIES = display.FRAME_PROPERTIES
+
+
+def set_model_frame(obj, matrix) -> None:
+    """Record that ``obj``'s models hold directions of the world frame of ``matrix`` (the
+    (4, 4) or (3, 3) world matrix it had when baked; a translation does not move directions,
+    so only the 3 x 3 part counts), and give it to the native modifier."""
+    m = np.asarray(matrix, np.float64)[:3, :3]
+    for axis, name in enumerate(FRAME_PROPERTIES):
+        obj[name] = m[:, axis].tolist()
+    mod = obj.modifiers.get(MODIFIER)
+    if mod is not None and mod.node_group is not None:
+        _set_native_frame(mod, m)
+
+
+def _frame_columns(obj) -> tuple | None:
+    try:
+        return tuple(tuple(obj[name]) for name in FRAME_PROPERTIES)
+    except KeyError:
+        return None
+
+
+def model_frame(obj) -> np.ndarray | None:
+    """(3, 3) float64 linear part of the world matrix ``obj`` had when its models were baked
+    (:func:`set_model_frame`); None if none was recorded (the directions are taken as world
+    directions then, as before the frame was recorded)."""
+    columns = _frame_columns(obj)
+    return None if columns is None else np.array(columns, np.float64).T
+
+
+def _frame_map(obj, matrix=None) -> np.ndarray | None:
+    """(3, 3) map of a world direction now into the model frame, ``frame @ inv(now)``; None
+    when it is the identity (the surface has not moved since the bake) or ``now`` is
+    singular (a surface scaled to nothing shows nothing). Kept while both stay."""
+    columns = _frame_columns(obj)
+    if columns is None:
+        return None
+    now = obj.matrix_world if matrix is None else matrix
+    key = (columns, tuple(v for row in now for v in row))
+    cached = _frame_maps.get(_uid(obj))
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    try:
+        a = np.array(columns, np.float64).T @ np.linalg.inv(np.array(now, np.float64)[:3, :3])
+    except np.linalg.LinAlgError:
+        a = None
+    if a is not None and np.allclose(a, np.eye(3), rtol=0.0, atol=1e-6):
+        a = None
+    _frame_maps[_uid(obj)] = (key, a)
+    return a
+
+
 def _uid(obj) -> int:
     return obj.session_uid
 
@@ -216,7 +275,9 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
     """Make ``model`` available to the live preview of ``obj``; returns its name.
 
     ``path``: write ``model.to_arrays()`` there (an .npz) and record it (relative to the
-    .blend when saved), so reopening the file finds it. The SH model shown natively or by the
+    .blend when saved), so reopening the file finds it. A first model records the object's
+    matrix now as the model frame, unless one was recorded (:func:`set_model_frame`: the
+    bake's). The SH model shown natively or by the
     GPU material (:func:`set_model`), or any SH model with ``store_attributes=True``, is also
     stored in the mesh as packed colour attributes: the native GN path and the GPU material
     read those, and they bring the model back without any file. ``write=False``: ``path``
@@ -225,6 +286,8 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
     budgets share a model name). SH names must stay ``sh<K>``.
     """
     name = name or model.name
+    if model_frame(obj) is None:
+        set_model_frame(obj, obj.matrix_world)
     _recolourers.pop((_uid(obj), name), None)
     if isinstance(model, element_colours.EditableModel):
         _editable.setdefault(_uid(obj), {})[name] = model
@@ -478,19 +541,24 @@ def facing_vertices(obj, eye, matrix=None) -> np.ndarray | None:
 
 
 def recolour_direction(obj, dirs: np.ndarray, name: str | None = None,
-                       update: str = "update", seen: np.ndarray | None = None) -> np.ndarray:
-    """Recolour ``obj`` for ``dirs`` (3,) or (V, 3); returns the colours written.
+                       update: str = "update", seen: np.ndarray | None = None,
+                       matrix=None) -> np.ndarray:
+    """Recolour ``obj`` for world directions ``dirs`` (3,) or (V, 3), mapped into the model
+    frame (:func:`set_model_frame`); returns the colours written.
 
     ``seen``: (V,) bool, the vertices to recolour (:func:`facing_vertices`); the others keep
-    the colours they have (another view may show them).
+    the colours they have (another view may show them). ``matrix``: as
+    :func:`world_positions`.
     """
     t0 = time.perf_counter()
     rec = recolourer(obj, name)
     if rec.n_vertices != len(obj.data.vertices):
         raise ValueError(f"{rec.name} was fitted to {rec.n_vertices} vertices, the mesh has "
                          f"{len(obj.data.vertices)}: undo the edit, or bake and fit again")
+    a = _frame_map(obj, matrix)
+    model_dirs = dirs if a is None else recolour.normalize(np.asarray(dirs, np.float64) @ a.T)
     with _blas_threads(rec.stored_values):
-        colours = rec.colours(dirs, seen)
+        colours = rec.colours(model_dirs, seen)
     if seen is not None:
         colour_attribute(obj.data)                  # made right first, to read it back
         shown = read_colours(obj)
@@ -509,7 +577,7 @@ def recolour_eye(obj, eye, name: str | None = None, matrix=None) -> np.ndarray:
     dirs = recolour.normalize(np.asarray(eye, np.float64)[None, :] -
                               world_positions(obj, matrix))
     seen = facing_vertices(obj, eye, matrix) if recolourer(obj, name).culls else None
-    return recolour_direction(obj, dirs, name, seen=seen)
+    return recolour_direction(obj, dirs, name, seen=seen, matrix=matrix)
 
 
 def recolour_view(obj, view_matrix, perspective: bool, name: str | None = None) -> np.ndarray:
@@ -531,7 +599,8 @@ def recolour_camera(obj, camera=None, scene=None, name: str | None = None,
     m = np.array(camera.matrix_world)
     if getattr(camera.data, "type", "PERSP") != "ORTHO":
         return recolour_eye(obj, m[:3, 3], name, matrix)
-    return recolour_direction(obj, recolour.camera_directions(m, None, False), name)
+    return recolour_direction(obj, recolour.camera_directions(m, None, False), name,
+                              matrix=matrix)
 
 
 def _note(obj, seconds: float) -> None:
@@ -629,11 +698,22 @@ def _set_material(mesh, mat) -> None:
         mesh.materials[0] = mat
 
 
-def _native_key(ng) -> str:
+def _native_key(ng, name: str = "Orthographic") -> str:
     for item in ng.interface.items_tree:
-        if getattr(item, "in_out", "") == "INPUT" and item.name == "Orthographic":
+        if getattr(item, "in_out", "") == "INPUT" and item.name == name:
             return item.identifier
-    raise KeyError("Orthographic")
+    raise KeyError(name)
+
+
+def _set_native_frame(mod, frame: np.ndarray) -> None:
+    """The native group's "Frame X/Y/Z" inputs: the model frame's columns (groups built
+    before the frame was an input have none: they keep world directions)."""
+    for axis, name in enumerate(display.NATIVE_FRAME_INPUTS):
+        try:
+            key = _native_key(mod.node_group, name)
+        except KeyError:
+            return
+        compat.set_modifier_input(mod, key, [float(v) for v in frame[:, axis]])
 
 
 def _set_native(obj, K: int | None) -> None:
@@ -649,6 +729,9 @@ def _set_native(obj, K: int | None) -> None:
         mod = obj.modifiers.new(MODIFIER, "NODES")
     if mod.node_group is not ng:
         mod.node_group = ng
+    if model_frame(obj) is None:
+        set_model_frame(obj, obj.matrix_world)
+    _set_native_frame(mod, model_frame(obj))
     _add_native_driver(obj, ng)
     mod.show_render = True
     mod.show_viewport = not is_live(obj)
@@ -765,7 +848,8 @@ def _view_signatures():
 
 
 def watch_tick(views=None) -> float | None:
-    """The timer callback: recolour when a 3D view moved; back off while nothing moves.
+    """The timer callback: recolour when a 3D view moved, or a surface (for the view that
+    moved last); back off while nothing moves.
 
     ``views``: optional iterable of ``(key, signature, view_matrix, perspective)`` (tests);
     default the open 3D views. Returns the next interval, or None (timer stops) when no
@@ -797,10 +881,15 @@ def watch_tick(views=None) -> float | None:
     for key in list(_watch["last"]):
         if key not in seen:
             del _watch["last"][key]
+    placed = {_uid(obj): tuple(v for row in obj.matrix_world for v in row) for obj in surfaces}
+    if moved is None and placed != _watch["placed"] and _watch["view"] is not None:
+        moved = _watch["view"]             # a surface moved: its view directions turned
+    _watch["placed"] = placed
     if moved is None:
         _watch["interval"] = min(_watch["interval"] * BACKOFF, MAX_INTERVAL)
         return _watch["interval"]
     vm, persp = moved
+    _watch["view"] = (np.array(vm, np.float64), persp)
     forget_removed_objects()
     for obj in surfaces:
         if _uid(obj) in editing:
@@ -1022,7 +1111,7 @@ def _session_caches() -> tuple:
     """Every dict this module keeps per object, keyed by its ``session_uid`` (or a tuple
     starting with it)."""
     return (_models, _recolourers, _positions, _triangles, _stats, _editable, _mixed,
-            _last_dirs)
+            _last_dirs, _frame_maps)
 
 
 def forget_removed_objects() -> None:

@@ -134,11 +134,21 @@ def fit_surface(surface_obj, blend_path, specs, *, tolerance_db: float = 30.0,
         fitted = modes.fit_all(specs, result, tolerance_db, progress=progress)
     out = fit_dir(blend_path)
     modes.save(out, fitted, inputs_hash=str(result.stats.get("inputs_hash", "")))
+    _set_bake_frame(surface_obj, blend_path)
     for model, row in fitted:
         live.attach_model(surface_obj, model, path=out / f"{modes.file_stem(row['spec'])}.npz",
                           write=False, name=row["spec"])
     live.set_model(surface_obj, fitted[0][1]["spec"])
     return [row for _, row in fitted]
+
+
+def _set_bake_frame(surface_obj, blend_path) -> None:
+    """The surface's model frame: its world matrix when baked (the object's now for a bake
+    that did not record it)."""
+    from . import bake_cache, live
+
+    frame = bake_cache.surface_matrix(bake_dir(blend_path))
+    live.set_model_frame(surface_obj, surface_obj.matrix_world if frame is None else frame)
 
 
 def attach_fitted(surface_obj, blend_path) -> list[dict]:
@@ -147,6 +157,7 @@ def attach_fitted(surface_obj, blend_path) -> list[dict]:
 
     folder = fit_dir(blend_path)
     rows = modes.load_summary(folder)["modes"]
+    _set_bake_frame(surface_obj, blend_path)
     for row in rows:
         live.attach_model(surface_obj, modes.load(folder, row["spec"]),
                           path=folder / f"{modes.file_stem(row['spec'])}.npz", write=False,

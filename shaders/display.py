@@ -26,7 +26,11 @@ COLOR_ATTRIBUTE = "pvrt_color"
 DISPLAY_MATERIAL = "PVRT Display"
 NATIVE_GROUP = "PVRT Native SH{K}"
 GPU_MATERIAL = "PVRT GPU SH{K}"
-NATIVE_VERSION = 3
+NATIVE_VERSION = 4
+#: Inputs of the native group (and object properties read by the GPU material) holding the
+#: model frame's columns: see ``live.set_model_frame``.
+NATIVE_FRAME_INPUTS = ("Frame X", "Frame Y", "Frame Z")
+FRAME_PROPERTIES = ("pvrt_frame_x", "pvrt_frame_y", "pvrt_frame_z")
 
 
 class NodeMath:
@@ -236,7 +240,9 @@ def build_gpu_material(K: int, channels: int = 4, prefix: str | None = None):
     """Per-pixel SH material for ``K`` (9 or 16) coefficients in packed colour attributes.
 
     The basis is evaluated from the Geometry node's Incoming vector (surface to viewer,
-    world space: exactly this module's direction convention), per pixel, exact perspective.
+    world space: exactly this module's direction convention), per pixel, exact perspective,
+    taken into object space and then into the model frame (the object's properties
+    :data:`FRAME_PROPERTIES`, as the native group's inputs).
     Returns ``(material, plan)``; when ``plan['ok']`` is False (too many attributes) no
     material is made and ``material`` is None.
     """
@@ -246,19 +252,32 @@ def build_gpu_material(K: int, channels: int = 4, prefix: str | None = None):
     existing = bpy.data.materials.get(GPU_MATERIAL.format(K=K))
     if existing is not None and existing.get("pvrt_role") == "gpu" and \
             existing.get("pvrt_prefix", "") == (prefix or "") and \
-            existing.get("pvrt_attributes") == plan["attributes"]:
+            existing.get("pvrt_attributes") == plan["attributes"] and \
+            existing.get("pvrt_version") == NATIVE_VERSION:
         return existing, plan
     L = int(round(math.sqrt(K))) - 1
     names = recolour.packed_attribute_names(K, channels, prefix)
     mat = _new_material(GPU_MATERIAL.format(K=K))
     mat["pvrt_prefix"] = prefix or ""
+    mat["pvrt_version"] = NATIVE_VERSION
     nt = mat.node_tree
     geo = nt.nodes.new("ShaderNodeNewGeometry")
-    geo.location = (-1600, 0)
+    geo.location = (-2300, 0)
+    to_local = nt.nodes.new("ShaderNodeVectorTransform")
+    to_local.vector_type, to_local.convert_from, to_local.convert_to = "VECTOR", "WORLD", "OBJECT"
+    to_local.location = (-2140, 0)
+    nt.links.new(geo.outputs["Incoming"], to_local.inputs[0])
+    columns = []
+    for axis, name in enumerate(FRAME_PROPERTIES):
+        attr = nt.nodes.new("ShaderNodeAttribute")
+        attr.attribute_type, attr.attribute_name = "OBJECT", name
+        attr.location = (-2140, -200 - 160 * axis)
+        columns.append(attr.outputs["Vector"])
+    framed = _frame_nodes(nt, to_local.outputs[0], columns, x=-1960, y=0)
     norm = nt.nodes.new("ShaderNodeVectorMath")
     norm.operation = "NORMALIZE"
     norm.location = (-1420, 0)
-    nt.links.new(geo.outputs["Incoming"], norm.inputs[0])
+    nt.links.new(framed, norm.inputs[0])
     sep = nt.nodes.new("ShaderNodeSeparateXYZ")
     sep.location = (-1260, 0)
     nt.links.new(norm.outputs["Vector"], sep.inputs[0])
@@ -294,10 +313,12 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     """Geometry Nodes group: SH colour of every vertex for the scene camera into ``pvrt_color``.
 
     Direction per vertex: ``normalize(camera_location - world_position)`` (perspective) or the
-    camera's backward axis (input "Orthographic" = 1, driven from the scene camera's type).
-    Camera from the Active Camera node, transforms from Object Info (world space), so nothing
-    in it needs Python. Without a scene camera it stores nothing (the last colours stay). Coefficients come from the packed colour attributes of
-    :func:`recolour.packed_attribute_names`.
+    camera's backward axis (input "Orthographic" = 1, driven from the scene camera's type),
+    taken into object space and then into the model frame: inputs "Frame X/Y/Z", the columns
+    of the object's world matrix when baked (``live.set_model_frame``). Camera from the Active
+    Camera node, transforms from Object Info, so nothing in it needs Python. Without a scene
+    camera it stores nothing (the last colours stay). Coefficients come from the packed colour
+    attributes of :func:`recolour.packed_attribute_names`.
     """
     name = NATIVE_GROUP.format(K=K)
     ng = bpy.data.node_groups.get(name)
@@ -312,48 +333,62 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     iface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
     ortho = iface.new_socket("Orthographic", in_out="INPUT", socket_type="NodeSocketFloat")
     ortho.min_value, ortho.max_value, ortho.default_value = 0.0, 1.0, 0.0
+    for axis, name in enumerate(NATIVE_FRAME_INPUTS):
+        column = iface.new_socket(name, in_out="INPUT", socket_type="NodeSocketVector")
+        column.default_value = tuple(float(axis == r) for r in range(3))
     iface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
     n, links = ng.nodes.new, ng.links
     gin = n("NodeGroupInput")
     gin.location = (-1800, 0)
     gout = n("NodeGroupOutput")
     self_obj = n("GeometryNodeSelfObject")
-    self_obj.location = (-1800, -300)
+    self_obj.location = (-2160, -300)
     self_info = n("GeometryNodeObjectInfo")
     self_info.transform_space = "ORIGINAL"
-    self_info.location = (-1620, -300)
+    self_info.location = (-1980, -300)
     links.new(self_obj.outputs[0], self_info.inputs["Object"])
+    to_local = n("FunctionNodeInvertMatrix")
+    to_local.location = (-1800, -300)
+    links.new(self_info.outputs["Transform"], to_local.inputs[0])
     cam = n("GeometryNodeInputActiveCamera")
-    cam.location = (-1800, -500)
+    cam.location = (-2160, -500)
     cam_info = n("GeometryNodeObjectInfo")
     cam_info.transform_space = "ORIGINAL"
-    cam_info.location = (-1620, -500)
+    cam_info.location = (-1980, -500)
     links.new(cam.outputs[0], cam_info.inputs["Object"])
+    # the view direction in object space, then into the model frame (the object's matrix
+    # when baked): the colours turn with the object
+    eye = n("FunctionNodeTransformPoint")
+    eye.location = (-1620, -300)
+    links.new(cam_info.outputs["Location"], eye.inputs["Vector"])
+    links.new(to_local.outputs[0], eye.inputs["Transform"])
     pos = n("GeometryNodeInputPosition")
     pos.location = (-1620, -150)
-    world = n("FunctionNodeTransformPoint")
-    world.location = (-1440, -150)
-    links.new(pos.outputs[0], world.inputs["Vector"])
-    links.new(self_info.outputs["Transform"], world.inputs["Transform"])
     to_cam = n("ShaderNodeVectorMath")
     to_cam.operation = "SUBTRACT"
-    to_cam.location = (-1260, -300)
-    links.new(cam_info.outputs["Location"], to_cam.inputs[0])
-    links.new(world.outputs[0], to_cam.inputs[1])
+    to_cam.location = (-1440, -300)
+    links.new(eye.outputs[0], to_cam.inputs[0])
+    links.new(pos.outputs[0], to_cam.inputs[1])
+    back_world = n("FunctionNodeTransformDirection")
+    back_world.location = (-1620, -600)
+    back_world.inputs["Direction"].default_value = (0.0, 0.0, 1.0)
+    links.new(cam_info.outputs["Transform"], back_world.inputs["Transform"])
     back = n("FunctionNodeTransformDirection")
     back.location = (-1440, -600)
-    back.inputs["Direction"].default_value = (0.0, 0.0, 1.0)
-    links.new(cam_info.outputs["Transform"], back.inputs["Transform"])
+    links.new(back_world.outputs[0], back.inputs["Direction"])
+    links.new(to_local.outputs[0], back.inputs["Transform"])
     mix = n("ShaderNodeMix")
     mix.data_type = "VECTOR"
-    mix.location = (-1080, -300)
+    mix.location = (-1260, -300)
     links.new(gin.outputs["Orthographic"], mix.inputs["Factor"])
     links.new(to_cam.outputs[0], mix.inputs[4])
     links.new(back.outputs[0], mix.inputs[5])
+    framed = _frame_nodes(ng, mix.outputs[1], [gin.outputs[f] for f in NATIVE_FRAME_INPUTS],
+                          x=-1080, y=-300)
     norm = n("ShaderNodeVectorMath")
     norm.operation = "NORMALIZE"
     norm.location = (-900, -300)
-    links.new(mix.outputs[1], norm.inputs[0])
+    links.new(framed, norm.inputs[0])
     # the basis and the per-channel sums are node groups of their own: building one big tree
     # is quadratic in its node count (every RNA edit re-runs the tree update)
     L = int(round(math.sqrt(K))) - 1
@@ -401,6 +436,31 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     links.new(store.outputs[0], gout.inputs[0])
     ng["pvrt_nodes"] = len(ng.nodes) + len(basis_node.node_tree.nodes) + len(sum_tree.nodes)
     return ng
+
+
+def _frame_nodes(tree, vector, columns, x: float, y: float):
+    """Nodes of ``columns[0] * vector.x + columns[1] * vector.y + columns[2] * vector.z``
+    (a 3 x 3 matrix by its columns, sockets) in ``tree``; returns the output socket."""
+    sep = tree.nodes.new("ShaderNodeSeparateXYZ")
+    sep.location = (x, y)
+    tree.links.new(vector, sep.inputs[0])
+    total = None
+    for axis, column in enumerate(columns):
+        term = tree.nodes.new("ShaderNodeVectorMath")
+        term.operation = "SCALE"
+        term.location = (x + 160, y - 160 * axis)
+        tree.links.new(column, term.inputs[0])
+        tree.links.new(sep.outputs[axis], term.inputs["Scale"])
+        if total is None:
+            total = term.outputs[0]
+            continue
+        add = tree.nodes.new("ShaderNodeVectorMath")
+        add.operation = "ADD"
+        add.location = (x + 320, y - 160 * axis)
+        tree.links.new(total, add.inputs[0])
+        tree.links.new(term.outputs[0], add.inputs[1])
+        total = add.outputs[0]
+    return total
 
 
 def _reuse(name: str):

@@ -97,9 +97,7 @@ def _check_opened(path: Path) -> None:
     # native colours for the orthographic scene camera, as Cycles would render them
     mod.show_viewport = True
     bpy.context.scene.frame_set(1)
-    driven = getattr(mod.properties.inputs, identifier).value if compat.GN_INPUTS_ARE_RNA \
-        else mod[identifier]
-    assert driven == 1.0
+    assert compat.modifier_input(mod, identifier) == 1.0
     cam = bpy.context.scene.camera
     model = live.get_model(obj, "sh16")
     pos = live.world_positions(obj)

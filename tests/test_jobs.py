@@ -7,7 +7,7 @@ import bpy
 import numpy as np
 import pytest
 
-from pvrt.addon import cli, live, pipeline, scene, worker
+from pvrt.addon import bake_cache, cli, live, pipeline, scene, worker
 from test_live import _FakeLayout
 
 
@@ -40,7 +40,13 @@ def test_worker_bakes_then_fits_and_the_models_attach(tiny_blend):
     bpy.ops.wm.open_mainfile(filepath=str(tiny_blend))
     surface = scene.find_object("surface")
     assert live.model_names(surface) == []  # --no-save left the .blend alone
+    baked = np.array(surface.matrix_world)
+    np.testing.assert_allclose(bake_cache.surface_matrix(pipeline.bake_dir(tiny_blend)), baked,
+                               atol=1e-6)
+    surface.rotation_euler.z += 0.7                  # turned after the bake
+    bpy.context.view_layer.update()
     rows = pipeline.attach_fitted(surface, tiny_blend)
+    np.testing.assert_allclose(live.model_frame(surface), baked[:3, :3], atol=1e-6)
     assert set(live.model_names(surface)) == {"sh9", "sh16", "interp"}
     assert rows[0]["spec"] == live.model_name(surface) == "sh9"
 

@@ -398,6 +398,69 @@ def test_native_path_follows_the_scene_camera_with_scripts_off():
         prefs.use_scripts_auto_execute = old
 
 
+def _turn():
+    """A move, turn and uniform scale (4, 4)."""
+    from mathutils import Euler, Matrix
+
+    return np.array(Matrix.Translation((1.0, 2.0, -0.5)) @
+                    Euler((0.4, -0.9, 2.1)).to_matrix().to_4x4() @ Matrix.Scale(1.7, 4))
+
+
+@pytest.mark.parametrize("ortho", [False, True])
+def test_colours_turn_with_the_surface_moved_after_the_fit(ortho):
+    """Surface and camera moved, turned and scaled together after the fit: the numpy path and
+    the native one show the colours they showed before. The surface alone turned and
+    stretched: the model's colours for the view direction taken into its frame."""
+    from mathutils import Matrix
+
+    obj = _surface()
+    model = _sh_model(len(obj.data.vertices), 16, seed=4)
+    live.attach_model(obj, model)
+    assert live.set_model(obj, "sh16")
+    baked = np.array(obj.matrix_world)
+    cam = _camera(ortho=ortho)
+    live.recolour_camera(obj, cam)
+    before = live.read_colours(obj)
+    np.testing.assert_allclose(live.read_colours(obj, evaluated=True), before, atol=1e-4)
+    for o in (obj, cam):
+        o.matrix_world = Matrix((_turn() @ np.array(o.matrix_world)).tolist())
+    bpy.context.view_layer.update()
+    live.recolour_camera(obj, cam)
+    np.testing.assert_allclose(live.read_colours(obj), before, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(live.read_colours(obj, evaluated=True), before, atol=1e-4)
+    assert np.abs(model.evaluate(recolour.camera_directions(
+        np.array(cam.matrix_world), _world_positions(obj), not ortho)) - before).max() > 0.05
+
+    obj.rotation_euler, obj.scale = (0.3, -1.2, 0.5), (2.0, 0.7, 1.3)
+    bpy.context.view_layer.update()
+    live.recolour_camera(obj, cam)
+    now = np.array(obj.matrix_world)
+    to_frame = baked[:3, :3] @ np.linalg.inv(now[:3, :3])
+    dirs = recolour.camera_directions(np.array(cam.matrix_world), _world_positions(obj),
+                                      not ortho) @ to_frame.T
+    want = model.evaluate(recolour.normalize(dirs))
+    np.testing.assert_allclose(live.read_colours(obj), want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(live.read_colours(obj, evaluated=True), want, atol=1e-4)
+
+
+def test_the_model_frame_is_the_first_attach_unless_recorded():
+    obj = _surface()
+    v = len(obj.data.vertices)
+    live.attach_model(obj, _sh_model(v, 9))
+    np.testing.assert_allclose(live.model_frame(obj), np.array(obj.matrix_world)[:3, :3])
+    obj.rotation_euler.z = 0.5
+    live.attach_model(obj, _sh_model(v, 16))                 # a second model: the same frame
+    np.testing.assert_allclose(live.model_frame(obj), np.diag([1.0, 1.5, 1.0]))
+    frame = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 2.0]])
+    live.set_model(obj, "sh16")
+    live.set_model_frame(obj, frame)                         # the bake's (pipeline.fit_surface)
+    np.testing.assert_allclose(live.model_frame(obj), frame)
+    mod = obj.modifiers[live.MODIFIER]
+    got = [compat.modifier_input(mod, live._native_key(mod.node_group, name))
+           for name in display.NATIVE_FRAME_INPUTS]
+    np.testing.assert_allclose(np.array(got).T, frame)
+
+
 def test_non_native_modes_remove_the_modifier_and_say_so():
     obj = _surface(subdivisions=1)
     live.attach_model(obj, _sh_model(len(obj.data.vertices), 16))
@@ -436,6 +499,17 @@ def test_watcher_recolours_only_on_change_and_backs_off():
     cam[:3, 3] = (1.0, -6.0, 0.5)
     assert live.watch_tick(views(np.linalg.inv(cam), True)) == live.MIN_INTERVAL
     assert live._watch["recolours"] == n0 + 2
+    # the surface turned, the view still: recoloured for that view
+    obj.rotation_euler.z = 0.8
+    bpy.context.view_layer.update()
+    assert live.watch_tick(views(np.linalg.inv(cam), True)) == live.MIN_INTERVAL
+    assert live._watch["recolours"] == n0 + 3
+    frame = live.model_frame(obj) @ np.linalg.inv(np.array(obj.matrix_world)[:3, :3])
+    dirs = recolour.camera_directions(cam, _world_positions(obj), True) @ frame.T
+    np.testing.assert_allclose(live.read_colours(obj), model.evaluate(recolour.normalize(dirs)),
+                               rtol=1e-5, atol=1e-5)
+    live.watch_tick(views(np.linalg.inv(cam), True))
+    assert live._watch["recolours"] == n0 + 3
     live.set_live(obj, False)
     assert not live.watcher_running()
 
@@ -472,9 +546,13 @@ def test_gpu_mode_reports_the_attribute_limit():
     for K, n_attr in ((9, 12), (16, 14)):
         assert live.set_model(obj, f"gpu{K}")
         mat = obj.data.materials[0]
-        names = {n.attribute_name for n in mat.node_tree.nodes if n.type == "ATTRIBUTE"}
+        nodes = [n for n in mat.node_tree.nodes if n.type == "ATTRIBUTE"]
+        names = {n.attribute_name for n in nodes if n.attribute_type == "GEOMETRY"}
         assert len(names) == n_attr <= recolour.GPU_MAX_ATTRIBUTES
         assert all(n in obj.data.attributes for n in names)
+        # the model frame: object properties (uniforms), not mesh attributes
+        assert {n.attribute_name for n in nodes if n.attribute_type == "OBJECT"} == \
+            set(display.FRAME_PROPERTIES)
     plan = recolour.gpu_plan(16)
     assert plan["alpha_coefficients"] == 8 and "alpha from 8 of 16" in plan["message"]
 
@@ -645,6 +723,21 @@ def test_display_and_gpu_materials_render_the_colour_in_cycles(tmp_path):
     inside = per_vertex[..., 3] > 0.3
     assert inside.sum() > 100
     np.testing.assert_allclose(per_pixel[inside], per_vertex[inside], atol=2e-3)
+    # surface and camera turned together after the fit: the same pictures (each path takes
+    # the view direction into the model frame)
+    from mathutils import Matrix
+
+    turn = Matrix.Rotation(1.2, 4, "Z") @ Matrix.Rotation(-0.5, 4, "X")
+    obj.matrix_world = turn @ obj.matrix_world
+    cam.matrix_world = turn @ cam.matrix_world
+    bpy.context.view_layer.update()
+    np.testing.assert_allclose(_render(tmp_path, "turned_pixel")[inside], per_pixel[inside],
+                               atol=2e-3)
+    assert live.set_model(obj, "sh16")
+    obj.modifiers[live.MODIFIER].show_render = False
+    live.recolour_camera(obj, cam)
+    np.testing.assert_allclose(_render(tmp_path, "turned_vertex")[inside], per_vertex[inside],
+                               atol=2e-3)
 
 
 def _assert_follows_the_scene_camera(obj, model, live_on=True):
