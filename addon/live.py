@@ -1023,6 +1023,15 @@ def render_running() -> bool:
     return bpy.app.is_job_running("RENDER")
 
 
+def mesh_sharers(obj) -> list[str]:
+    """Names of the other objects that use ``obj``'s mesh (linked duplicates): the colours
+    written for one view are in the mesh, so all of them show those (the native path
+    colours each for the scene camera in its own evaluated mesh)."""
+    if obj.data is None or obj.data.users < 2:
+        return []
+    return sorted(o.name for o in bpy.data.objects if o.data is obj.data and o != obj)
+
+
 def scene_camera_surfaces(scene) -> list:
     """The surfaces of ``scene`` a frame change recolours for its camera: the live ones, and
     while rendering (a render job, or Blender in the background: ``blender -b -a``) every one

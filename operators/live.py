@@ -189,6 +189,15 @@ def draw_live(layout, context) -> None:
     status = obj.get("pvrt_live_status", "")
     if status:
         col.label(text=str(status), icon="INFO")
+    sharers = live.mesh_sharers(obj)
+    if sharers:
+        warn = col.column(align=True)
+        warn.alert = True
+        text = (f"{', '.join(sharers[:3])}{' ...' if len(sharers) > 3 else ''} "
+                f"share{'s' if len(sharers) == 1 else ''} this mesh: the viewport shows one "
+                "view's colours on all (Object > Relations > Make Single User)")
+        for i, line in enumerate(_wrap(text, 48)):
+            warn.label(text=line, icon="ERROR" if i == 0 else "BLANK1")
     _draw_colours(box, context, obj)
     mod = obj.modifiers.get(live.MODIFIER)
     if mod is not None and mod.node_group is not None:

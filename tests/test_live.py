@@ -1071,6 +1071,13 @@ def test_draw_live_shows_mode_order_toggle_and_rate():
     assert kinds.count("prop") == 2 and ("operator", "Start") in log
     assert any(k == "label" and "ms" in t and "/s" in t for k, t in log)
     assert any(k == "label" and "native SH9" in t for k, t in log)
+    assert not any("share" in t for _, t in log)
+    twin = obj.copy()                                   # Alt+D: a linked duplicate
+    bpy.context.scene.collection.objects.link(twin)
+    assert live.mesh_sharers(obj) == [twin.name] and live.mesh_sharers(twin) == [obj.name]
+    log.clear()
+    ops_live.draw_live(_FakeLayout(log), ctx)
+    assert any(f"{twin.name} shares this mesh" in t for _, t in log)
 
 
 def test_animation_render_of_a_non_native_mode_uses_the_frame_handler(tmp_path):
