@@ -181,6 +181,8 @@ def load(obj, name: str) -> None:
         return
     from .modes import load_arrays
     path = _record(obj).get(name, "")
+    if path.startswith("//"):
+        path = path.replace("\\", "/")             # recorded on Windows
     full = bpy.path.abspath(path) if path else ""
     if full and os.path.isfile(full):
         try:
@@ -305,7 +307,7 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
             tmp = path + ".part.npz"
             np.savez(tmp, **model.to_arrays())
             os.replace(tmp, path)
-        rec[name] = bpy.path.relpath(path) if bpy.data.filepath else path
+        rec[name] = _relative(path) if bpy.data.filepath else path
     else:
         rec.setdefault(name, "")
     obj["pvrt_live_models"] = rec
@@ -988,6 +990,12 @@ def on_save_post(filepath="", *_args):
     _records_before_save.clear()
 
 
+def _relative(path: str, start: str | None = None) -> str:
+    """``path`` relative to the .blend (or ``start``) as Blender spells it (``//``), with
+    forward slashes: a file saved on Windows then finds its models on Linux and macOS too."""
+    return bpy.path.relpath(path, start=start).replace("\\", "/")
+
+
 def rebase_model_paths(filepath: str) -> None:
     """Record every model file that is recorded relative to the open .blend (``//``)
     relative to ``filepath`` instead, the file about to be written (a Save As to another
@@ -1009,7 +1017,7 @@ def rebase_model_paths(filepath: str) -> None:
             if path.startswith("//"):
                 full = bpy.path.abspath(path)
                 try:
-                    path = bpy.path.relpath(full, start=start)
+                    path = _relative(full, start=start)
                 except ValueError:
                     path = full
             after[name] = path

@@ -1322,6 +1322,22 @@ def test_save_as_to_another_folder_keeps_the_model_files_found(tmp_path):
         np.testing.assert_array_equal(live.get_model(obj, "sh256").coeffs, model.coeffs)
 
 
+def test_a_model_path_recorded_on_windows_is_found(tmp_path):
+    """Blender on Windows spells a relative path with backslashes (``//x_pvrt\\sh256.npz``):
+    read on Linux and macOS too (and written with forward slashes from now on)."""
+    obj = _surface(subdivisions=1)
+    name = obj.name
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "x.blend"))
+    obj = bpy.data.objects[name]
+    model = _sh_model(len(obj.data.vertices), 256)
+    live.attach_model(obj, model, path=str(tmp_path / "x_pvrt" / "sh256.npz"))
+    obj["pvrt_live_models"] = {"sh256": "//x_pvrt\\sh256.npz"}
+    bpy.ops.wm.save_mainfile()
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "x.blend"))
+    obj = bpy.data.objects[name]
+    np.testing.assert_array_equal(live.get_model(obj, "sh256").coeffs, model.coeffs)
+
+
 def test_an_animation_render_recolours_a_moving_surface_where_it_is(tmp_path):
     """A render's own depsgraph moves the surface, not its original object: the frame
     handler takes the evaluated object's matrix for the per-vertex directions."""
