@@ -78,8 +78,9 @@ class BackgroundJob:
             t.start()
 
     def _read(self, stream, kind):
-        for line in stream:
-            self._lines.put((kind, line.rstrip("\n")))
+        with stream:                   # closed at the worker's end: no pipe left open
+            for line in stream:
+                self._lines.put((kind, line.rstrip("\n")))
 
     def _drain(self):
         while True:

@@ -55,6 +55,7 @@ def test_worker_error_is_one_line(tmp_path):
     job = worker.BackgroundJob(worker.worker_command(["bake", str(tmp_path / "none.blend")]))
     _wait(job, 60)
     assert job.result is None and "none.blend" in job.error
+    assert job.process.stdout.closed and job.process.stderr.closed
 
 
 def test_cancel_stops_the_worker(tiny_blend):
