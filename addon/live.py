@@ -12,7 +12,11 @@ registered class to be read:
   columns of the object's world matrix (3 x 3 part) when it was baked. The models' directions
   are world directions of that time; every path maps a view direction through the object's
   matrix now into that frame (:func:`set_model_frame`), so moving, turning or scaling the
-  surface after the bake turns its colours with it, as a baked texture would;
+  surface after the bake turns its colours with it, as a baked texture would.
+  ``obj["pvrt_frame_anchor_ids"]`` and ``["pvrt_frame_anchors"]`` keep a few vertices'
+  object-space positions with it, so that a transform applied to the mesh itself (Apply
+  Transform) carries the frame along (:func:`follow_mesh_transform`, on every depsgraph
+  update of its mesh and before every numpy recolour);
 - ``obj["pvrt_editable_colours"]`` (0/1): some attached model was fitted to an
   editable-colours bake (:mod:`.element_colours`): it is shown mixed with the current colours
   of the volume's Transfer Function ramp (:func:`display_colours`; edits are followed by
@@ -23,7 +27,8 @@ Three ways the colour gets made:
 
 1. Python (viewport, any model): a ``bpy.app.timers`` callback compares every 3D view's
    ``view_matrix`` and perspective flag with the last ones; when one changed, every live
-   surface is recoloured for that view (:func:`recolour_view`: numpy
+   surface is recoloured for that view (a live surface that moved, for the view that moved
+   last) (:func:`recolour_view`: numpy
    :class:`recolour.Recolourer`, ``foreach_set`` into colour attribute ``pvrt_color``,
    ``mesh.update()``). Idle, its interval backs off to ``MAX_INTERVAL``.
 2. Native (renders, ``blender -b -a``, files opened without the add-on): a Geometry Nodes
@@ -50,7 +55,7 @@ import numpy as np
 from bpy.app.handlers import persistent
 
 from . import compat, element_colours, recolour
-from .scene import find_object, replace_volume_objects
+from .scene import find_object, replace_volume_objects, world_matrix
 from ..shaders import display, volume_material
 
 ATTR = display.COLOR_ATTRIBUTE
@@ -87,16 +92,78 @@ _records_before_save: dict[str, dict] = {}        # object name -> its model rec
 FRAME_PROPERTIES = display.FRAME_PROPERTIES
 
 
+#: Vertices whose object-space positions are kept with the model frame, to see a transform
+#: applied to the whole mesh (Apply Transform, or the whole mesh turned in Edit Mode).
+FRAME_ANCHORS = 16
+ANCHOR_PROPERTIES = ("pvrt_frame_anchor_ids", "pvrt_frame_anchors")
+
+
 def set_model_frame(obj, matrix) -> None:
     """Record that ``obj``'s models hold directions of the world frame of ``matrix`` (the
     (4, 4) or (3, 3) world matrix it had when baked; a translation does not move directions,
-    so only the 3 x 3 part counts), and give it to the native modifier."""
+    so only the 3 x 3 part counts), and give it to the native modifier. The object-space
+    positions of a few vertices are kept with it (:func:`follow_mesh_transform`)."""
     m = np.asarray(matrix, np.float64)[:3, :3]
     for axis, name in enumerate(FRAME_PROPERTIES):
         obj[name] = m[:, axis].tolist()
+    co = _local_positions(obj.data).reshape(-1, 3)
+    if len(co):
+        ids = _anchor_ids(co)
+        obj[ANCHOR_PROPERTIES[0]] = ids.tolist()
+        obj[ANCHOR_PROPERTIES[1]] = co[ids].astype(np.float64).ravel().tolist()
     mod = obj.modifiers.get(MODIFIER)
     if mod is not None and mod.node_group is not None:
         _set_native_frame(mod, m)
+        obj.update_tag()
+
+
+def _anchor_ids(co: np.ndarray) -> np.ndarray:
+    """Indices of up to :data:`FRAME_ANCHORS` vertices of (V, 3) positions ``co`` that span
+    them: the extremes along each axis and along the diagonals, then every few."""
+    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [1, -1, 1], [1, 1, -1]],
+                    np.float64)
+    proj = co.astype(np.float64) @ axes.T
+    ids = list(dict.fromkeys(np.concatenate([proj.argmin(0), proj.argmax(0)]).tolist()))
+    ids += [i for i in range(0, len(co), max(1, len(co) // FRAME_ANCHORS)) if i not in ids]
+    return np.array(ids[:FRAME_ANCHORS], np.int64)
+
+
+def follow_mesh_transform(obj) -> bool:
+    """Carry the model frame along a transform applied to the whole mesh since it was set
+    (Apply Transform moves the object's matrix into its vertices): when the anchor vertices
+    (:func:`set_model_frame`) moved by one affine map ``A`` (to 1e-5 of their spread), the
+    frame becomes ``frame @ inv(A)``; any other edit only renews the anchors. Returns
+    whether the frame changed. Not in Edit Mode (the mesh's positions are not the edited)."""
+    try:
+        ids = np.asarray(obj[ANCHOR_PROPERTIES[0]], np.int64)
+        then = np.asarray(obj[ANCHOR_PROPERTIES[1]], np.float64).reshape(-1, 3)
+    except KeyError:
+        return False
+    if obj.mode == "EDIT" or not len(ids) or len(then) != len(ids):
+        return False
+    co = _local_positions(obj.data).reshape(-1, 3)
+    if ids.max() >= len(co):
+        return False
+    now = co[ids].astype(np.float64)
+    if np.array_equal(now.astype(np.float32), then.astype(np.float32)):
+        return False
+    frame = model_frame(obj)
+    lhs = np.hstack([then, np.ones((len(then), 1))])
+    fit, *_ = np.linalg.lstsq(lhs, now, rcond=None)          # now = then @ A.T + t
+    a = fit[:3].T
+    spread = float(np.ptp(then, axis=0).max()) or 1.0
+    affine = np.abs(lhs @ fit - now).max() <= 1e-5 * spread and \
+        abs(np.linalg.det(a)) > 1e-12 and len(ids) >= 4
+    set_model_frame(obj, frame @ np.linalg.inv(a) if affine and frame is not None else
+                    (frame if frame is not None else world_matrix(obj)))
+    return bool(affine)
+
+
+def _ensure_model_frame(obj) -> None:
+    """Record the object's world matrix now as its model frame unless one is recorded
+    (models attached by a script, or by a version that did not record one)."""
+    if model_frame(obj) is None:
+        set_model_frame(obj, world_matrix(obj))
 
 
 def _frame_columns(obj) -> tuple | None:
@@ -116,8 +183,9 @@ def model_frame(obj) -> np.ndarray | None:
 
 def _frame_map(obj, matrix=None) -> np.ndarray | None:
     """(3, 3) map of a world direction now into the model frame, ``frame @ inv(now)``; None
-    when it is the identity (the surface has not moved since the bake) or ``now`` is
-    singular (a surface scaled to nothing shows nothing). Kept while both stay."""
+    (world directions as they are) when it is the identity (the surface has not moved since
+    the bake) or ``now`` is singular (a surface scaled to nothing). Kept while both stay."""
+    follow_mesh_transform(obj)
     columns = _frame_columns(obj)
     if columns is None:
         return None
@@ -288,8 +356,7 @@ def attach_model(obj, model, path: str | os.PathLike | None = None,
     budgets share a model name). SH names must stay ``sh<K>``.
     """
     name = name or model.name
-    if model_frame(obj) is None:
-        set_model_frame(obj, obj.matrix_world)
+    _ensure_model_frame(obj)
     _recolourers.pop((_uid(obj), name), None)
     if isinstance(model, element_colours.EditableModel):
         _editable.setdefault(_uid(obj), {})[name] = model
@@ -635,6 +702,7 @@ def available(obj) -> list[str]:
 def set_model(obj, name: str) -> bool:
     """Show model ``name``; returns False (and sets the status) when it cannot be shown."""
     mesh = obj.data
+    _ensure_model_frame(obj)
     if name.startswith("gpu"):
         K = int(name[3:])
         plan = recolour.gpu_plan(K)
@@ -731,8 +799,6 @@ def _set_native(obj, K: int | None) -> None:
         mod = obj.modifiers.new(MODIFIER, "NODES")
     if mod.node_group is not ng:
         mod.node_group = ng
-    if model_frame(obj) is None:
-        set_model_frame(obj, obj.matrix_world)
     _set_native_frame(mod, model_frame(obj))
     _add_native_driver(obj, ng)
     mod.show_render = True
@@ -860,7 +926,7 @@ def watch_tick(views=None) -> float | None:
     _watch["calls"] += 1
     surfaces = live_surfaces()
     if not surfaces:
-        _watch["last"].clear()
+        _forget_views()
         return None
     if render_running():
         # the render's frame handler writes the same meshes from its own thread: the views
@@ -874,26 +940,31 @@ def watch_tick(views=None) -> float | None:
         _watch["last"].clear()
     _watch["editing"] = editing
     moved = None
-    seen = set()
+    current = {}
     for key, sig, vm, persp in (views if views is not None else _view_signatures()):
-        seen.add(key)
+        current[key] = (vm, persp)
         if _watch["last"].get(key) != sig:
             _watch["last"][key] = sig
-            moved = (vm, persp)
+            moved = key
     for key in list(_watch["last"]):
-        if key not in seen:
+        if key not in current:
             del _watch["last"][key]
     placed = {_uid(obj): tuple(v for row in obj.matrix_world for v in row) for obj in surfaces}
-    if moved is None and placed != _watch["placed"] and _watch["view"] is not None:
-        moved = _watch["view"]             # a surface moved: its view directions turned
+    targets = surfaces
+    if moved is None and current:
+        # a surface moved (its view directions turned): recolour it for the view that moved
+        # last, or any open one if that one was closed
+        targets = [obj for obj in surfaces if placed[_uid(obj)] != _watch["placed"].get(_uid(obj))]
+        if targets:
+            moved = _watch["view"] if _watch["view"] in current else next(iter(current))
     _watch["placed"] = placed
     if moved is None:
         _watch["interval"] = min(_watch["interval"] * BACKOFF, MAX_INTERVAL)
         return _watch["interval"]
-    vm, persp = moved
-    _watch["view"] = (np.array(vm, np.float64), persp)
+    _watch["view"] = moved
+    vm, persp = current[moved]
     forget_removed_objects()
-    for obj in surfaces:
+    for obj in targets:
         if _uid(obj) in editing:
             continue
         try:
@@ -918,7 +989,13 @@ def start_watcher() -> None:
 def stop_watcher() -> None:
     if bpy.app.timers.is_registered(watch_tick):
         bpy.app.timers.unregister(watch_tick)
+    _forget_views()
+
+
+def _forget_views() -> None:
     _watch["last"].clear()
+    _watch["placed"].clear()
+    _watch["view"] = None
 
 
 def watcher_running() -> bool:
@@ -930,7 +1007,7 @@ def watcher_running() -> bool:
 def on_load_post(*_args):
     """Resume live recolour in a file that has live PVRT surfaces."""
     forget_models()
-    _watch["last"].clear()
+    _forget_views()
     for bring_forward in (renew_native_drivers, replace_volume_objects):
         try:
             bring_forward()
@@ -1031,11 +1108,13 @@ def render_running() -> bool:
     return bpy.app.is_job_running("RENDER")
 
 
-def mesh_sharers(obj) -> list[str]:
-    """Names of the other objects that use ``obj``'s mesh (linked duplicates): the colours
-    written for one view are in the mesh, so all of them show those (the native path
-    colours each for the scene camera in its own evaluated mesh)."""
-    if obj.data is None or obj.data.users < 2:
+def colour_sharers(obj) -> list[str]:
+    """Names of the other objects that use ``obj``'s mesh (linked duplicates) while ``obj``'s
+    viewport colours are written into it (the numpy path): all of them show the colours of
+    one view. Empty when the GPU material or the native modifier colours each object in its
+    own evaluated mesh."""
+    if obj.data is None or obj.data.users < 2 or model_name(obj).startswith("gpu") or \
+            obj.modifiers.get(MODIFIER) is not None and not is_live(obj):
         return []
     return sorted(o.name for o in bpy.data.objects if o.data is obj.data and o != obj)
 
@@ -1077,7 +1156,28 @@ def on_frame_change_post(scene, depsgraph=None, *_args):
                 _watch["last"].clear()      # the viewport shows its view: the watcher redoes it
 
 
+@persistent
+def on_depsgraph_update_post(scene, depsgraph=None, *_args):
+    """A surface's mesh changed (Apply Transform, an edit): its model frame follows a
+    transform of the whole mesh (:func:`follow_mesh_transform`), for the native modifier and
+    the GPU material as for the numpy path."""
+    if depsgraph is None:
+        return
+    changed = {u.id.original for u in depsgraph.updates if u.is_updated_geometry and
+               isinstance(u.id, (bpy.types.Mesh, bpy.types.Object))}
+    if not changed:
+        return
+    for obj in bpy.data.objects:
+        if obj.type == "MESH" and (obj in changed or obj.data in changed) and \
+                obj.library is None and FRAME_PROPERTIES[0] in obj:
+            try:
+                follow_mesh_transform(obj)
+            except (RuntimeError, ValueError, ReferenceError) as exc:
+                obj["pvrt_live_status"] = f"model frame: {exc}"
+
+
 _HANDLERS = (("load_post", on_load_post), ("save_pre", on_save_pre),
+             ("depsgraph_update_post", on_depsgraph_update_post),
              ("save_post", on_save_post), ("save_post_fail", on_save_post),
              ("frame_change_post", on_frame_change_post),
              ("undo_post", on_undo_redo_post), ("redo_post", on_undo_redo_post))

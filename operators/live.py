@@ -189,7 +189,7 @@ def draw_live(layout, context) -> None:
     status = obj.get("pvrt_live_status", "")
     if status:
         col.label(text=str(status), icon="INFO")
-    sharers = live.mesh_sharers(obj)
+    sharers = live.colour_sharers(obj)
     if sharers:
         warn = col.column(align=True)
         warn.alert = True

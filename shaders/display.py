@@ -255,6 +255,7 @@ def build_gpu_material(K: int, channels: int = 4, prefix: str | None = None):
             existing.get("pvrt_attributes") == plan["attributes"] and \
             existing.get("pvrt_version") == NATIVE_VERSION:
         return existing, plan
+    _retire(existing)
     L = int(round(math.sqrt(K))) - 1
     names = recolour.packed_attribute_names(K, channels, prefix)
     mat = _new_material(GPU_MATERIAL.format(K=K))
@@ -325,6 +326,7 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     if ng is not None and ng.get("pvrt_prefix", "") == (prefix or "") and \
             ng.get("pvrt_version") == NATIVE_VERSION:
         return ng
+    _retire(ng)
     ng = bpy.data.node_groups.new(name, "GeometryNodeTree")
     ng["pvrt_prefix"] = prefix or ""
     ng["pvrt_version"] = NATIVE_VERSION
@@ -463,10 +465,19 @@ def _frame_nodes(tree, vector, columns, x: float, y: float):
     return total
 
 
+def _retire(datablock) -> None:
+    """Rename a node group or material of another version or prefix out of the way (the
+    objects that use it keep it until their model is set again): the next look-up by its
+    name finds the one built in its place, instead of building another each time."""
+    if datablock is not None and datablock.library is None:
+        datablock.name = f"{datablock.name} (old)"
+
+
 def _reuse(name: str):
     ng = bpy.data.node_groups.get(name)
     if ng is not None and ng.get("pvrt_version") == NATIVE_VERSION:
         return ng
+    _retire(ng)
     ng = bpy.data.node_groups.new(name, "GeometryNodeTree")
     ng["pvrt_version"] = NATIVE_VERSION
     ng["pvrt_new"] = True

@@ -443,6 +443,42 @@ def test_colours_turn_with_the_surface_moved_after_the_fit(ortho):
     np.testing.assert_allclose(live.read_colours(obj, evaluated=True), want, atol=1e-4)
 
 
+@pytest.mark.parametrize("live_on", [False, True])
+def test_colours_stay_through_apply_transform(live_on):
+    """Apply Transform moves the object's matrix into its vertices: the frame follows, for
+    the native path (not live) and the numpy one (live); an edit of some vertices does not
+    move it."""
+    obj = _surface()
+    model = _sh_model(len(obj.data.vertices), 16, seed=6)
+    live.attach_model(obj, model)
+    assert live.set_model(obj, "sh16")
+    live.set_live(obj, live_on)
+    obj.rotation_euler, obj.scale = (0.3, -1.2, 0.5), (2.0, 0.7, 1.3)
+    bpy.context.view_layer.update()
+    cam = _camera(ortho=True)
+
+    def shown():
+        if live_on:
+            live.recolour_camera(obj, cam)
+            return live.read_colours(obj)
+        return live.read_colours(obj, evaluated=True)
+
+    before = shown()
+    for o in bpy.context.view_layer.objects:
+        o.select_set(o == obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.transform_apply(location=True, rotation=True, scale=True)
+    bpy.context.view_layer.update()
+    assert np.allclose(np.array(obj.matrix_world), np.eye(4))
+    np.testing.assert_allclose(shown(), before, atol=1e-4)
+    frame = live.model_frame(obj)
+    obj.data.vertices[0].co.x += 0.2                     # an edit: the frame stays
+    obj.data.update()
+    bpy.context.view_layer.update()
+    np.testing.assert_allclose(live.model_frame(obj), frame)
+    live.set_live(obj, False)
+
+
 def test_the_model_frame_is_the_first_attach_unless_recorded():
     obj = _surface()
     v = len(obj.data.vertices)
@@ -459,6 +495,38 @@ def test_the_model_frame_is_the_first_attach_unless_recorded():
     got = [compat.modifier_input(mod, live._native_key(mod.node_group, name))
            for name in display.NATIVE_FRAME_INPUTS]
     np.testing.assert_allclose(np.array(got).T, frame)
+    cam = _camera(ortho=True)                  # the native colours follow at once
+    back = frame @ np.linalg.inv(np.array(obj.matrix_world)[:3, :3]) @ \
+        np.array(cam.matrix_world)[:3, 2]
+    np.testing.assert_allclose(live.read_colours(obj, evaluated=True),
+                               live.get_model(obj, "sh16").evaluate(recolour.normalize(back)),
+                               atol=1e-4)
+    # a surface of a file from before the frame (no properties): set_model records one, so
+    # the GPU material's object attributes read it
+    for name in live.FRAME_PROPERTIES:
+        del obj[name]
+    assert live.set_model(obj, "gpu16")
+    np.testing.assert_allclose(live.model_frame(obj), np.array(obj.matrix_world)[:3, :3],
+                               atol=1e-6)
+
+
+def test_groups_and_materials_of_another_version_are_built_once():
+    """A file's native group and GPU material of an older version keep their names: they are
+    renamed out of the way, not built again under a new name at every model change."""
+    old_group = bpy.data.node_groups.new(display.NATIVE_GROUP.format(K=16), "GeometryNodeTree")
+    old_group["pvrt_version"] = display.NATIVE_VERSION - 1
+    old_mat = bpy.data.materials.new(display.GPU_MATERIAL.format(K=16))
+    old_mat["pvrt_role"] = "gpu"
+    obj = _surface(subdivisions=1)
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 16))
+    for _ in range(3):
+        assert live.set_model(obj, "sh16") and live.set_model(obj, "gpu16")
+    assert live.set_model(obj, "sh16")
+    groups = [g.name for g in bpy.data.node_groups if g.name.startswith("PVRT Native SH16")]
+    assert sorted(groups) == ["PVRT Native SH16", "PVRT Native SH16 (old)"]
+    assert obj.modifiers[live.MODIFIER].node_group.name == "PVRT Native SH16"
+    mats = [m.name for m in bpy.data.materials if m.name.startswith("PVRT GPU SH16")]
+    assert sorted(mats) == ["PVRT GPU SH16", "PVRT GPU SH16 (old)"]
 
 
 def test_non_native_modes_remove_the_modifier_and_say_so():
@@ -510,7 +578,30 @@ def test_watcher_recolours_only_on_change_and_backs_off():
                                rtol=1e-5, atol=1e-5)
     live.watch_tick(views(np.linalg.inv(cam), True))
     assert live._watch["recolours"] == n0 + 3
+    # the view that moved last closed: a turn recolours for one still open, and only the
+    # surface that turned
+    other = _surface(subdivisions=1)
+    live.attach_model(other, model)
+    live.set_live(other, True)
+    front = np.linalg.inv(vm)
+    open_view = [((3, 4), (tuple(np.round(vm, 7).ravel()), False), vm, False)]
+    live.watch_tick(open_view + views(np.linalg.inv(cam), True))
+    cam[:3, 3] = (2.0, -6.0, 0.5)
+    live.watch_tick(views(np.linalg.inv(cam), True) + open_view)     # moved last
+    assert live._watch["view"] == (1, 2)
+    live.watch_tick(open_view)                          # then closed
+    kept = live.read_colours(other)
+    obj.rotation_euler.z = 1.6
+    bpy.context.view_layer.update()
+    live.watch_tick(open_view)
+    frame = live.model_frame(obj) @ np.linalg.inv(np.array(obj.matrix_world)[:3, :3])
+    np.testing.assert_allclose(live.read_colours(obj),
+                               model.evaluate(recolour.normalize(frame @ front[:3, 2])),
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(live.read_colours(other), kept)
+    live.set_live(other, False)
     live.set_live(obj, False)
+    assert live._watch["view"] is None and not live._watch["placed"]
     assert not live.watcher_running()
 
 
@@ -1074,10 +1165,15 @@ def test_draw_live_shows_mode_order_toggle_and_rate():
     assert not any("share" in t for _, t in log)
     twin = obj.copy()                                   # Alt+D: a linked duplicate
     bpy.context.scene.collection.objects.link(twin)
-    assert live.mesh_sharers(obj) == [twin.name] and live.mesh_sharers(twin) == [obj.name]
+    # not live, native: each object's modifier colours its own evaluated mesh
+    assert live.colour_sharers(obj) == []
+    live.set_live(obj, True)                            # the viewport's colours in the mesh
+    assert live.colour_sharers(obj) == [twin.name]
     log.clear()
     ops_live.draw_live(_FakeLayout(log), ctx)
     assert any(f"{twin.name} shares this mesh" in t for _, t in log)
+    assert live.set_model(obj, "gpu9") and live.colour_sharers(obj) == []
+    live.set_live(obj, False)
 
 
 def test_animation_render_of_a_non_native_mode_uses_the_frame_handler(tmp_path):
