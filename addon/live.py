@@ -94,15 +94,16 @@ FRAME_PROPERTIES = display.FRAME_PROPERTIES
 
 #: Vertices whose object-space positions are kept with the model frame, to see a transform
 #: applied to the whole mesh (Apply Transform, or the whole mesh turned in Edit Mode).
-FRAME_ANCHORS = 16
-ANCHOR_PROPERTIES = ("pvrt_frame_anchor_ids", "pvrt_frame_anchors")
+FRAME_ANCHORS = 32
+ANCHOR_PROPERTIES = ("pvrt_frame_anchor_ids", "pvrt_frame_anchors", "pvrt_frame_anchor_matrix")
 
 
 def set_model_frame(obj, matrix) -> None:
     """Record that ``obj``'s models hold directions of the world frame of ``matrix`` (the
     (4, 4) or (3, 3) world matrix it had when baked; a translation does not move directions,
     so only the 3 x 3 part counts), and give it to the native modifier. The object-space
-    positions of a few vertices are kept with it (:func:`follow_mesh_transform`)."""
+    positions of a few vertices and the object's matrix now are kept with it
+    (:func:`follow_mesh_transform`)."""
     m = np.asarray(matrix, np.float64)[:3, :3]
     for axis, name in enumerate(FRAME_PROPERTIES):
         obj[name] = m[:, axis].tolist()
@@ -111,33 +112,43 @@ def set_model_frame(obj, matrix) -> None:
         ids = _anchor_ids(co)
         obj[ANCHOR_PROPERTIES[0]] = ids.tolist()
         obj[ANCHOR_PROPERTIES[1]] = co[ids].astype(np.float64).ravel().tolist()
+        obj[ANCHOR_PROPERTIES[2]] = world_matrix(obj).ravel().tolist()
     mod = obj.modifiers.get(MODIFIER)
     if mod is not None and mod.node_group is not None:
         _set_native_frame(mod, m)
-        obj.update_tag()
+    obj.update_tag()            # the evaluated object's properties (the GPU material) too
 
 
 def _anchor_ids(co: np.ndarray) -> np.ndarray:
-    """Indices of up to :data:`FRAME_ANCHORS` vertices of (V, 3) positions ``co`` that span
-    them: the extremes along each axis and along the diagonals, then every few."""
-    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [1, -1, 1], [1, 1, -1]],
-                    np.float64)
+    """Indices of vertices of (V, 3) positions ``co`` that span them: the extremes along each
+    axis and along four diagonals, and :data:`FRAME_ANCHORS` drawn at random (seeded) over
+    the whole mesh (an isosurface's inner shells as well as its outer one)."""
+    axes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [1, -1, 1], [1, 1, -1],
+                     [-1, 1, 1]], np.float64)
     proj = co.astype(np.float64) @ axes.T
     ids = list(dict.fromkeys(np.concatenate([proj.argmin(0), proj.argmax(0)]).tolist()))
-    ids += [i for i in range(0, len(co), max(1, len(co) // FRAME_ANCHORS)) if i not in ids]
-    return np.array(ids[:FRAME_ANCHORS], np.int64)
+    spread = np.random.default_rng(0).permutation(len(co))[:FRAME_ANCHORS]
+    ids += [i for i in np.sort(spread).tolist() if i not in ids]
+    return np.array(ids[:FRAME_ANCHORS + len(axes) * 2], np.int64)
 
 
 def follow_mesh_transform(obj) -> bool:
-    """Carry the model frame along a transform applied to the whole mesh since it was set
-    (Apply Transform moves the object's matrix into its vertices): when the anchor vertices
-    (:func:`set_model_frame`) moved by one affine map ``A`` (to 1e-5 of their spread), the
-    frame becomes ``frame @ inv(A)``; any other edit only renews the anchors. Returns
-    whether the frame changed. Not in Edit Mode (the mesh's positions are not the edited)."""
+    """Carry the model frame along a transform applied to the whole mesh since it was set;
+    returns whether the frame changed. Any other edit only renews the anchors
+    (:func:`set_model_frame`). Two cases, each to float32 rounding of the positions:
+
+    - the anchors' world positions stayed while their object-space ones moved: the object's
+      matrix went into the vertices (Apply Transform), by ``A = inv(M_now) @ M_then``;
+    - the anchors moved by one affine map ``A`` in object space (the whole mesh turned in
+      Edit Mode); not told for a flat mesh (its anchors leave ``A`` undetermined).
+
+    The frame becomes ``frame @ inv(A)``. Not in Edit Mode (the mesh's positions are not the
+    edited ones)."""
     try:
         ids = np.asarray(obj[ANCHOR_PROPERTIES[0]], np.int64)
         then = np.asarray(obj[ANCHOR_PROPERTIES[1]], np.float64).reshape(-1, 3)
-    except KeyError:
+        then_m = np.asarray(obj[ANCHOR_PROPERTIES[2]], np.float64).reshape(4, 4)
+    except (KeyError, ValueError):
         return False
     if obj.mode == "EDIT" or not len(ids) or len(then) != len(ids):
         return False
@@ -145,18 +156,45 @@ def follow_mesh_transform(obj) -> bool:
     if ids.max() >= len(co):
         return False
     now = co[ids].astype(np.float64)
+    now_m = world_matrix(obj)
     if np.array_equal(now.astype(np.float32), then.astype(np.float32)):
+        if not np.array_equal(now_m, then_m):
+            # the object moved, its mesh did not: the matrix an Apply Transform would start
+            # from (no update tag: nothing evaluated reads it)
+            obj[ANCHOR_PROPERTIES[2]] = now_m.ravel().tolist()
         return False
     frame = model_frame(obj)
+    a = _applied_transform(then, now, then_m, now_m)
+    if frame is None or a is None:
+        set_model_frame(obj, world_matrix(obj) if frame is None else frame)
+        return False
+    set_model_frame(obj, frame @ np.linalg.inv(a))
+    return True
+
+
+def _applied_transform(then, now, then_m, now_m) -> np.ndarray | None:
+    """(3, 3) ``A`` with anchors ``now = then @ A.T + t`` (object space, (n, 3)), by the
+    cases of :func:`follow_mesh_transform`; None when it is neither."""
+    def tolerance(points):       # float32 positions: a few ulps of the largest coordinate
+        return 1e-5 * float(np.ptp(points, axis=0).max()) + 1e-6 * float(np.abs(points).max())
+
+    world_then = then @ then_m[:3, :3].T + then_m[:3, 3]
+    world_now = now @ now_m[:3, :3].T + now_m[:3, 3]
+    if np.abs(world_now - world_then).max() <= tolerance(world_then):
+        try:
+            return np.linalg.inv(now_m[:3, :3]) @ then_m[:3, :3]
+        except np.linalg.LinAlgError:
+            return None
+    centred = then - then.mean(0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if len(then) < 4 or sv[-1] <= 1e-6 * sv[0]:
+        return None                                             # flat: A undetermined
     lhs = np.hstack([then, np.ones((len(then), 1))])
-    fit, *_ = np.linalg.lstsq(lhs, now, rcond=None)          # now = then @ A.T + t
+    fit, *_ = np.linalg.lstsq(lhs, now, rcond=None)
+    if np.abs(lhs @ fit - now).max() > tolerance(now) + tolerance(then):
+        return None
     a = fit[:3].T
-    spread = float(np.ptp(then, axis=0).max()) or 1.0
-    affine = np.abs(lhs @ fit - now).max() <= 1e-5 * spread and \
-        abs(np.linalg.det(a)) > 1e-12 and len(ids) >= 4
-    set_model_frame(obj, frame @ np.linalg.inv(a) if affine and frame is not None else
-                    (frame if frame is not None else world_matrix(obj)))
-    return bool(affine)
+    return a if abs(np.linalg.det(a)) > 1e-12 else None
 
 
 def _ensure_model_frame(obj) -> None:
@@ -1008,7 +1046,7 @@ def on_load_post(*_args):
     """Resume live recolour in a file that has live PVRT surfaces."""
     forget_models()
     _forget_views()
-    for bring_forward in (renew_native_drivers, replace_volume_objects):
+    for bring_forward in (renew_native_drivers, replace_volume_objects, follow_mesh_transforms):
         try:
             bring_forward()
         except (RuntimeError, TypeError, AttributeError, ReferenceError) as exc:
@@ -1110,13 +1148,19 @@ def render_running() -> bool:
 
 def colour_sharers(obj) -> list[str]:
     """Names of the other objects that use ``obj``'s mesh (linked duplicates) while ``obj``'s
-    viewport colours are written into it (the numpy path): all of them show the colours of
-    one view. Empty when the GPU material or the native modifier colours each object in its
-    own evaluated mesh."""
+    viewport colours are written into it (the numpy path), and which show them: all of them
+    show the colours of one view. The GPU material, and a native modifier shown in the
+    viewport, colour each object in its own evaluated mesh."""
     if obj.data is None or obj.data.users < 2 or model_name(obj).startswith("gpu") or \
-            obj.modifiers.get(MODIFIER) is not None and not is_live(obj):
+            _shows_native(obj):
         return []
-    return sorted(o.name for o in bpy.data.objects if o.data is obj.data and o != obj)
+    return sorted(o.name for o in bpy.data.objects if o.data is obj.data and o != obj and
+                  not _shows_native(o))
+
+
+def _shows_native(obj) -> bool:
+    mod = obj.modifiers.get(MODIFIER)
+    return mod is not None and mod.show_viewport and not is_live(obj)
 
 
 def scene_camera_surfaces(scene) -> list:
@@ -1156,24 +1200,31 @@ def on_frame_change_post(scene, depsgraph=None, *_args):
                 _watch["last"].clear()      # the viewport shows its view: the watcher redoes it
 
 
+def follow_mesh_transforms() -> None:
+    """:func:`follow_mesh_transform` for every surface with a model frame (a file opened:
+    its meshes may have been transformed while the add-on was off)."""
+    for obj in bpy.data.objects:
+        if obj.type == "MESH" and obj.library is None and FRAME_PROPERTIES[0] in obj:
+            follow_mesh_transform(obj)
+
+
 @persistent
 def on_depsgraph_update_post(scene, depsgraph=None, *_args):
-    """A surface's mesh changed (Apply Transform, an edit): its model frame follows a
-    transform of the whole mesh (:func:`follow_mesh_transform`), for the native modifier and
-    the GPU material as for the numpy path."""
+    """A surface or its mesh changed (a move, Apply Transform, an edit): its model frame
+    follows a transform of the whole mesh (:func:`follow_mesh_transform`), for the native
+    modifier and the GPU material as for the numpy path."""
     if depsgraph is None:
         return
-    changed = {u.id.original for u in depsgraph.updates if u.is_updated_geometry and
-               isinstance(u.id, (bpy.types.Mesh, bpy.types.Object))}
-    if not changed:
-        return
-    for obj in bpy.data.objects:
-        if obj.type == "MESH" and (obj in changed or obj.data in changed) and \
-                obj.library is None and FRAME_PROPERTIES[0] in obj:
-            try:
-                follow_mesh_transform(obj)
-            except (RuntimeError, ValueError, ReferenceError) as exc:
-                obj["pvrt_live_status"] = f"model frame: {exc}"
+    for update in depsgraph.updates:
+        obj = update.id.original if isinstance(update.id, bpy.types.Object) else None
+        if obj is None or obj.type != "MESH" or obj.library is not None or \
+                not (update.is_updated_geometry or update.is_updated_transform) or \
+                FRAME_PROPERTIES[0] not in obj:
+            continue
+        try:
+            follow_mesh_transform(obj)
+        except (RuntimeError, ValueError, ReferenceError) as exc:
+            obj["pvrt_live_status"] = f"model frame: {exc}"
 
 
 _HANDLERS = (("load_post", on_load_post), ("save_pre", on_save_pre),

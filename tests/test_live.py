@@ -479,6 +479,102 @@ def test_colours_stay_through_apply_transform(live_on):
     live.set_live(obj, False)
 
 
+def _apply_transform(obj):
+    for o in bpy.context.view_layer.objects:
+        o.select_set(o == obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.object.transform_apply(location=True, rotation=True, scale=True)
+    bpy.context.view_layer.update()
+
+
+@pytest.mark.parametrize("shape", ["flat", "far"])
+def test_apply_transform_of_a_flat_surface_or_one_far_out(shape):
+    """A flat surface (its anchors leave the map undetermined) and one a thousand times its
+    size from the origin (float32 positions): Apply Transform keeps their colours."""
+    if shape == "flat":
+        bpy.ops.mesh.primitive_grid_add(x_subdivisions=6, y_subdivisions=6, size=2.0)
+        obj = bpy.context.object
+    else:
+        obj = _surface(location=(1000.0, -800.0, 600.0), scale=(1.0, 1.0, 1.0))
+        _apply_transform(obj)                            # its vertices out there
+    model = _sh_model(len(obj.data.vertices), 16, seed=8)
+    live.attach_model(obj, model)
+    assert live.set_model(obj, "sh16")
+    obj.rotation_euler, obj.scale = (0.7, 0.2, -0.4), (1.5, 1.0, 0.8)
+    bpy.context.view_layer.update()
+    cam = _camera(ortho=True)
+    live.recolour_camera(obj, cam)
+    before, native_before = live.read_colours(obj), live.read_colours(obj, evaluated=True)
+    _apply_transform(obj)
+    np.testing.assert_allclose(live.read_colours(obj, evaluated=True), native_before, atol=1e-4)
+    live.recolour_camera(obj, cam)
+    np.testing.assert_allclose(live.read_colours(obj), before, atol=1e-4)
+
+
+def test_turning_one_shell_of_a_surface_does_not_turn_the_others_colours():
+    """Two shells (an isosurface with an inner one): the outer turned alone is an edit, not
+    a transform of the mesh, so the inner shell keeps its colours."""
+    outer = _surface(subdivisions=3, location=(0, 0, 0), scale=(1, 1, 1))
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=1, radius=0.3)
+    inner = bpy.context.object
+    for o in bpy.context.view_layer.objects:
+        o.select_set(o in (outer, inner))
+    bpy.context.view_layer.objects.active = outer
+    bpy.ops.object.join()
+    obj = bpy.context.object
+    co = np.array([v.co for v in obj.data.vertices])
+    on_outer = np.linalg.norm(co, axis=1) > 0.5
+    model = _sh_model(len(co), 16, seed=9)
+    live.attach_model(obj, model)
+    assert live.set_model(obj, "sh16")
+    _camera(ortho=True)
+    frame, before = live.model_frame(obj), live.read_colours(obj, evaluated=True)
+    from mathutils import Matrix
+    turn = np.array(Matrix.Rotation(0.8, 3, "Z"))
+    co[on_outer] = co[on_outer] @ turn.T
+    obj.data.vertices.foreach_set("co", co.astype(np.float32).ravel())
+    obj.data.update()
+    bpy.context.view_layer.update()
+    np.testing.assert_allclose(live.model_frame(obj), frame)
+    np.testing.assert_allclose(live.read_colours(obj, evaluated=True)[~on_outer],
+                               before[~on_outer], atol=1e-6)
+
+
+def test_the_gpu_material_and_an_opened_file_see_the_frame_follow(tmp_path):
+    """The frame the depsgraph handler writes reaches the evaluated object (the GPU
+    material's object attributes); a file whose mesh was transformed with the add-on off is
+    put right when opened."""
+    obj = _surface()
+    name = obj.name
+    live.attach_model(obj, _sh_model(len(obj.data.vertices), 16, seed=10))
+    assert live.set_model(obj, "gpu16")
+    obj.rotation_euler.z = 0.9
+    bpy.context.view_layer.update()
+    _apply_transform(obj)
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    for prop in live.FRAME_PROPERTIES:
+        np.testing.assert_allclose(list(evaluated[prop]), list(obj[prop]))
+    # frame diag(1, 1.5, 1) (the matrix at the attach), then the turn and that scale applied
+    np.testing.assert_allclose(live.model_frame(obj)[:2, :2],
+                               np.array([[np.cos(0.9), np.sin(0.9)],
+                                         [-np.sin(0.9), np.cos(0.9)]]), atol=1e-5)
+    frame = live.model_frame(obj)
+    live.remove_handlers([("depsgraph_update_post", live.on_depsgraph_update_post)])
+    try:
+        obj.rotation_euler.z = -0.6
+        bpy.context.view_layer.update()
+        _apply_transform(obj)
+        np.testing.assert_allclose(live.model_frame(obj), frame)      # not seen
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "turned.blend"))
+    finally:
+        live.install_handlers(live._HANDLERS)
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "turned.blend"))
+    obj = bpy.data.objects[name]
+    turn = np.array([[np.cos(-0.6), -np.sin(-0.6), 0], [np.sin(-0.6), np.cos(-0.6), 0],
+                     [0, 0, 1]])
+    np.testing.assert_allclose(live.model_frame(obj), frame @ turn.T, atol=1e-5)
+
+
 def test_the_model_frame_is_the_first_attach_unless_recorded():
     obj = _surface()
     v = len(obj.data.vertices)
@@ -1168,6 +1264,8 @@ def test_draw_live_shows_mode_order_toggle_and_rate():
     # not live, native: each object's modifier colours its own evaluated mesh
     assert live.colour_sharers(obj) == []
     live.set_live(obj, True)                            # the viewport's colours in the mesh
+    assert live.colour_sharers(obj) == []               # the twin shows its native colours
+    twin.modifiers.remove(twin.modifiers[live.MODIFIER])
     assert live.colour_sharers(obj) == [twin.name]
     log.clear()
     ops_live.draw_live(_FakeLayout(log), ctx)
