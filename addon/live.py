@@ -13,10 +13,11 @@ registered class to be read:
   are world directions of that time; every path maps a view direction through the object's
   matrix now into that frame (:func:`set_model_frame`), so moving, turning or scaling the
   surface after the bake turns its colours with it, as a baked texture would.
-  ``obj["pvrt_frame_anchor_ids"]`` and ``["pvrt_frame_anchors"]`` keep a few vertices'
-  object-space positions with it, so that a transform applied to the mesh itself (Apply
-  Transform) carries the frame along (:func:`follow_mesh_transform`, on every depsgraph
-  update of its mesh and before every numpy recolour);
+  ``obj["pvrt_frame_anchor_ids"]``, ``["pvrt_frame_anchors"]`` and
+  ``["pvrt_frame_anchor_matrix"]`` keep a few vertices' object-space positions and the
+  object's matrix with it, so that a transform applied to the mesh itself (Apply Transform)
+  carries the frame along (:func:`follow_mesh_transform`, on every depsgraph update of the
+  object, when a file is opened, and before every numpy recolour);
 - ``obj["pvrt_editable_colours"]`` (0/1): some attached model was fitted to an
   editable-colours bake (:mod:`.element_colours`): it is shown mixed with the current colours
   of the volume's Transfer Function ramp (:func:`display_colours`; edits are followed by
@@ -992,7 +993,8 @@ def watch_tick(views=None) -> float | None:
     if moved is None and current:
         # a surface moved (its view directions turned): recolour it for the view that moved
         # last, or any open one if that one was closed
-        targets = [obj for obj in surfaces if placed[_uid(obj)] != _watch["placed"].get(_uid(obj))]
+        targets = [obj for obj in surfaces
+                   if placed[_uid(obj)] != _watch["placed"].get(_uid(obj))]
         if targets:
             moved = _watch["view"] if _watch["view"] in current else next(iter(current))
     _watch["placed"] = placed
