@@ -17,7 +17,7 @@ registered class to be read:
   ``["pvrt_frame_anchor_matrix"]`` keep a few vertices' object-space positions and the
   object's matrix with it, so that a transform applied to the mesh itself (Apply Transform)
   carries the frame along (:func:`follow_mesh_transform`, on every depsgraph update of the
-  object, when a file is opened, and before every numpy recolour);
+  object and when a file is opened);
 - ``obj["pvrt_editable_colours"]`` (0/1): some attached model was fitted to an
   editable-colours bake (:mod:`.element_colours`): it is shown mixed with the current colours
   of the volume's Transfer Function ramp (:func:`display_colours`; edits are followed by
@@ -130,7 +130,7 @@ def _anchor_ids(co: np.ndarray) -> np.ndarray:
     ids = list(dict.fromkeys(np.concatenate([proj.argmin(0), proj.argmax(0)]).tolist()))
     spread = np.random.default_rng(0).permutation(len(co))[:FRAME_ANCHORS]
     ids += [i for i in np.sort(spread).tolist() if i not in ids]
-    return np.array(ids[:FRAME_ANCHORS + len(axes) * 2], np.int64)
+    return np.array(ids, np.int64)
 
 
 def follow_mesh_transform(obj) -> bool:
@@ -151,7 +151,8 @@ def follow_mesh_transform(obj) -> bool:
         then_m = np.asarray(obj[ANCHOR_PROPERTIES[2]], np.float64).reshape(4, 4)
     except (KeyError, ValueError):
         return False
-    if obj.mode == "EDIT" or not len(ids) or len(then) != len(ids):
+    frame = model_frame(obj)
+    if frame is None or obj.mode == "EDIT" or not len(ids) or len(then) != len(ids):
         return False
     co = _local_positions(obj.data).reshape(-1, 3)
     if ids.max() >= len(co):
@@ -164,13 +165,9 @@ def follow_mesh_transform(obj) -> bool:
             # from (no update tag: nothing evaluated reads it)
             obj[ANCHOR_PROPERTIES[2]] = now_m.ravel().tolist()
         return False
-    frame = model_frame(obj)
     a = _applied_transform(then, now, then_m, now_m)
-    if frame is None or a is None:
-        set_model_frame(obj, world_matrix(obj) if frame is None else frame)
-        return False
-    set_model_frame(obj, frame @ np.linalg.inv(a))
-    return True
+    set_model_frame(obj, frame if a is None else frame @ np.linalg.inv(a))
+    return a is not None
 
 
 def _applied_transform(then, now, then_m, now_m) -> np.ndarray | None:
@@ -224,7 +221,6 @@ def _frame_map(obj, matrix=None) -> np.ndarray | None:
     """(3, 3) map of a world direction now into the model frame, ``frame @ inv(now)``; None
     (world directions as they are) when it is the identity (the surface has not moved since
     the bake) or ``now`` is singular (a surface scaled to nothing). Kept while both stay."""
-    follow_mesh_transform(obj)
     columns = _frame_columns(obj)
     if columns is None:
         return None
