@@ -62,18 +62,6 @@ def volume_object_offset(world_matrix, shifted: bool = CYCLES_HALF_VOXEL_SHIFT
     return tuple(-0.5 * sum(m[r][c] for c in range(3)) for r in range(3))
 
 
-def legacy_modifier_input_path(modifier_name: str, identifier: str) -> str:
-    """The data path of a Geometry Nodes modifier input before 5.2 (files of 4.5 / 5.0)."""
-    return f'modifiers["{modifier_name}"]["{identifier}"]'
-
-
-def modifier_input_path(modifier_name: str, identifier: str) -> str:
-    """Data path (from the object) of a Geometry Nodes modifier input, for drivers."""
-    if GN_INPUTS_ARE_RNA:
-        return f'modifiers["{modifier_name}"].properties.inputs.{identifier}.value'
-    return legacy_modifier_input_path(modifier_name, identifier)
-
-
 def modifier_input(mod, identifier: str):
     """The value of a Geometry Nodes modifier's input ``identifier``."""
     return getattr(mod.properties.inputs, identifier).value if GN_INPUTS_ARE_RNA \

@@ -35,8 +35,8 @@ Three ways the colour gets made:
 2. Native (renders, ``blender -b -a``, files opened without the add-on): a Geometry Nodes
    modifier ``PVRT Native`` that evaluates an SH model with at most ``NATIVE_MAX_K``
    coefficients for the scene camera (Active Camera + Object Info, Math nodes) from packed
-   colour attributes and stores ``pvrt_color``; its "Orthographic" input is a driver with a
-   simple expression on the active scene's camera type. No Python at render time.
+   colour attributes and stores ``pvrt_color``, orthographic or perspective by the Camera
+   Info node. No Python and no driver at render time.
    While the watcher drives the viewport the modifier is hidden in the viewport and shown in
    renders; the file is saved with it visible, so a copy of Blender without the add-on shows
    the scene camera's colours (else the last colours written, never black).
@@ -803,7 +803,7 @@ def _set_material(mesh, mat) -> None:
         mesh.materials[0] = mat
 
 
-def _native_key(ng, name: str = "Orthographic") -> str:
+def _native_key(ng, name: str) -> str:
     for item in ng.interface.items_tree:
         if getattr(item, "in_out", "") == "INPUT" and item.name == name:
             return item.identifier
@@ -835,7 +835,6 @@ def _set_native(obj, K: int | None) -> None:
     if mod.node_group is not ng:
         mod.node_group = ng
     _set_native_frame(mod, model_frame(obj))
-    _add_native_driver(obj, ng)
     mod.show_render = True
     mod.show_viewport = not is_live(obj)
     obj.update_tag()
@@ -849,48 +848,25 @@ def _native_fcurves(obj) -> list:
 
 
 def _remove_native_drivers(obj) -> None:
+    """Drop the drivers of the native modifier's inputs: groups before NATIVE_VERSION 5 had
+    their "Orthographic" input driven from the scene camera's type."""
     # by F-curve, not driver_remove(path): a path saved by another Blender may not resolve
     for fc in _native_fcurves(obj):
         obj.animation_data.drivers.remove(fc)
 
 
-def _add_native_driver(obj, ng) -> None:
-    """Drive the "Orthographic" input from the scene camera's type (no Python needed)."""
-    fc = obj.driver_add(compat.modifier_input_path(MODIFIER, _native_key(ng)))
-    drv = fc.driver
-    drv.type = "SCRIPTED"
-    while drv.variables:
-        drv.variables.remove(drv.variables[0])
-    var = drv.variables.new()
-    var.name = "cam_type"
-    var.type = "CONTEXT_PROP"
-    var.targets[0].context_property = "ACTIVE_SCENE"
-    var.targets[0].data_path = "camera.data.type"
-    drv.expression = "cam_type == 1"   # Camera.type enum: PERSP 0, ORTHO 1, PANO 2
-
-
-def native_driver(obj):
-    """The driver of the native modifier's Orthographic input (or None)."""
-    fcurves = _native_fcurves(obj)
-    return fcurves[0].driver if fcurves else None
-
-
-def renew_native_drivers() -> list:
-    """Re-create native drivers whose path this Blender spells otherwise (files saved by a
-    line before 5.2 drive ``modifiers[..]["Socket_1"]``, which 5.2 cannot resolve)."""
+def renew_native_groups() -> list:
+    """Rebuild the native groups of surfaces whose group is older than this add-on's
+    (``display.NATIVE_VERSION``), dropping the driver the older ones had; returns the
+    surfaces renewed."""
     renewed = []
     for obj, mod in native_surfaces():
-        if mod.node_group is None or obj.library:
+        ng = mod.node_group
+        if ng is None or obj.library or ng.get("pvrt_version") == display.NATIVE_VERSION \
+                or "pvrt_K" not in ng:
             continue
-        try:
-            path = compat.modifier_input_path(MODIFIER, _native_key(mod.node_group))
-        except KeyError:
-            continue
-        if [fc.data_path for fc in _native_fcurves(obj)] != [path]:
-            _remove_native_drivers(obj)
-            _add_native_driver(obj, mod.node_group)
-            obj.update_tag()
-            renewed.append(obj)
+        _set_native(obj, int(ng["pvrt_K"]))
+        renewed.append(obj)
     return renewed
 
 
@@ -1044,7 +1020,7 @@ def on_load_post(*_args):
     """Resume live recolour in a file that has live PVRT surfaces."""
     forget_models()
     _forget_views()
-    for bring_forward in (renew_native_drivers, replace_volume_objects, follow_mesh_transforms):
+    for bring_forward in (renew_native_groups, replace_volume_objects, follow_mesh_transforms):
         try:
             bring_forward()
         except (RuntimeError, TypeError, AttributeError, ReferenceError) as exc:

@@ -26,7 +26,7 @@ COLOR_ATTRIBUTE = "pvrt_color"
 DISPLAY_MATERIAL = "PVRT Display"
 NATIVE_GROUP = "PVRT Native SH{K}"
 GPU_MATERIAL = "PVRT GPU SH{K}"
-NATIVE_VERSION = 4
+NATIVE_VERSION = 5
 #: Inputs of the native group (and object properties read by the GPU material) holding the
 #: model frame's columns: see ``live.set_model_frame``.
 NATIVE_FRAME_INPUTS = ("Frame X", "Frame Y", "Frame Z")
@@ -314,10 +314,10 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     """Geometry Nodes group: SH colour of every vertex for the scene camera into ``pvrt_color``.
 
     Direction per vertex: ``normalize(camera_location - world_position)`` (perspective) or the
-    camera's backward axis (input "Orthographic" = 1, driven from the scene camera's type),
-    taken into object space and then into the model frame: inputs "Frame X/Y/Z", the columns
-    of the object's world matrix when baked (``live.set_model_frame``). Camera from the Active
-    Camera node, transforms from Object Info, so nothing in it needs Python. Without a scene
+    camera's backward axis (orthographic, from the Camera Info node), taken into object space
+    and then into the model frame: inputs "Frame X/Y/Z", the columns of the object's world
+    matrix when baked (``live.set_model_frame``). Camera from the Active Camera node,
+    transforms from Object Info, so nothing in it needs Python or a driver. Without a scene
     camera it stores nothing (the last colours stay). Coefficients come from the packed colour
     attributes of :func:`recolour.packed_attribute_names`.
     """
@@ -333,8 +333,6 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     ng["pvrt_K"] = K
     iface = ng.interface
     iface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
-    ortho = iface.new_socket("Orthographic", in_out="INPUT", socket_type="NodeSocketFloat")
-    ortho.min_value, ortho.max_value, ortho.default_value = 0.0, 1.0, 0.0
     for axis, name in enumerate(NATIVE_FRAME_INPUTS):
         column = iface.new_socket(name, in_out="INPUT", socket_type="NodeSocketVector")
         column.default_value = tuple(float(axis == r) for r in range(3))
@@ -358,6 +356,11 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     cam_info.transform_space = "ORIGINAL"
     cam_info.location = (-1980, -500)
     links.new(cam.outputs[0], cam_info.inputs["Object"])
+    # the camera's type from the node tree: a driver on it went invalid for good when it was
+    # first evaluated without a scene camera, and its path differs between Blender lines
+    cam_type = n("GeometryNodeCameraInfo")
+    cam_type.location = (-1980, -700)
+    links.new(cam.outputs[0], cam_type.inputs["Camera"])
     # the view direction in object space, then into the model frame (the object's matrix
     # when baked): the colours turn with the object
     eye = n("FunctionNodeTransformPoint")
@@ -382,7 +385,7 @@ def build_native_group(K: int, channels: int = 4, prefix: str | None = None):
     mix = n("ShaderNodeMix")
     mix.data_type = "VECTOR"
     mix.location = (-1260, -300)
-    links.new(gin.outputs["Orthographic"], mix.inputs["Factor"])
+    links.new(cam_type.outputs["Is Orthographic"], mix.inputs["Factor"])
     links.new(to_cam.outputs[0], mix.inputs[4])
     links.new(back.outputs[0], mix.inputs[5])
     framed = _frame_nodes(ng, mix.outputs[1], [gin.outputs[f] for f in NATIVE_FRAME_INPUTS],

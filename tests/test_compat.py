@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from pvrt.addon import compat, live, recolour, scene, volume, transfer
+from pvrt.shaders import display
 
 ROOT = Path(__file__).resolve().parent.parent
 LINES = ("4.5", "5.0", "5.2", "5.3")
@@ -65,15 +66,25 @@ def write_file(path):
     live.stop_watcher()
 
 
+def _input_path(identifier: str, line: tuple) -> str:
+    """The data path ``line`` gives a Geometry Nodes input of the native modifier."""
+    if line < (5, 2):
+        return f'modifiers["{live.MODIFIER}"]["{identifier}"]'
+    return f'modifiers["{live.MODIFIER}"].properties.inputs.{identifier}.value'
+
+
 def _as_saved_by(line: str, path: Path) -> None:
-    """Rewrite the file just saved here into the layout ``line`` saves."""
+    """Rewrite the file just saved here into the layout ``line`` saves, with the native group
+    of this add-on before NATIVE_VERSION 5: older, and one of its inputs driven (the
+    camera's type was, on the path ``line`` spells)."""
     bpy.ops.wm.open_mainfile(filepath=str(path))
     old = tuple(map(int, line.split(".")))
     obj = bpy.data.objects["Surface"]
-    fc = live._native_fcurves(obj)[0]
-    identifier = live._native_key(obj.modifiers[live.MODIFIER].node_group)
-    if old < (5, 2):
-        fc.data_path = compat.legacy_modifier_input_path(live.MODIFIER, identifier)
+    ng = obj.modifiers[live.MODIFIER].node_group
+    ng["pvrt_version"] = 4
+    identifier = live._native_key(ng, "Frame X")
+    fc = obj.driver_add(_input_path(identifier, compat.VERSION), 0)
+    fc.data_path = _input_path(identifier, old)
     vobj = scene.find_object("volume")
     shifted = old < (5, 0)
     assert vobj.data.grids.load()
@@ -89,15 +100,12 @@ def _check_opened(path: Path) -> None:
     bpy.ops.wm.open_mainfile(filepath=str(path))
     obj = bpy.data.objects["Surface"]
     mod = obj.modifiers[live.MODIFIER]
-    # the native driver speaks this Blender's path and is valid
-    fcs = live._native_fcurves(obj)
-    identifier = live._native_key(mod.node_group)
-    assert [fc.data_path for fc in fcs] == [compat.modifier_input_path(live.MODIFIER, identifier)]
-    assert fcs[0].driver.is_valid
+    # the native group is this add-on's, with no driver left from an older one
+    assert mod.node_group["pvrt_version"] == display.NATIVE_VERSION
+    assert live._native_fcurves(obj) == []
     # native colours for the orthographic scene camera, as Cycles would render them
     mod.show_viewport = True
     bpy.context.scene.frame_set(1)
-    assert compat.modifier_input(mod, identifier) == 1.0
     cam = bpy.context.scene.camera
     model = live.get_model(obj, "sh16")
     pos = live.world_positions(obj)

@@ -382,8 +382,6 @@ def test_native_path_follows_the_scene_camera_with_scripts_off():
         live.set_model(obj, "sh16")
         mod = obj.modifiers[live.MODIFIER]
         assert mod.show_viewport and mod.show_render      # not live: viewport shows native
-        drv = live.native_driver(obj)
-        assert drv is not None and drv.is_simple_expression
         cam = _keyframed_camera()
         scene = bpy.context.scene
         for frame in (1, 4, 10):
@@ -396,6 +394,37 @@ def test_native_path_follows_the_scene_camera_with_scripts_off():
                 np.testing.assert_allclose(got, model.evaluate(dirs), rtol=1e-4, atol=1e-4)
     finally:
         prefs.use_scripts_auto_execute = old
+
+
+def _native_matches(obj, model, cam) -> None:
+    """The native colours are the model's for ``cam``, orthographic or perspective."""
+    dirs = recolour.camera_directions(np.array(cam.matrix_world), _world_positions(obj),
+                                      cam.data.type == "PERSP")
+    np.testing.assert_allclose(live.read_colours(obj, evaluated=True), model.evaluate(dirs),
+                               rtol=1e-4, atol=1e-4)
+
+
+def test_native_path_follows_camera_types_and_cameras_added_after_it():
+    """Shown with no scene camera, the native path then follows an orthographic camera added
+    later, its type changed without a frame change, and the scene's camera switched."""
+    bpy.context.scene.camera = None
+    obj = _surface()
+    model = _sh_model(len(obj.data.vertices), 16, seed=3)
+    live.attach_model(obj, model)
+    assert live.set_model(obj, "sh16")
+    bpy.context.view_layer.update()
+    ortho = _camera(ortho=True)
+    _native_matches(obj, model, ortho)
+    ortho.data.type = "PERSP"
+    bpy.context.view_layer.update()
+    _native_matches(obj, model, ortho)
+    ortho.data.type = "ORTHO"
+    persp = _camera(ortho=False, location=(-3.0, 2.0, 6.0), rotation=(0.3, 0.2, -2.0))
+    _native_matches(obj, model, persp)
+    bpy.context.scene.camera = ortho
+    bpy.context.view_layer.update()
+    _native_matches(obj, model, ortho)
+    assert live._native_fcurves(obj) == []
 
 
 def _turn():
