@@ -3,8 +3,8 @@
 All numpy. A :class:`Recolourer` wraps a radiance model (``models.SHModel``,
 ``pca.PCAModel``, ``interp.InterpModel`` or anything with ``evaluate(dirs)``) and returns the
 premultiplied RGBA of every vertex for one direction shared by all vertices (orthographic
-view) or one direction per vertex (perspective), exactly what ``model.evaluate`` returns, in
-less time:
+view) or one direction per vertex (perspective), what ``model.evaluate`` returns (exactly, but
+for the tabulated path below), in less time:
 
 - SH, one direction: the basis ``Y(d)`` (K,) is evaluated once, then one matrix-vector
   product with the coefficients laid out ``(K, V*C)`` (a copy made once; BLAS reads it
@@ -17,7 +17,11 @@ less time:
   ones a closed surface shows.
 - Clustered PCA, one direction: every cluster's mean and basis projected onto ``Y(d)``
   (Q x (M+1) x C numbers), then per vertex its cluster's projected mean plus ``M`` weights
-  dotted with its cluster's projected basis.
+  dotted with its cluster's projected basis, one matrix-vector product a cluster and
+  channel. From SH order 35 the projection reads the means and bases tabulated over the
+  polar angle (:mod:`.polar`, up to ``POLAR_TABLE_LIMIT`` bytes): not ``model.evaluate``'s
+  values exactly but within its interpolation error (on the Neghip bake's ``pca256x26sh1600``
+  0.0014 dB of held-out PSNR), at about a third of the memory traffic.
 - Interpolated, one direction: the containing triangle and weights are found once; each
   vertex is a weighted sum of three stored samples.
 - PCA, per-vertex directions: per-vertex SH coefficients are rebuilt from the clusters once
@@ -46,7 +50,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from . import sh
+from . import polar, sh
 
 #: Largest transposed coefficient copy (bytes) the SH fast path keeps for one direction.
 TRANSPOSED_COPY_LIMIT = 512 * 2 ** 20
@@ -54,6 +58,9 @@ TRANSPOSED_COPY_LIMIT = 512 * 2 ** 20
 #: the refined Neghip mesh's ``pca256x60sh1600`` (70,165 vertices) needs 1.8 GB, and
 #: without it each perspective recolour calls ``model.evaluate`` (FIGURES.md, 2026-12-18).
 PCA_CACHE_LIMIT = 2 * 2 ** 30
+#: Largest table of a clustered PCA's bases over the polar angle (bytes) its one-direction
+#: path keeps (:mod:`.polar`): the Neghip ``pca256x26sh1600``'s takes 766 MB.
+POLAR_TABLE_LIMIT = 1 * 2 ** 30
 
 
 def normalize(v: np.ndarray) -> np.ndarray:
@@ -340,7 +347,8 @@ def map_blocks(fn, blocks: list[slice]) -> None:
 
 
 class Recolourer:
-    """The fastest evaluation of ``model`` this module knows; same values as ``model.evaluate``.
+    """The fastest evaluation of ``model`` this module knows; the values of ``model.evaluate``
+    (a clustered PCA's one direction from SH order 35: within the error of :mod:`.polar`).
 
     Parameters
     ----------
@@ -363,6 +371,7 @@ class Recolourer:
                                  if getattr(model, a, None) is not None)
         self._coeffs_t = None
         self._pca_coeffs = None
+        self._polar = None                 # False: no table (see _pca_polar_table)
         if self.kind == "sh":
             v, c, k = model.coeffs.shape
             self.n_vertices, self.channels, self.K = v, c, k
@@ -379,7 +388,11 @@ class Recolourer:
             self._order = np.argsort(labels, kind="stable")
             self._bounds = np.concatenate(
                 [[0], np.cumsum(np.bincount(labels, minlength=len(model.means)))])
-            self._weights_sorted = np.ascontiguousarray(model.weights[self._order])
+            # in cluster order, and a column of ones last (for the cluster's mean)
+            v, n_weights = model.weights.shape
+            self._weights_sorted = np.ones((v, n_weights + 1), np.float32)
+            self._weights_sorted[:, :n_weights] = model.weights[self._order]
+            self._unsorted = np.argsort(self._order)       # sorted row of each vertex
         elif self.kind == "interp":
             self.n_vertices, _, self.channels = model.samples.shape
         elif self.kind == "sparse":
@@ -402,19 +415,31 @@ class Recolourer:
 
     def _pca_one(self, d: np.ndarray) -> np.ndarray:
         m = self.model
-        y = sh_basis_one(d, self.order)
-        # one matrix-vector product each (a stacked matmul calls BLAS once per (C, K) slice)
-        means = (m.means.reshape(-1, y.size) @ y).reshape(m.means.shape[:2])     # (Q, C)
-        bases = (m.bases.reshape(-1, y.size) @ y).reshape(m.bases.shape[:3])     # (Q, M, C)
+        q_count, n_weights, c, k = m.bases.shape
+        table = self._pca_polar_table()
+        if table is None:
+            # one matrix-vector product each (a stacked matmul calls BLAS once per (C, K) slice)
+            y = sh_basis_one(d, self.order)
+            projected = np.concatenate([m.means.reshape(-1, k) @ y, m.bases.reshape(-1, k) @ y])
+        else:
+            projected = polar.evaluate(table, d, self.order)
+        # each cluster's projected basis and, last, its mean: the weights' column of ones
+        bases = np.empty((q_count, c, n_weights + 1), np.float32)
+        bases[:, :, :n_weights] = projected[q_count * c:].reshape(
+            q_count, n_weights, c).transpose(0, 2, 1)
+        bases[:, :, n_weights] = projected[:q_count * c].reshape(q_count, c)
         ws = self._weights_sorted
-        sorted_out = np.empty((self.n_vertices, self.channels), np.float32)
-        for q in range(len(means)):
+        sorted_out = np.empty((c, self.n_vertices), np.float32)
+        for q in range(q_count):
             a, b = self._bounds[q], self._bounds[q + 1]
-            if b > a:
-                np.matmul(ws[a:b], bases[q], out=sorted_out[a:b])
-                sorted_out[a:b] += means[q]
-        out = np.empty_like(sorted_out)
-        out[self._order] = sorted_out
+            # one product a channel: C matrix-vector products over the same rows (in cache
+            # after the first) beat one (n, M) @ (M, C) (Neghip's 1.2 KB mode: 2.6 against
+            # 3.3 ms a recolour)
+            for channel in range(c):
+                np.matmul(ws[a:b], bases[q, channel], out=sorted_out[channel, a:b])
+        out = np.empty((self.n_vertices, c), np.float32)
+        for channel in range(c):               # gathered from contiguous rows
+            out[:, channel] = sorted_out[channel, self._unsorted]
         return out
 
     def _interp_one(self, d: np.ndarray) -> np.ndarray:
@@ -427,6 +452,22 @@ class Recolourer:
         out += s[:, ids[1]] * w[1]
         out += s[:, ids[2]] * w[2]
         return out
+
+    def _pca_polar_table(self) -> np.ndarray | None:
+        """The clusters' means (Q * C rows), then their bases (Q * M * C rows), tabulated over
+        the polar angle (:mod:`.polar`), built on the first one-direction recolour; None
+        where that reads less than a third as many numbers (below SH order 34) or the table
+        is above ``POLAR_TABLE_LIMIT`` bytes."""
+        if self._polar is None:
+            m = self.model
+            k = m.bases.shape[-1]
+            rows = (m.means.size + m.bases.size) // k
+            self._polar = False
+            if polar.reads_fewer(self.order) and \
+                    polar.table_bytes(rows, self.order) <= POLAR_TABLE_LIMIT:
+                self._polar = polar.polar_table(
+                    np.concatenate([m.means.reshape(-1, k), m.bases.reshape(-1, k)]), self.order)
+        return self._polar if self._polar is not False else None
 
     # --------------------------------------------------------------- per-vertex directions
     def _pca_cache(self) -> np.ndarray | None:
@@ -452,7 +493,7 @@ class Recolourer:
                 basis_t = m.bases[q].reshape(n_weights, c * k).T
                 for a in range(self._bounds[q], self._bounds[q + 1], step):
                     b = min(a + step, self._bounds[q + 1])
-                    x[:, a:b] = basis_t @ self._weights_sorted[a:b].T
+                    x[:, a:b] = basis_t @ self._weights_sorted[a:b, :n_weights].T
                     x[:, a:b] += m.means[q].reshape(c * k, 1)
             self._pca_coeffs = x.reshape(c, k, v)
         return self._pca_coeffs

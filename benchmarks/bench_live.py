@@ -5,7 +5,8 @@ ones included) + model evaluation + ``foreach_set`` into ``pvrt_color`` + ``mesh
 Models are random but shaped like fitted ones (speed does not depend on the values):
 SH 49 / 400 / 1,600 coefficients, clustered PCA ``pca49x16`` over 400 SH coefficients (the
 ``modes.py`` default), ``pca96x28sh900`` and ``pca256x26sh1600`` (what ``./pvrt fit --bytes
-300,1200`` chooses on Neghip),
+300,1200`` chooses on Neghip; their tables fall off by band as fitted ones do, for the error
+of the tabulated one-direction path of SH orders from 35 to be representative),
 interpolated over 4096 directions (the bake's count). Per-vertex (perspective) recolours go
 through ``live.recolour_eye`` as the preview does: only the vertices that face the camera where
 the model's path saves work on the others (``seen_share``). Also the native
@@ -34,7 +35,7 @@ load_pvrt.load()
 
 import bpy  # noqa: E402
 
-from pvrt.addon import isosurface, live, recolour, scene, transfer  # noqa: E402
+from pvrt.addon import isosurface, live, recolour, scene, sh, transfer  # noqa: E402
 from pvrt.addon.directions import fibonacci_sphere  # noqa: E402
 from pvrt.addon.interp import InterpModel  # noqa: E402
 from pvrt.addon.models import SHModel  # noqa: E402
@@ -108,8 +109,11 @@ def bench_recolours(obj, cam, seconds, rng, V):
         # the fast path equals the model's own evaluate (on the vertices it recolours)
         d = dirs if per_vertex else one
         keep = slice(None) if seen is None else seen
-        out[name]["max_abs_diff_vs_evaluate"] = float(
-            np.abs(r.colours(d, seen)[keep] - model.evaluate(d)[keep]).max())
+        want = model.evaluate(d)[keep]
+        diff = r.colours(d, seen)[keep] - want
+        out[name]["max_abs_diff_vs_evaluate"] = float(np.abs(diff).max())
+        out[name]["rms_diff_vs_evaluate_relative"] = float(
+            np.sqrt(np.mean(np.square(diff)) / np.mean(np.square(want))))
         live._recolourers.clear()
         del live.models_of(obj)[model.name]
 
@@ -125,9 +129,13 @@ def bench_recolours(obj, cam, seconds, rng, V):
     del sh1600
     # the modes.py default, then the ones `./pvrt fit --bytes 300,1200` chooses on Neghip
     for M, Q, K in ((49, 16, 400), (96, 28, 900), (256, 26, 1600)):
+        # tables falling off by band as fitted ones do: from SH order 35 the one-direction
+        # path interpolates them over the polar angle (addon/polar.py), whose error grows
+        # with the top bands' share
+        fall = ((1.0 + sh.sh_degrees(sh.sh_order(K))) ** -1.5).astype(np.float32)
         pca = PCAModel(rng.standard_normal((V, M), dtype=np.float32), rng.integers(0, Q, V),
-                       rng.standard_normal((Q, 4, K), dtype=np.float32),
-                       rng.standard_normal((Q, M, 4, K), dtype=np.float32))
+                       rng.standard_normal((Q, 4, K), dtype=np.float32) * fall,
+                       rng.standard_normal((Q, M, 4, K), dtype=np.float32) * fall)
         name = f"pca{M}x{Q}" + ("" if K == 400 else f"sh{K}")
         run(f"{name}_one_direction", pca)
         run(f"{name}_per_vertex", pca, per_vertex=True)
