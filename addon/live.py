@@ -811,8 +811,11 @@ def _native_key(ng, name: str) -> str:
 
 
 def _set_native_frame(mod, frame: np.ndarray) -> None:
-    """The native group's "Frame X/Y/Z" inputs: the model frame's columns (groups built
-    before the frame was an input have none: they keep world directions)."""
+    """The native group's "Frame X/Y/Z" inputs: the model frame's columns (``frame`` None,
+    a surface from before the frame was recorded: the inputs' identity, world directions;
+    groups built before the frame was an input have none: they keep world directions)."""
+    if frame is None:
+        return
     for axis, name in enumerate(display.NATIVE_FRAME_INPUTS):
         try:
             key = _native_key(mod.node_group, name)
@@ -862,7 +865,7 @@ def renew_native_groups() -> list:
     renewed = []
     for obj, mod in native_surfaces():
         ng = mod.node_group
-        if ng is None or obj.library or ng.get("pvrt_version") == display.NATIVE_VERSION \
+        if ng is None or obj.library or ng.get("pvrt_version", 0) >= display.NATIVE_VERSION \
                 or "pvrt_K" not in ng:
             continue
         _set_native(obj, int(ng["pvrt_K"]))

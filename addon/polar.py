@@ -11,12 +11,14 @@ interpolation in ``theta``, exact trigonometry in ``phi``.
 For ``R`` functions that is ``STENCIL * (2L + 1)`` numbers read per function instead of
 ``K``: at SH 1,600 (L = 39) 474 against 1,600, so a direction costs under a third of the
 memory traffic of the product with the coefficients, for a table about 4.2 times their size
-(:func:`table_bytes`). The grid spans ``[-pad h, pi + pad h]``: the basis evaluated at
+(:func:`table_bytes`). The grid runs two steps past each pole: the basis evaluated at
 ``(sin theta, 0, cos theta)`` continues each ``a_m``, ``b_m`` past the poles as they are, so
 the stencil never needs a special case there.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -36,7 +38,8 @@ def grid_steps(L: int) -> int:
 
 
 def _pad() -> int:
-    return STENCIL // 2
+    """Grid rows past each pole: as many as a stencil around a pole reaches."""
+    return STENCIL // 2 - 1
 
 
 def table_bytes(rows: int, L: int) -> int:
@@ -84,9 +87,11 @@ def direction_weights(d, L: int) -> tuple[int, np.ndarray]:
     ``table[row:row + STENCIL].reshape(-1, R)`` dotted with them is the functions towards
     ``d``."""
     x, y, z = (float(v) for v in d)
-    theta = float(np.arccos(np.clip(z, -1.0, 1.0)))
-    phi = float(np.arctan2(y, x))
+    theta = math.atan2(math.hypot(x, y), z)   # arccos(z) loses float32 precision at the poles
+    phi = math.atan2(y, x)
     steps, pad = grid_steps(L), _pad()
+    if not math.isfinite(theta):              # NaN colours, as the SH product gives
+        return pad, np.full(STENCIL * (2 * L + 1), np.nan, np.float32)
     h = np.pi / steps
     first = min(int(theta / h), steps - 1) - (STENCIL // 2 - 1)
     t = theta / h - first                      # in grid steps from the first node

@@ -59,7 +59,8 @@ TRANSPOSED_COPY_LIMIT = 512 * 2 ** 20
 #: without it each perspective recolour calls ``model.evaluate`` (FIGURES.md, 2026-12-18).
 PCA_CACHE_LIMIT = 2 * 2 ** 30
 #: Largest table of a clustered PCA's bases over the polar angle (bytes) its one-direction
-#: path keeps (:mod:`.polar`): the Neghip ``pca256x26sh1600``'s takes 766 MB.
+#: path keeps (:mod:`.polar`): the Neghip ``pca256x26sh1600``'s takes 701 MB, the refined
+#: mesh's ``pca256x60sh1600`` would take 1.62 GB.
 POLAR_TABLE_LIMIT = 1 * 2 ** 30
 
 
@@ -456,8 +457,8 @@ class Recolourer:
     def _pca_polar_table(self) -> np.ndarray | None:
         """The clusters' means (Q * C rows), then their bases (Q * M * C rows), tabulated over
         the polar angle (:mod:`.polar`), built on the first one-direction recolour; None
-        where that reads less than a third as many numbers (below SH order 34) or the table
-        is above ``POLAR_TABLE_LIMIT`` bytes."""
+        below SH order 35 (where a direction from it would not read a third as many numbers
+        or fewer, :func:`polar.reads_fewer`) or above ``POLAR_TABLE_LIMIT`` bytes."""
         if self._polar is None:
             m = self.model
             k = m.bases.shape[-1]

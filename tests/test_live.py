@@ -427,6 +427,36 @@ def test_native_path_follows_camera_types_and_cameras_added_after_it():
     assert live._native_fcurves(obj) == []
 
 
+def test_older_native_groups_are_rebuilt_for_surfaces_with_and_without_a_frame():
+    """Two surfaces on one older native group, one from before the model frame was recorded:
+    both get this add-on's group, with no driver left, and show the scene camera's colours."""
+    model = None
+    surfaces = []
+    for location in ((0.0, 0.0, 0.0), (3.0, 0.0, 0.0)):
+        obj = _surface(location=location, scale=(1.0, 1.0, 1.0))
+        model = model or _sh_model(len(obj.data.vertices), 16, seed=5)
+        live.attach_model(obj, model)
+        assert live.set_model(obj, "sh16")
+        surfaces.append(obj)
+    old = surfaces[0].modifiers[live.MODIFIER].node_group
+    assert surfaces[1].modifiers[live.MODIFIER].node_group is old
+    old["pvrt_version"] = display.NATIVE_VERSION - 1
+    for name in display.FRAME_PROPERTIES + live.ANCHOR_PROPERTIES:
+        surfaces[0].pop(name, None)                     # saved before the frame was recorded
+    assert live.model_frame(surfaces[0]) is None
+    for obj in surfaces:
+        fc = obj.driver_add(f'modifiers["{live.MODIFIER}"].show_in_editmode')  # a driver left
+        fc.data_path = f'modifiers["{live.MODIFIER}"]["Socket_1"]'
+    assert sorted(o.name for o in live.renew_native_groups()) == sorted(o.name for o in surfaces)
+    cam = _camera(ortho=True)
+    for obj in surfaces:
+        ng = obj.modifiers[live.MODIFIER].node_group
+        assert ng is not old and ng["pvrt_version"] == display.NATIVE_VERSION
+        assert live._native_fcurves(obj) == []
+        _native_matches(obj, model, cam)
+    assert live.renew_native_groups() == []
+
+
 def _turn():
     """A move, turn and uniform scale (4, 4)."""
     from mathutils import Euler, Matrix

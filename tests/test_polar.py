@@ -35,11 +35,27 @@ def test_low_bands_come_back_as_the_sh_sum():
     coeffs = _decaying(12, L_TABLE, seed=1)
     coeffs[:, sh.sh_count(5):] = 0.0
     table = polar.polar_table(coeffs, L_TABLE)
-    assert table.shape == (polar.grid_steps(L_TABLE) + 7, 2 * L_TABLE + 1, 12)
+    assert table.shape == (polar.grid_steps(L_TABLE) + 5, 2 * L_TABLE + 1, 12)
     assert table.nbytes == polar.table_bytes(12, L_TABLE)
     for d in _directions(40, seed=2):
         want = coeffs.astype(np.float64) @ sh.sh_basis(d[None], L_TABLE)[0]
         np.testing.assert_allclose(polar.evaluate(table, d, L_TABLE), want, atol=2e-6)
+
+
+def test_directions_not_of_unit_length_and_nan():
+    """A direction's polar angle is its own at any length (atan2, not arccos of ``z``), and a
+    NaN direction gives NaN, as the SH product does."""
+    coeffs = _decaying(5, L_TABLE, seed=8)
+    table = polar.polar_table(coeffs, L_TABLE)
+    d = recolour.normalize(np.array([0.3, -0.4, 0.5]))
+    np.testing.assert_allclose(polar.evaluate(table, 2.5 * d, L_TABLE),
+                               polar.evaluate(table, d, L_TABLE), rtol=1e-6, atol=1e-7)
+    near_pole = np.array([1e-4, 0.0, 1.0], np.float32)          # float32, as a caller may pass
+    want = coeffs.astype(np.float64) @ sh.sh_basis(
+        recolour.normalize(near_pole.astype(np.float64))[None], L_TABLE)[0]
+    assert np.abs(polar.evaluate(table, near_pole, L_TABLE) - want).max() < \
+        1e-3 * np.sqrt(np.mean(want ** 2))
+    assert np.isnan(polar.evaluate(table, [np.nan, 0.0, 1.0], L_TABLE)).all()
 
 
 def test_every_band_within_interpolation_error():
