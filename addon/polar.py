@@ -93,8 +93,11 @@ def direction_weights(d, L: int) -> tuple[int, np.ndarray]:
     if not math.isfinite(theta):              # NaN colours, as the SH product gives
         return pad, np.full(STENCIL * (2 * L + 1), np.nan, np.float32)
     h = np.pi / steps
-    first = min(int(theta / h), steps - 1) - (STENCIL // 2 - 1)
-    t = theta / h - first                      # in grid steps from the first node
+    # the stencil: the grid node at or below theta and ``pad`` before it (row 0 of the table
+    # is ``pad`` steps before the pole, so its first row is that node's number) to
+    # ``STENCIL - pad - 1`` after it
+    below = min(int(theta / h), steps - 1)
+    t = theta / h - (below - pad)              # in grid steps from the stencil's first node
     lagrange = np.ones(STENCIL)
     for i in range(STENCIL):
         for j in range(STENCIL):
@@ -102,7 +105,7 @@ def direction_weights(d, L: int) -> tuple[int, np.ndarray]:
                 lagrange[i] *= (t - j) / (i - j)
     m = np.arange(1, L + 1)
     trig = np.concatenate([np.sin(m[::-1] * phi), [1.0], np.cos(m * phi)])
-    return first + pad, (lagrange[:, None] * trig[None, :]).astype(np.float32).ravel()
+    return below, (lagrange[:, None] * trig[None, :]).astype(np.float32).ravel()
 
 
 def evaluate(table: np.ndarray, d, L: int) -> np.ndarray:
