@@ -53,12 +53,6 @@ def reads_fewer(L: int, factor: float = 3.0) -> bool:
     return STENCIL * (2 * L + 1) * factor <= (L + 1) ** 2
 
 
-def _signed_orders(L: int) -> np.ndarray:
-    """``m`` of every coefficient ``k = l*l + l + m``, (K,) int64."""
-    degrees = sh.sh_degrees(L)
-    return np.arange(sh.sh_count(L)) - degrees * degrees - degrees
-
-
 def polar_table(coeffs: np.ndarray, L: int) -> np.ndarray:
     """``a_m``, ``b_m`` of the functions with coefficients ``coeffs`` (R, K) on the polar grid.
 
@@ -74,7 +68,7 @@ def polar_table(coeffs: np.ndarray, L: int) -> np.ndarray:
     steps, pad = grid_steps(L), _pad()
     theta = np.arange(-pad, steps + pad + 1) * (np.pi / steps)
     at_zero = sh.sh_basis(np.stack([np.sin(theta), np.zeros_like(theta), np.cos(theta)], 1), L)
-    m = _signed_orders(L)
+    m = sh.sh_signed_orders(L)
     out = np.empty((len(theta), 2 * L + 1, by_coefficient.shape[1]), np.float32)
     for j, order in enumerate(range(-L, L + 1)):
         weights = at_zero[:, m == abs(order)].astype(np.float32)   # Y_l|m|(theta, 0), l >= |m|

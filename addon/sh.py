@@ -36,6 +36,12 @@ def sh_degrees(L: int) -> np.ndarray:
     return np.repeat(np.arange(L + 1), 2 * np.arange(L + 1) + 1)
 
 
+def sh_signed_orders(L: int) -> np.ndarray:
+    """Order ``m`` (``-l..l``) of every coefficient ``k = l*l + l + m``, shape (K,), int64."""
+    degrees = sh_degrees(L)
+    return np.arange(sh_count(L)) - degrees * degrees - degrees
+
+
 def _azimuthal(x: np.ndarray, y: np.ndarray, L: int) -> tuple[np.ndarray, np.ndarray]:
     """``Re`` and ``Im`` of ``(x + i y)**m`` for ``m = 0..L``, each (L+1, N) float64."""
     re = np.empty((L + 1, x.size))

@@ -388,10 +388,7 @@ def test_native_path_follows_the_scene_camera_with_scripts_off():
             for ctype in ("PERSP", "ORTHO"):
                 cam.data.type = ctype
                 scene.frame_set(frame)
-                got = live.read_colours(obj, evaluated=True)
-                dirs = recolour.camera_directions(np.array(cam.matrix_world),
-                                                  _world_positions(obj), ctype == "PERSP")
-                np.testing.assert_allclose(got, model.evaluate(dirs), rtol=1e-4, atol=1e-4)
+                _native_matches(obj, model, cam)
     finally:
         prefs.use_scripts_auto_execute = old
 
@@ -907,10 +904,7 @@ def test_saved_file_shows_native_colours_without_the_addon(tmp_path):
         bpy.app.handlers.load_post.append(live.on_load_post)
     obj = bpy.data.objects[name]
     assert obj.modifiers[live.MODIFIER].show_viewport
-    got = live.read_colours(obj, evaluated=True)
-    cam = bpy.data.objects[cam_name]
-    dirs = recolour.camera_directions(np.array(cam.matrix_world), _world_positions(obj), True)
-    np.testing.assert_allclose(got, model.evaluate(dirs), rtol=1e-4, atol=1e-4)
+    _native_matches(obj, model, bpy.data.objects[cam_name])             # a perspective one
     assert np.abs(live.read_colours(obj)).max() > 0           # last colours, not black
 
 
