@@ -141,7 +141,8 @@ def follow_mesh_transform(obj) -> bool:
     - the anchors' world positions stayed while their object-space ones moved: the object's
       matrix went into the vertices (Apply Transform), by ``A = inv(M_now) @ M_then``;
     - the anchors moved by one affine map ``A`` in object space (the whole mesh turned in
-      Edit Mode); not told for a flat mesh (its anchors leave ``A`` undetermined).
+      Edit Mode); for a flat mesh, whose anchors leave ``A`` off their plane undetermined,
+      the plane's normal is taken to turn and scale with the plane.
 
     The frame becomes ``frame @ inv(A)``. Not in Edit Mode (the mesh's positions are not the
     edited ones)."""
@@ -184,14 +185,27 @@ def _applied_transform(then, now, then_m, now_m) -> np.ndarray | None:
         except np.linalg.LinAlgError:
             return None
     centred = then - then.mean(0)
-    sv = np.linalg.svd(centred, compute_uv=False)
-    if len(then) < 4 or sv[-1] <= 1e-6 * sv[0]:
-        return None                                             # flat: A undetermined
-    lhs = np.hstack([then, np.ones((len(then), 1))])
+    _, sv, axes = np.linalg.svd(centred, full_matrices=False)
+    if len(then) < 3 or sv[1] <= 1e-6 * sv[0]:
+        return None                                             # on a line: undetermined
+    flat = len(then) < 4 or sv[2] <= 1e-6 * sv[0]
+    # in the anchors' own axes: the map of the plane's two (flat) or of all three
+    spanned = axes[:2] if flat else axes
+    lhs = np.hstack([centred @ spanned.T, np.ones((len(then), 1))])
     fit, *_ = np.linalg.lstsq(lhs, now, rcond=None)
     if np.abs(lhs @ fit - now).max() > tolerance(now) + tolerance(then):
         return None
-    a = fit[:3].T
+    images = fit[:-1]                                           # (2 or 3, 3): of each axis
+    if flat:
+        # the plane's normal turns and scales with it (a mirror through the plane moves no
+        # anchor: not told from no edit)
+        normal = np.cross(images[0], images[1])
+        size = np.linalg.norm(normal)
+        if size <= 1e-12:
+            return None
+        images = np.vstack([images, normal / np.sqrt(size)])
+        spanned = np.vstack([spanned, np.cross(spanned[0], spanned[1])])
+    a = images.T @ spanned
     return a if abs(np.linalg.det(a)) > 1e-12 else None
 
 

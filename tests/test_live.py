@@ -596,6 +596,36 @@ def test_turning_one_shell_of_a_surface_does_not_turn_the_others_colours():
                                before[~on_outer], atol=1e-6)
 
 
+@pytest.mark.parametrize("shape", ["solid", "flat"])
+def test_the_frame_follows_the_whole_mesh_turned_in_place(shape):
+    """The whole mesh turned and scaled in object space (as in Edit Mode): the frame turns
+    with it, for a flat mesh too (its anchors leave the map off its plane open: the plane's
+    normal turns with the plane)."""
+    if shape == "flat":
+        bpy.ops.mesh.primitive_grid_add(x_subdivisions=6, y_subdivisions=6, size=2.0)
+        obj = bpy.context.object
+    else:
+        obj = _surface()
+    model = _sh_model(len(obj.data.vertices), 16, seed=11)
+    live.attach_model(obj, model)
+    assert live.set_model(obj, "sh16")
+    frame = live.model_frame(obj)
+    from mathutils import Euler
+    a = 1.3 * np.array(Euler((0.4, -0.9, 2.1)).to_matrix())
+    co = np.empty(3 * len(obj.data.vertices), np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    turned = co.reshape(-1, 3).astype(np.float64) @ a.T + np.array([0.2, -0.1, 0.3])
+    obj.data.vertices.foreach_set("co", turned.astype(np.float32).ravel())
+    obj.data.update()
+    bpy.context.view_layer.update()
+    np.testing.assert_allclose(live.model_frame(obj), frame @ np.linalg.inv(a), atol=1e-5)
+    cam = _camera(ortho=True)
+    back = live.model_frame(obj) @ np.linalg.inv(np.array(obj.matrix_world)[:3, :3]) @ \
+        np.array(cam.matrix_world)[:3, 2]
+    np.testing.assert_allclose(live.read_colours(obj, evaluated=True),
+                               model.evaluate(recolour.normalize(back)), atol=1e-4)
+
+
 def test_the_gpu_material_and_an_opened_file_see_the_frame_follow(tmp_path):
     """The frame the depsgraph handler writes reaches the evaluated object (the GPU
     material's object attributes); a file whose mesh was transformed with the add-on off is
