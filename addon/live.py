@@ -55,7 +55,7 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from . import compat, element_colours, recolour
+from . import compat, cores, element_colours, recolour
 from .scene import find_object, replace_volume_objects, world_matrix
 from ..shaders import display, volume_material
 
@@ -81,7 +81,6 @@ _triangles: dict[int, tuple] = {}   # uid -> (topology, triangles, closed, posit
 _watch = {"interval": MIN_INTERVAL, "last": {}, "calls": 0, "recolours": 0, "editing": set(),
           "placed": {}, "view": None}
 _stats: dict[int, dict] = {}                      # uid -> {"times": deque, "ms": float}
-_blas = {}                                        # "libs": threadpoolctl's BLAS controllers
 _editable: dict[int, dict[str, element_colours.EditableModel]] = {}   # uid -> {name: model}
 _mixed: dict[tuple[int, str], tuple] = {}         # (uid, name) -> colours its model was mixed with
 _last_dirs: dict[int, tuple] = {}                 # uid -> (dirs, seen) of the last recolour
@@ -580,30 +579,7 @@ def world_positions(obj, matrix=None) -> np.ndarray:
 
 def _blas_threads(work: int):
     """Context: BLAS on one thread when ``work`` (values multiplied) is small."""
-    if work >= ONE_THREAD_WORK:
-        return contextlib.nullcontext()
-    if "libs" not in _blas:
-        try:
-            from threadpoolctl import ThreadpoolController
-
-            _blas["libs"] = ThreadpoolController().select(user_api="blas").lib_controllers
-        except ImportError:  # pragma: no cover - bundled with the extension
-            _blas["libs"] = []
-    return _one_thread(_blas["libs"]) if _blas["libs"] else contextlib.nullcontext()
-
-
-@contextlib.contextmanager
-def _one_thread(libs):
-    # the controllers directly: threadpool_limits() costs about 20 us a call, a recolour of
-    # 2k vertices about 100
-    before = [lib.get_num_threads() for lib in libs]
-    for lib in libs:
-        lib.set_num_threads(1)
-    try:
-        yield
-    finally:
-        for lib, n in zip(libs, before):
-            lib.set_num_threads(n)
+    return contextlib.nullcontext() if work >= ONE_THREAD_WORK else cores.one_blas_thread()
 
 
 def _corner_vertices(mesh) -> np.ndarray:

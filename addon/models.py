@@ -19,12 +19,10 @@ from __future__ import annotations
 
 import copy
 import lzma
-import os
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from . import sh
+from . import cores, sh
 
 _KINDS: dict[str, type] = {}
 
@@ -367,7 +365,7 @@ def _code(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     raw = memoryview(small.tobytes() + (z[large] - ESCAPE).astype("<u4").tobytes())
     pieces = [raw[i:i + CODING_PIECE_BYTES]
               for i in range(0, len(raw), CODING_PIECE_BYTES)] or [raw]
-    coded = _on_every_core(_compress, pieces)
+    coded = cores.map_on_cores(_compress, pieces)
     return (np.frombuffer(b"".join(coded), np.uint8),
             np.array([len(c) for c in coded], np.int64))
 
@@ -378,14 +376,6 @@ def _compress(data) -> bytes:
 
 def _decompress(data) -> bytes:
     return lzma.decompress(data, format=lzma.FORMAT_RAW, filters=LZMA_FILTERS)
-
-
-def _on_every_core(fn, items: list) -> list:
-    """``[fn(item) for item in items]``, one thread a core (the coder releases the GIL)."""
-    if len(items) < 2:
-        return [fn(item) for item in items]
-    with ThreadPoolExecutor(max_workers=min(len(items), os.cpu_count() or 1)) as pool:
-        return list(pool.map(fn, items))
 
 
 def principal_rotation(a: np.ndarray, row_weights: np.ndarray, channel_axis: int):
@@ -442,7 +432,7 @@ def _decode_entropy_coded(arrays: dict, shape: tuple) -> np.ndarray:
         return _decode_planes(_decompress(stream.tobytes()), int(arrays["_planes"]),
                               (rows, shape[-1]), step)
     pieces = np.split(stream, np.cumsum(arrays["_pieces"])[:-1])
-    raw = b"".join(_on_every_core(_decompress, [piece.tobytes() for piece in pieces]))
+    raw = b"".join(cores.map_on_cores(_decompress, [piece.tobytes() for piece in pieces]))
     small = np.frombuffer(raw, np.uint8, count=rows * shape[-1]).reshape(rows, shape[-1])
     over = np.frombuffer(raw, "<u4", offset=small.size)
     out = np.empty(small.shape, np.float32)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import fit, sh
+from . import cores, fit, sh
 from .models import Model, check_dirs
 
 DEFAULT_SH_ORDER = 19
@@ -304,11 +304,16 @@ def cluster_pca(x: np.ndarray, labels: np.ndarray, n_clusters: int, m: int, seed
     """
     means = np.empty((n_clusters, x.shape[1]))
     bases = np.empty((n_clusters, m, x.shape[1]))
-    for q in range(n_clusters):
+
+    def one(q):
         rows = x[labels == q]                # a copy, centred in place
         means[q] = rows.mean(axis=0, dtype=np.float64)
         rows -= means[q]
         bases[q] = _components_in(rows, m, seed, np.dtype(dtype))
+
+    # a cluster a core: eigh does not scale with the BLAS's threads (Neghip's 26 clusters
+    # of pca256x26sh1600: 3.2-4.0 against 4.5-5.5 s one after the other)
+    cores.map_on_cores(one, range(n_clusters), one_blas=True)
     return means, bases
 
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from pvrt.addon import bake_cache, directions, fit, metrics, models, modes, pca, sh
+from pvrt.addon import bake_cache, cores, directions, fit, metrics, models, modes, pca, sh
 
 DIRS = directions.fibonacci_sphere(900)
 HELD = directions.heldout_directions(300)
@@ -226,6 +226,37 @@ def test_reconstruction_errors_match_direct_projection():
         np.testing.assert_allclose(err[:, q], direct, atol=1e-10)
 
 
+def test_cluster_pca_on_every_core_equals_one_cluster_at_a_time(monkeypatch):
+    """The clusters' PCAs, computed a cluster a core with the BLAS on one thread each, are
+    those computed one after the other; the BLAS's threads are restored after."""
+    from threadpoolctl import threadpool_info
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    rng = np.random.default_rng(12)
+    x = rng.normal(size=(90, 40)) * np.linspace(3.0, 0.1, 40)
+    labels = np.arange(90) % 5
+    seen, components = [], pca._components_in
+
+    def spy(*args):
+        seen.append(blas_threads())
+        return components(*args)
+
+    monkeypatch.setattr(pca, "_components_in", spy)
+    before = blas_threads()
+    together = pca.cluster_pca(x, labels, 5, 6)
+    assert blas_threads() == before
+    if (cores.os.cpu_count() or 1) > 1:
+        assert len(seen) == 5 and all(n == 1 for threads in seen for n in threads)
+    monkeypatch.setattr(cores.os, "cpu_count", lambda: 1)
+    apart = pca.cluster_pca(x, labels, 5, 6)
+    np.testing.assert_array_equal(together[0], apart[0])
+    # the same subspaces (rows' signs and rounding aside)
+    for a, b in zip(together[1], apart[1]):
+        np.testing.assert_allclose(np.abs(a @ b.T), np.eye(6), atol=1e-8)
+
+
 def test_cpca_refinement_never_increases_the_coefficient_error():
     rng = np.random.default_rng(7)
     coeffs = rng.normal(size=(300, 2, 16)) * np.repeat(rng.random((3, 1, 16)), 100, axis=0)
@@ -437,7 +468,7 @@ def test_coded_tables_round_trip_in_pieces_with_escapes(monkeypatch):
         parts = {"": stream, "_step": step, "_pieces": lengths,
                  "_shape": np.array(z.shape, np.int64)}
         np.testing.assert_array_equal(models.dequantize_shared(parts), expected)
-    monkeypatch.setattr(models.os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(cores.os, "cpu_count", lambda: 1)
     np.testing.assert_array_equal(models._code(z)[0], coded)
 
 
