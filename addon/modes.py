@@ -243,9 +243,11 @@ def sh_fits_needed(specs, n_directions: int | None = None) -> set:
     return out
 
 
-def sh_orders_needed(specs) -> set[int]:
-    """SH orders ``L`` that fitting ``specs`` uses (modes, PCA bases, interpolation fill)."""
-    return {key[1] if isinstance(key, tuple) else key for key in sh_fits_needed(specs)}
+def sh_orders_needed(specs, n_directions: int | None = None) -> set[int]:
+    """SH orders ``L`` that fitting ``specs`` uses (modes, PCA bases, interpolation fill, of
+    a bake of ``n_directions``: :func:`sh_fits_needed`)."""
+    return {key[1] if isinstance(key, tuple) else key
+            for key in sh_fits_needed(specs, n_directions)}
 
 
 def _sh(bake, L: int, cache: dict, smooth: bool = False, normals: dict | None = None):
@@ -583,7 +585,7 @@ def budget_candidates(budgets, n_directions: int, n_vertices: int, channels: int
     preparation once its last candidate is fitted."""
     specs = list(dict.fromkeys(s for b in budgets for s in candidates_within(
         float(b), n_directions, n_vertices, channels, energies)))
-    specs.sort(key=lambda s: max(sh_orders_needed([s]), default=-1))
+    specs.sort(key=lambda s: max(sh_orders_needed([s], n_directions), default=-1))
     return specs
 
 

@@ -3,7 +3,7 @@ import re
 import numpy as np
 import pytest
 
-from pvrt.addon import bake_cache, directions, models, modes, sh
+from pvrt.addon import bake_cache, directions, interp, models, modes, sh
 
 
 def _synthetic_bake(n_vertices=120, n_dirs=300, n_held=40, order=3, seed=0, rank=None):
@@ -195,6 +195,8 @@ def test_pca_base_order_in_the_spec_and_shared_fits():
     with pytest.raises(ValueError, match="square"):
         modes.parse_modes("pca8x4sh99")
     assert modes.sh_orders_needed(["sh49", "pca8x4sh100", "pca8", "interp"]) == {6, 9, 19}
+    # the interpolation's fill follows the bake's directions (order 6 for 100)
+    assert modes.sh_orders_needed(["interp"], 100) == {interp.default_fill_order(100)} == {6}
     bake = _synthetic_bake()
     fitted = dict((row["spec"], model) for model, row in
                   modes.fit_all(["pca4x4sh100", "pca6x4sh100", "sh16"], bake))
@@ -257,6 +259,10 @@ def test_budget_candidates_are_within_it_and_of_every_family():
                 <= modes.SPARSE_BASE_SHARE * budget
             assert modes.bytes_per_vertex(f"{base}+r{n + 1}", d, v) > budget   # the most
         assert ("interp" in specs) == (modes.bytes_per_vertex("interp", d, v) <= budget)
+    # by base order, the interpolation at its fill's order for the bake's directions
+    specs = modes.budget_candidates([1200], 100, 2000)
+    orders = [max(modes.sh_orders_needed([s], 100), default=-1) for s in specs]
+    assert "interp" in specs and orders == sorted(orders)
     assert modes.candidate_bits("pca48x16") == models.CODED_BITS < 8
     assert modes.candidates_within(5, d, v) == []
     # PCA over SH 1,600 where 70k vertices amortise its tables, and only where the
