@@ -433,20 +433,33 @@ def _weights(x, labels, means, bases):
     """Every row of ``x`` on its cluster's basis: (V, M) weights, computed in ``x``'s dtype."""
     means, bases = means.astype(x.dtype, copy=False), bases.astype(x.dtype, copy=False)
     out = np.zeros((len(x), bases.shape[1]), x.dtype)
-    for q in range(len(means)):
+
+    def one(q):
         idx = np.flatnonzero(labels == q)
         out[idx] = (x[idx] - means[q]) @ bases[q].T
+
+    _by_cluster(one, len(means))
     return out
 
 
 def _reconstruct(x, labels, means, bases):
-    """Every row of ``x`` projected on its cluster's mean and basis."""
-    out = means[labels]  # a copy (fancy indexing)
-    w = _weights(x, labels, means, bases)
-    for q in range(len(means)):
+    """Every row of ``x`` projected on its cluster's mean and basis, in ``x``'s dtype."""
+    means, bases = means.astype(x.dtype, copy=False), bases.astype(x.dtype, copy=False)
+    out = np.empty(x.shape, x.dtype)
+
+    def one(q):
         idx = np.flatnonzero(labels == q)
-        out[idx] += w[idx] @ bases[q]
+        out[idx] = ((x[idx] - means[q]) @ bases[q].T) @ bases[q] + means[q]
+
+    _by_cluster(one, len(means))
     return out
+
+
+def _by_cluster(fn, n_clusters: int) -> None:
+    """``fn(q)`` for every cluster, a cluster a core: their rows' gathers and scatters are
+    one thread's each (an E step's reconstruction of 9,216 vertices at SH 1,600 in 26
+    clusters: 0.65-0.76 against 0.96-1.05 s one after the other)."""
+    cores.map_on_cores(fn, range(n_clusters), one_blas=True)
 
 
 def _shared_for(sh_model, shared: dict, seed: int) -> dict:

@@ -255,6 +255,15 @@ def test_cluster_pca_on_every_core_equals_one_cluster_at_a_time(monkeypatch):
     # the same subspaces (rows' signs and rounding aside)
     for a, b in zip(together[1], apart[1]):
         np.testing.assert_allclose(np.abs(a @ b.T), np.eye(6), atol=1e-8)
+    # each row's weights and reconstruction, a cluster a core, are its own cluster's
+    monkeypatch.setattr(cores.os, "cpu_count", lambda: 2)
+    means, bases = together
+    centred = x - means[labels]
+    weights = np.einsum("vf,vmf->vm", centred, bases[labels])
+    np.testing.assert_allclose(pca._weights(x, labels, means, bases), weights, atol=1e-12)
+    np.testing.assert_allclose(pca._reconstruct(x, labels, means, bases),
+                               means[labels] + np.einsum("vm,vmf->vf", weights, bases[labels]),
+                               atol=1e-12)
 
 
 def test_cpca_refinement_never_increases_the_coefficient_error():
