@@ -311,9 +311,7 @@ def cluster_pca(x: np.ndarray, labels: np.ndarray, n_clusters: int, m: int, seed
         rows -= means[q]
         bases[q] = _components_in(rows, m, seed, np.dtype(dtype))
 
-    # a cluster a core: eigh does not scale with the BLAS's threads (Neghip's 26 clusters
-    # of pca256x26sh1600: 3.2-4.0 against 4.5-5.5 s one after the other)
-    cores.map_on_cores(one, range(n_clusters), one_blas=True)
+    _by_cluster(one, n_clusters)
     return means, bases
 
 
@@ -456,9 +454,11 @@ def _reconstruct(x, labels, means, bases):
 
 
 def _by_cluster(fn, n_clusters: int) -> None:
-    """``fn(q)`` for every cluster, a cluster a core: their rows' gathers and scatters are
-    one thread's each (an E step's reconstruction of 9,216 vertices at SH 1,600 in 26
-    clusters: 0.65-0.76 against 0.96-1.05 s one after the other)."""
+    """``fn(q)`` for every cluster, a cluster a core with the BLAS on one thread each:
+    ``eigh`` does not scale with the BLAS's threads, and gathering and scattering a
+    cluster's rows takes one thread. Neghip's ``pca256x26sh1600``, one after the other
+    against a cluster a core: its 26 clusters' components 4.5-5.5 against 3.2-4.0 s, an E
+    step's reconstruction of 9,216 vertices 0.96-1.05 against 0.65-0.76 s."""
     cores.map_on_cores(fn, range(n_clusters), one_blas=True)
 
 
