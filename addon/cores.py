@@ -13,19 +13,19 @@ import contextlib
 import os
 from concurrent.futures import ThreadPoolExecutor
 
-_controllers: list = []          # threadpoolctl's BLAS controllers, found once ([None]: none)
+_controllers = None              # threadpoolctl's BLAS controllers, found on first use
 
 
 def _blas_controllers() -> list:
-    if not _controllers:
+    global _controllers
+    if _controllers is None:
         try:
             from threadpoolctl import ThreadpoolController
 
-            _controllers.extend(ThreadpoolController().select(user_api="blas").lib_controllers)
+            _controllers = ThreadpoolController().select(user_api="blas").lib_controllers
         except ImportError:  # pragma: no cover - bundled with the extension
-            pass
-        _controllers.append(None)
-    return _controllers[:-1]
+            _controllers = []
+    return _controllers
 
 
 @contextlib.contextmanager
