@@ -30,6 +30,8 @@ STENCIL = 6
 #: (L = 39) 64 steps cost 0.007 dB of held-out PSNR, 96 steps 0.0004 dB (FIGURES.md,
 #: 2026-12-21, from 11:22).
 STEPS_PER_ORDER = 2
+#: Grid rows past each pole: as many as a stencil around a pole reaches.
+PAD = STENCIL // 2 - 1
 
 
 def grid_steps(L: int) -> int:
@@ -37,14 +39,9 @@ def grid_steps(L: int) -> int:
     return max(STENCIL, STEPS_PER_ORDER * L)
 
 
-def _pad() -> int:
-    """Grid rows past each pole: as many as a stencil around a pole reaches."""
-    return STENCIL // 2 - 1
-
-
 def table_bytes(rows: int, L: int) -> int:
     """Bytes of :func:`polar_table` for ``rows`` functions of order ``L`` (float32)."""
-    return (grid_steps(L) + 2 * _pad() + 1) * (2 * L + 1) * rows * 4
+    return (grid_steps(L) + 2 * PAD + 1) * (2 * L + 1) * rows * 4
 
 
 def reads_fewer(L: int, factor: float = 3.0) -> bool:
@@ -65,7 +62,7 @@ def polar_table(coeffs: np.ndarray, L: int) -> np.ndarray:
     # reads every row's cache lines once per order: for the Neghip 1.2 KB mode's 26,728
     # rows at SH 1,600, 2.1-2.9 s against 1.1-1.6 s for a first table in a process)
     by_coefficient = np.ascontiguousarray(np.asarray(coeffs, np.float32).T)
-    steps, pad = grid_steps(L), _pad()
+    steps, pad = grid_steps(L), PAD
     theta = np.arange(-pad, steps + pad + 1) * (np.pi / steps)
     at_zero = sh.sh_basis(np.stack([np.sin(theta), np.zeros_like(theta), np.cos(theta)], 1), L)
     m = sh.sh_signed_orders(L)
@@ -83,7 +80,7 @@ def direction_weights(d, L: int) -> tuple[int, np.ndarray]:
     x, y, z = (float(v) for v in d)
     theta = math.atan2(math.hypot(x, y), z)   # arccos(z) loses float32 precision at the poles
     phi = math.atan2(y, x)
-    steps, pad = grid_steps(L), _pad()
+    steps, pad = grid_steps(L), PAD
     if not math.isfinite(theta):              # NaN colours, as the SH product gives
         return pad, np.full(STENCIL * (2 * L + 1), np.nan, np.float32)
     h = np.pi / steps
