@@ -37,6 +37,11 @@ UNDERDETERMINED_RIDGE = 1e-2
 #: Vertices per matrix product (bounds the temporary memory of a fit).
 CHUNK = 2048
 DEFAULT_ORDERS = (9, 16, 49, 100, 196, 400)
+#: Largest :func:`quadrature_error` of the normal matrix over all directions for which
+#: :func:`completion` takes its diagonal for it. A Fibonacci sphere of ``D`` directions at
+#: ``K`` coefficients: 0.0012-0.009 for ``D >= 2.2 K`` (Neghip's 4,000 at SH 1,600: 0.0051),
+#: 0.16-0.28 for ``D <= 1.25 K`` (FIGURES.md, 2026-12-21 from 16:56).
+QUADRATURE_TOLERANCE = 0.01
 
 
 def lanczos_sigma(L: int) -> np.ndarray:
@@ -341,24 +346,34 @@ def _solve_group(values, idx, row, basis, normal, ks, out):
 
 
 def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAULT_RIDGE,
-               smooth: bool = False, normals: dict | None = None):
+               smooth: bool = False, normals: dict | None = None,
+               quadrature_tolerance: float = QUADRATURE_TOLERANCE):
     """The E step of fitting a model to order-``L`` coefficients on baked directions only.
 
     For a vertex with ridge fit ``x`` (:func:`fit_sh`) and a model's estimate ``x_hat``, the
     SH fit of the baked values where baked and of ``x_hat``'s function everywhere else is
-    ``x_hat + A^-1 A_g (x - x_hat)``, with ``A_g = w B_g^T B_g + lam W`` the normal matrix of
-    the vertex's mask (``W`` the penalty's weights, :func:`penalty_weights`) and ``A`` that
-    of all directions. Alternating it with the model's fit
-    (expectation-maximisation) makes the model fit the baked directions and ignore the ridge's
-    extrapolation to directions the vertex never faces.
+    ``x_hat + A^-1 A_g (x - x_hat) = x - A^-1 (A - A_g) (x - x_hat)``, with
+    ``A_g = w B_g^T B_g + lam W`` the normal matrix of the vertex's mask (``W`` the penalty's
+    weights, :func:`penalty_weights`) and ``A`` that of all directions; ``A - A_g`` is that of
+    the directions it was not baked in (but for the ridges' difference), so that a vertex
+    baked in all of them comes back as its fit ``x`` whatever ``A^-1`` is taken to be.
+    Alternating it with the model's fit (expectation-maximisation) makes the model fit the
+    baked directions and ignore the ridge's extrapolation to directions the vertex never faces.
 
     Parameters
     ----------
     mask : (V, D) bool; dirs : (D, 3); L, ridge, smooth : those of the fit of ``x``
     normals : optional, the groups' normal matrices that :func:`fit_sh_orders` filled in
         fitting ``x`` (order ``L`` its highest, with the same mask, directions, ridge and
-        penalty: the caller's to ensure, as they are not checked); if None or empty, built on
-        first use
+        penalty: the caller's to ensure, as they are not checked), taken over: each is
+        replaced by ``A - A_g`` in place (no second 2.6 GB at SH 1,600 on Neghip); if None or
+        empty, built on first use
+    quadrature_tolerance : float, where ``A`` is within it of its diagonal
+        (:func:`quadrature_error`: the directions are nearly a quadrature of the order's SH
+        products) ``A^-1`` is taken as ``diag(A)^-1``, which changes the completion by about
+        that fraction and saves a K x K product a vertex. On Neghip's 4,000 directions at
+        SH 1,600 it changed the completion by 0.4 % and the 1.2 KB mode's held-out PSNR by
+        4e-5 dB, and its clustered PCA's 5 rounds took 48-53 s against 69-70 s. 0: exact.
 
     Returns
     -------
@@ -370,32 +385,61 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     k = basis.shape[1]
     w = 4.0 * np.pi / len(basis)
     weights = penalty_weights(L, smooth)
-    full_inv = np.linalg.inv(w * (basis.T @ basis) + ridge * np.diag(weights)
-                             ).astype(np.float32)
+    full = w * (basis.T @ basis) + ridge * np.diag(weights)
+    diagonal = quadrature_error(full) <= quadrature_tolerance
+    full_inv = (1.0 / np.diag(full) if diagonal else np.linalg.inv(full)).astype(np.float32)
+    full32 = full.astype(np.float32)
     group_rows, inverse = mask_groups(mask)
-    # A_g of a vertex with no baked direction: its penalty alone
-    unbaked = (ridge_for(0, k, ridge, smooth) * weights).astype(np.float32)
+    # A - A_g of each group, float32, by the group's index; the matrices given become these
+    complements = {} if normals is None else normals
 
-    normals = {} if normals is None else normals   # of each baked group, float32
+    def take_over(normals: dict) -> None:
+        for normal in normals.values():
+            np.subtract(full32, normal, out=normal)
+
+    take_over(complements)
+
+    def complement(g: int) -> np.ndarray:
+        if g not in complements:       # a group with no baked direction: its penalty alone
+            unbaked = ridge_for(0, k, ridge, smooth) * weights
+            complements[g] = full32 - np.diag(unbaked.astype(np.float32))
+        return complements[g]
 
     def complete(x, x_hat, rows=slice(None)):
         shape = np.shape(x)
-        x_hat = np.asarray(x_hat, np.float32)
-        r = (np.asarray(x, np.float32) - x_hat).reshape(-1, k)
-        out = unbaked * r                   # vertices with no baked direction
-        if not normals:
+        x = np.asarray(x, np.float32)
+        r = (x - np.asarray(x_hat, np.float32)).reshape(-1, k)
+        if not complements:            # as from fit_sh_orders' float32 matrices
             scratch = np.empty((k, k))
             for g, gram in _group_grams(basis, group_rows):
                 lam = ridge_for(group_rows[g].sum(), k, ridge, smooth)
-                normals[g] = normal_matrix(gram, w, lam * weights, scratch).astype(np.float32)
+                complements[g] = normal_matrix(gram, w, lam * weights, scratch).astype(np.float32)
+            take_over(complements)
+        out = np.empty_like(r)
         groups = inverse[rows]
         for g, members in enumerate(group_members(groups, len(group_rows))):
-            if len(members) and g in normals:
+            if len(members):
                 idx = (shape[1] * members[:, None] + np.arange(shape[1])).ravel()
-                out[idx] = r[idx] @ normals[g]
-        return x_hat + (out @ full_inv).reshape(shape)
+                out[idx] = r[idx] @ complement(g)
+        if diagonal:
+            out *= full_inv
+        else:
+            out = out @ full_inv
+        return x - out.reshape(shape)
 
     return complete
+
+
+def quadrature_error(normal: np.ndarray) -> float:
+    """How far a normal matrix is from its diagonal: ``|A - diag(A)|_F / |A|_F``.
+
+    For a vector ``v`` of random direction this is about ``|(A - diag(A)) v| / |A v|``, the
+    relative error of ``diag(A)^-1`` as ``A^-1``. For the normal matrix over all of a bake's
+    directions it says how well they integrate the products of the order's SH (0 for an
+    exact quadrature)."""
+    normal = np.asarray(normal)
+    off = normal - np.diag(np.diag(normal))
+    return float(np.linalg.norm(off) / np.linalg.norm(normal))
 
 
 def heldout_psnr(model, heldout_values: np.ndarray, heldout_mask: np.ndarray,

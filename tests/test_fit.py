@@ -339,7 +339,8 @@ def test_the_smooth_penalty_carries_the_values_past_the_faced_half():
     # its completion is the smooth fit of the baked values where baked and of an estimate's
     # values elsewhere (all directions baked, so the plain smooth fit gives the reference)
     estimate = np.random.default_rng(4).normal(0, 0.3, smooth.coeffs.shape).astype(np.float32)
-    completed = fit.completion(mask, DIRS, 9, 1e-5, smooth=True)(smooth.coeffs, estimate)
+    completed = fit.completion(mask, DIRS, 9, 1e-5, smooth=True, quadrature_tolerance=0.0)(
+        smooth.coeffs, estimate)
     filled = np.where(mask[..., None], values, models.SHModel(estimate).evaluate_set(DIRS))
     reference = fit.fit_sh(filled.astype(np.float32), np.ones_like(mask), DIRS, 9, ridge=1e-5,
                            smooth=True)
@@ -391,8 +392,58 @@ def test_completion_is_the_fit_of_baked_values_filled_by_the_estimate():
     x_hat = x + np.random.default_rng(1).normal(scale=0.1, size=x.shape)
     filled = np.where(mask[..., None], values, models.SHModel(x_hat).evaluate_set(DIRS))
     direct = fit.fit_sh(filled, np.ones_like(mask), DIRS, 5).coeffs
-    np.testing.assert_allclose(fit.completion(mask, DIRS, 5)(x, x_hat), direct,
-                               rtol=1e-4, atol=1e-4 * np.abs(direct).max())
+    exact = fit.completion(mask, DIRS, 5, quadrature_tolerance=0.0)
+    np.testing.assert_allclose(exact(x, x_hat), direct, rtol=1e-4,
+                               atol=1e-4 * np.abs(direct).max())
+
+
+def full_normal(dirs, L, ridge=1e-3, smooth=False):
+    """The normal matrix over all of ``dirs`` that :func:`fit.completion` inverts."""
+    basis = sh.sh_basis(dirs, L)
+    return (4.0 * np.pi / len(dirs)) * basis.T @ basis + ridge * np.diag(
+        fit.penalty_weights(L, smooth))
+
+
+def test_quadrature_error_is_the_off_diagonal_share_of_the_matrix():
+    assert fit.quadrature_error(np.diag([1.0, 2.0, 3.0])) == 0.0
+    assert fit.quadrature_error([[1.0, 0.5], [0.5, 1.0]]) == pytest.approx(np.sqrt(0.5 / 2.5))
+    # a Fibonacci sphere integrates the products of SH well below its size, not near it
+    assert fit.quadrature_error(full_normal(DIRS, 5)) < 0.003
+    assert fit.quadrature_error(full_normal(DIRS, 21)) > 0.1          # 484 coefficients
+
+
+def test_a_vertex_baked_in_every_direction_completes_as_its_own_fit_on_either_path():
+    values = lobes(3)
+    mask = np.stack([np.ones(len(DIRS), bool), UPPER, ~UPPER])
+    x = fit.fit_sh(values, mask, DIRS, 5, smooth=True).coeffs
+    x_hat = x + np.random.default_rng(3).normal(size=x.shape)
+    assert fit.quadrature_error(full_normal(DIRS, 5, smooth=True)) < fit.QUADRATURE_TOLERANCE
+    for tolerance in (0.0, fit.QUADRATURE_TOLERANCE):           # exact, then the diagonal
+        completed = fit.completion(mask, DIRS, 5, smooth=True,
+                                   quadrature_tolerance=tolerance)(x, x_hat)
+        np.testing.assert_allclose(completed[0], x[0], atol=1e-5)
+        assert np.abs(completed[1:] - x[1:]).max() > 0.1
+
+
+@pytest.mark.parametrize("n_dirs, expect_exact", [(600, False), (40, True)])
+def test_completion_takes_the_diagonal_only_where_the_directions_integrate_the_order(
+        n_dirs, expect_exact):
+    dirs = directions.fibonacci_sphere(n_dirs)
+    upper = dirs[:, 2] > 0
+    values = lobes(6, dirs=dirs)
+    mask = np.stack([upper if v % 2 else ~upper for v in range(6)])
+    x = fit.fit_sh(values, mask, dirs, 5, smooth=True).coeffs
+    x_hat = x + np.random.default_rng(1).normal(scale=0.1, size=x.shape)
+    exact = fit.completion(mask, dirs, 5, smooth=True, quadrature_tolerance=0.0)(x, x_hat)
+    default = fit.completion(mask, dirs, 5, smooth=True)(x, x_hat)
+    error = fit.quadrature_error(full_normal(dirs, 5, smooth=True))
+    assert (error > fit.QUADRATURE_TOLERANCE) == expect_exact
+    if expect_exact:
+        np.testing.assert_array_equal(default, exact)
+    else:
+        # off by about the matrix's off-diagonal share of the correction, and not equal
+        change = np.linalg.norm(default - exact) / np.linalg.norm(exact - x_hat)
+        assert 0 < change < 2 * error
 
 
 def test_a_completion_given_the_fits_normal_matrices_completes_as_one_building_its_own():
