@@ -365,9 +365,9 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     mask : (V, D) bool; dirs : (D, 3); L, ridge, smooth : those of the fit of ``x``
     normals : optional, the groups' normal matrices that :func:`fit_sh_orders` filled in
         fitting ``x`` (order ``L`` its highest, with the same mask, directions, ridge and
-        penalty: the caller's to ensure, as they are not checked), taken over: each is
-        replaced by ``A - A_g`` in place (no second 2.6 GB at SH 1,600 on Neghip); if None or
-        empty, built on first use
+        penalty: the caller's to ensure, as they are not checked), taken over: moved out of
+        the dict, which is left empty, and each turned into ``A - A_g`` in place (no second
+        2.6 GB at SH 1,600 on Neghip); if None or empty, built on first use
     quadrature_tolerance : float, where ``A`` is within it of its diagonal
         (:func:`quadrature_error`: the directions are nearly a quadrature of the order's SH
         products) ``A^-1`` is taken as ``diag(A)^-1``, which changes the completion by about
@@ -390,11 +390,13 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     full_inv = (1.0 / np.diag(full) if diagonal else np.linalg.inv(full)).astype(np.float32)
     full32 = full.astype(np.float32)
     group_rows, inverse = mask_groups(mask)
-    # A - A_g of each group, float32, by the group's index; the matrices given become these
-    complements = {} if normals is None else normals
+    # A - A_g of each group, float32, by the group's index: the matrices given become these
+    complements = dict(normals or {})
+    if normals is not None:
+        normals.clear()
 
-    def take_over(normals: dict) -> None:
-        for normal in normals.values():
+    def take_over(matrices: dict) -> None:
+        for normal in matrices.values():
             np.subtract(full32, normal, out=normal)
 
     take_over(complements)

@@ -465,4 +465,8 @@ def test_a_completion_given_the_fits_normal_matrices_completes_as_one_building_i
     own = fit.completion(mask, DIRS, 5, 1e-4, smooth=True)(x, x_hat)
     given = fit.completion(mask, DIRS, 5, 1e-4, smooth=True, normals=normals)(x, x_hat)
     np.testing.assert_array_equal(given, own)
+    # taken over: a second completion given the same dict builds its own, and agrees
+    assert normals == {}
+    again = fit.completion(mask, DIRS, 5, 1e-4, smooth=True, normals=normals)(x, x_hat)
+    np.testing.assert_array_equal(again, own)
     assert not np.allclose(own, x_hat)
