@@ -394,12 +394,8 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     complements = dict(normals or {})
     if normals is not None:
         normals.clear()
-
-    def take_over(matrices: dict) -> None:
-        for normal in matrices.values():
-            np.subtract(full32, normal, out=normal)
-
-    take_over(complements)
+    for normal in complements.values():
+        np.subtract(full32, normal, out=normal)
 
     def complement(g: int) -> np.ndarray:
         if g not in complements:       # a group with no baked direction: its penalty alone
@@ -415,8 +411,8 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
             scratch = np.empty((k, k))
             for g, gram in _group_grams(basis, group_rows):
                 lam = ridge_for(group_rows[g].sum(), k, ridge, smooth)
-                complements[g] = normal_matrix(gram, w, lam * weights, scratch).astype(np.float32)
-            take_over(complements)
+                complements[g] = full32 - normal_matrix(gram, w, lam * weights,
+                                                        scratch).astype(np.float32)
         out = np.empty_like(r)
         groups = inverse[rows]
         for g, members in enumerate(group_members(groups, len(group_rows))):
