@@ -39,8 +39,9 @@ CHUNK = 2048
 DEFAULT_ORDERS = (9, 16, 49, 100, 196, 400)
 #: Largest :func:`quadrature_error` of the normal matrix over all directions for which
 #: :func:`completion` takes its diagonal for it. A Fibonacci sphere of ``D`` directions at
-#: ``K`` coefficients: 0.0012-0.009 for ``D >= 2.2 K`` (Neghip's 4,000 at SH 1,600: 0.0051),
-#: 0.16-0.28 for ``D <= 1.25 K`` (FIGURES.md, 2026-12-21 from 16:56).
+#: ``K`` coefficients: 0.0051 for Neghip's 4,000 at SH 1,600, 0.009 for 2,000 at SH 900,
+#: 0.0101 for the demo's 1,000 at SH 400 (just over: exact), 0.16-0.28 for ``D <= 1.25 K``
+#: (FIGURES.md, 2026-12-21 from 16:56).
 QUADRATURE_TOLERANCE = 0.01
 
 
