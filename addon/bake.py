@@ -33,7 +33,7 @@ import numpy as np
 from . import bake_cache, compat, element_colours
 from .bake_cache import BakeCache, BakeCacheError, BakeResult, Part
 from .directions import DEFAULT_MARGIN, faced_mask
-from .scene import surface_arrays, world_matrix
+from .scene import surface_arrays, surface_local_arrays, world_matrix
 from ..shaders import volume_material
 
 SHADER_PATH = Path(__file__).resolve().parent.parent / "shaders" / "bake_camera.osl"
@@ -162,6 +162,16 @@ def volume_data_hash(path: str) -> str:
     return bake_cache.array_hash(*parts)
 
 
+#: How far the surface's offset from the volume (:func:`surface_offset`) may move, in the
+#: volume's voxels, before a bake cache is stale: moving both by one float32 location rounds it.
+PLACEMENT_TOLERANCE_VOXELS = 1e-3
+
+
+def surface_offset(surface_obj, volume_obj) -> np.ndarray:
+    """(3,) float64: the surface's world origin minus the volume's."""
+    return world_matrix(surface_obj)[:3, 3] - world_matrix(volume_obj)[:3, 3]
+
+
 def input_hashes(surface_obj, volume_obj, method: str, settings: dict) -> dict:
     """Hashes of everything the bake's numbers depend on (the cache index's ``inputs``)."""
     path = bpy.path.abspath(volume_obj.data.filepath)
@@ -174,14 +184,21 @@ def input_hashes(surface_obj, volume_obj, method: str, settings: dict) -> dict:
             raise BakeError(f"cannot read the volume file {path}: {exc.strerror}") from None
     grids = volume_obj.data.grids
     grids.load()
-    transform = world_matrix(volume_obj) @ np.array(grids[0].matrix_object)
+    # Where the pair sits in the world is not an input, only how it is turned and scaled and
+    # where the surface sits against the volume (surface_offset, compared within a tolerance):
+    # moving both together keeps the cache. Locations are left out exactly, so that the hashes
+    # of the rest stay bit for bit.
+    shape = world_matrix(volume_obj)
+    shape[:3, 3] = 0.0
+    transform = shape @ np.array(grids[0].matrix_object)
     mats = [m for m in volume_obj.data.materials if m is not None]
     colours = not settings.get("editable_colours")
     tf = bake_cache.array_hash(repr([_node_signature(m.node_tree, colours) for m in mats
                                      if m.node_tree is not None]))
-    pos, nrm = surface_arrays(surface_obj)
+    co, nrm = surface_local_arrays(surface_obj)
     return {"volume": bake_cache.array_hash(vdb, transform.astype(np.float64)),
-            "tf": tf, "mesh": bake_cache.array_hash(pos, nrm), "method": method,
+            "tf": tf, "mesh": bake_cache.array_hash(co, nrm, world_matrix(surface_obj)[:3, :3]),
+            "method": method,
             "renderer": bake_cache.array_hash(repr(sorted(settings.items()))),
             "blender": bpy.app.version_string}
 
@@ -408,6 +425,13 @@ class _Renderer:
 
 
 _session = None     # (key, _Renderer) kept between bakes with keep_renderer=True
+
+
+def renderer_key(volume_obj, inputs: dict, method: str, persistent: bool) -> tuple:
+    """What a kept renderer (:func:`_renderer_for`) must have been built for: the volume, its
+    inputs and where it sits (the ray camera is placed inside its box)."""
+    return (volume_obj.as_pointer(), tuple(world_matrix(volume_obj)[:3, 3]), inputs["volume"],
+            inputs["tf"], inputs["renderer"], method, bool(persistent))
 
 
 def _renderer_for(key, volume_obj, method, device, biased, step_rate, persistent):
@@ -717,7 +741,9 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         settings.update(ortho_res=ortho.res, ortho_scale=round(ortho.scale, 9))
     inputs = input_hashes(surface_obj, volume_obj, method, settings)
     cache = BakeCache(cache_dir, inputs, parts, ramp=ramp,
-                       surface_matrix=world_matrix(surface_obj))
+                       surface_matrix=world_matrix(surface_obj),
+                       placement=surface_offset(surface_obj, volume_obj),
+                       placement_tolerance=PLACEMENT_TOLERANCE_VOXELS * voxel)
     status = cache.open(resume=resume)
     if status in ("stale", "resumed") or resume:
         log(cache.message)
@@ -744,8 +770,7 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         for part, i in pending:
             check_cancel()
             if renderer is None:
-                key = (volume_obj.as_pointer(), inputs["volume"], inputs["tf"],
-                       inputs["renderer"], method, bool(persistent))
+                key = renderer_key(volume_obj, inputs, method, persistent)
                 renderer = _renderer_for(key, volume_obj, method, device, biased, step_rate,
                                          persistent)
             tc = time.perf_counter()

@@ -321,16 +321,22 @@ class BakeCache:
     ramp : element_colours.Ramp of an editable-colours bake (written into the index, not part
         of its key: the colours it records may change without making the cache stale)
     surface_matrix : (4, 4) world matrix of the surface when baked (written into the index,
-        not part of its key: the mesh's hash has its world positions), read back by
-        :func:`surface_matrix`
+        not part of its key), read back by :func:`surface_matrix`; a resumed bake keeps the
+        one it was started with
+    placement : (3,) where the surface sits against the volume (``bake.surface_offset``),
+        part of the key within ``placement_tolerance`` (a float32 location moved with the
+        other's rounds it), so that moving the two together keeps the cache
     """
 
-    def __init__(self, path, inputs: dict, parts: list[Part], ramp=None, surface_matrix=None):
+    def __init__(self, path, inputs: dict, parts: list[Part], ramp=None, surface_matrix=None,
+                 placement=None, placement_tolerance: float = 0.0):
         self.path = Path(path)
         self.inputs = {str(k): str(v) for k, v in inputs.items()}
         self.parts = {p.name: p for p in parts}
         self.ramp = ramp
         self.surface_matrix = surface_matrix
+        self.placement = None if placement is None else np.asarray(placement, np.float64)
+        self.placement_tolerance = float(placement_tolerance)
         self.status = None        # "new", "resumed", "restarted", "stale"
         self.message = ""
 
@@ -372,6 +378,8 @@ class BakeCache:
                         diffs.append(f"{name} {k} {a.get(k)} -> {b.get(k)}")
                     else:
                         diffs.append(f"{name} {k} changed")
+        if not placed_alike(index.get("placement"), self.placement, self.placement_tolerance):
+            diffs.append("the surface moved against the volume")
         return diffs
 
     # -- opening
@@ -445,6 +453,8 @@ class BakeCache:
             index["ramp"] = json.loads(self.ramp.to_json())
         if self.surface_matrix is not None:
             index["surface_matrix"] = np.asarray(self.surface_matrix, np.float64).tolist()
+        if self.placement is not None:
+            index["placement"] = self.placement.tolist()
         self._atomic_write(INDEX, json.dumps(index, indent=1).encode())
 
     # -- files
@@ -563,6 +573,17 @@ def load_result(path, *, stats: dict | None = None) -> BakeResult:
     return BakeResult(main.directions, main.mask, packed, main.samples, main.seed,
                       index.get("inputs", {}).get("method", ""), heldout, path,
                       dict(stats or {}), ramp=ramp)
+
+
+def placed_alike(recorded, placement, tolerance: float) -> bool:
+    """Whether a recorded placement (a list, or None) and ``placement`` ((3,) or None) agree
+    within ``tolerance`` in every coordinate; two missing ones agree."""
+    if recorded is None or placement is None:
+        return recorded is None and placement is None
+    try:
+        return bool(np.all(np.abs(np.asarray(recorded, np.float64) - placement) <= tolerance))
+    except (TypeError, ValueError):         # not three numbers: an index written by hand
+        return False
 
 
 def surface_matrix(path) -> np.ndarray | None:

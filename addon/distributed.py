@@ -329,6 +329,9 @@ class _WorkerBake:
                                                           settings).items()}
         diffs = [k for k in sorted(set(inputs) | set(job["inputs"]))
                  if inputs.get(k) != job["inputs"].get(k)]
+        if not bake_cache.placed_alike(job.get("placement"), bake.surface_offset(surface, volume),
+                                       float(job.get("placement_tolerance", 0.0))):
+            diffs.append("placement")
         if diffs:
             raise ClusterError(f"the saved {blend} differs from the client's scene "
                                f"({', '.join(diffs)} differ): save the .blend before baking "
@@ -351,8 +354,7 @@ class _WorkerBake:
                                           job["ortho_pixel_voxels"])
         self.volume = volume
         self.job = job
-        self.key = (volume.as_pointer(), inputs["volume"], inputs["tf"], inputs["renderer"],
-                    self.method, bool(settings["persistent"]))
+        self.key = bake.renderer_key(volume, inputs, self.method, bool(settings["persistent"]))
 
     def renderer(self):
         from . import bake
@@ -551,6 +553,8 @@ def render_on_cluster(cluster, pending, cache, *, inputs, settings, ortho_pixel_
     package = __name__.rsplit(".", 2)[0]
     job = {"blend": str(Path(bpy.path.abspath(bpy.data.filepath)).resolve()),
            "cache": str(Path(cache.path).resolve()), "inputs": dict(cache.inputs),
+           "placement": None if cache.placement is None else cache.placement.tolist(),
+           "placement_tolerance": cache.placement_tolerance,
            "method": cache.inputs["method"], "settings": dict(settings),
            "ortho_pixel_voxels": float(ortho_pixel_voxels), "root": str(root),
            "package": package, "token": uuid.uuid4().hex}

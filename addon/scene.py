@@ -135,17 +135,23 @@ def find_object(role: str, scene=None) -> bpy.types.Object | None:
     return None
 
 
-def surface_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
-    """World-space vertex positions and outward unit normals, each (N, 3) float64."""
+def surface_local_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
+    """Object-space vertex positions and the ``pvrt_normal`` attribute, each (N, 3) float32."""
     mesh = obj.data
     n = len(mesh.vertices)
     co = np.empty(3 * n, np.float32)
     mesh.vertices.foreach_get("co", co)
     nrm = np.empty(3 * n, np.float32)
     mesh.attributes["pvrt_normal"].data.foreach_get("vector", nrm)
+    return co.reshape(n, 3), nrm.reshape(n, 3)
+
+
+def surface_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
+    """World-space vertex positions and outward unit normals, each (N, 3) float64."""
+    co, nrm = surface_local_arrays(obj)
     m = world_matrix(obj)
-    pos = co.reshape(n, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    nw = nrm.reshape(n, 3).astype(np.float64) @ np.linalg.inv(m[:3, :3])
+    pos = co.astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    nw = nrm.astype(np.float64) @ np.linalg.inv(m[:3, :3])
     nw /= np.linalg.norm(nw, axis=1, keepdims=True).clip(1e-12)
     return pos, nw
 

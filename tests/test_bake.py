@@ -253,6 +253,48 @@ def test_changed_input_marks_cache_stale(tmp_path, monkeypatch):
         bake.bake(sobj, vobj, dirs, 3, cache_dir=tmp_path / "c", cancel=lambda: True)
 
 
+def test_placed_alike_within_the_tolerance_only():
+    here = np.array([1.0, -2.0, 0.5])
+    assert bake_cache.placed_alike(None, None, 0.0)
+    assert not bake_cache.placed_alike(None, here, 1.0)       # an index from before placement
+    assert not bake_cache.placed_alike(here.tolist(), None, 1.0)
+    assert bake_cache.placed_alike((here + [0.0, 0.9e-3, -0.9e-3]).tolist(), here, 1e-3)
+    assert not bake_cache.placed_alike((here + [0.0, 0.0, 1.1e-3]).tolist(), here, 1e-3)
+    assert not bake_cache.placed_alike([1.0, 2.0], here, 1.0)
+    assert not bake_cache.placed_alike("moved", here, 1.0)
+
+
+def test_moving_surface_and_volume_together_keeps_the_cache(tmp_path):
+    _, _, vobj, sobj = _setup(tmp_path)
+    dirs = directions.fibonacci_sphere(6)
+    msgs = []
+    first = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", log=msgs.append)
+    frame = bake_cache.surface_matrix(tmp_path / "c")
+    shift = np.array([0.37, -1.21, 2.5])
+    for obj in (sobj, vobj):
+        obj.location = tuple(np.array(obj.location) + shift)
+    moved = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", resume=True,
+                      log=msgs.append)
+    assert moved.stats["status"] == "resumed" and moved.stats["rays_rendered"] == 0, msgs[-1]
+    np.testing.assert_array_equal(moved.packed, first.packed)
+    np.testing.assert_array_equal(bake_cache.surface_matrix(tmp_path / "c"), frame)
+    # what the cache holds is what the moved pair renders (the same rays and seeds)
+    again = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "again")
+    np.testing.assert_allclose(again.packed, first.packed, atol=2e-4)
+    # the surface alone moved by a tenth of a voxel, or the pair turned: stale
+    sobj.location = tuple(np.array(sobj.location) + [0.1 * bake.voxel_size(vobj), 0.0, 0.0])
+    alone = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", resume=True,
+                      log=msgs.append)
+    assert alone.stats["status"] == "stale", msgs[-1]
+    assert "the surface moved against the volume" in msgs[-1], msgs[-1]
+    for obj in (sobj, vobj):
+        obj.rotation_euler = (0.0, 0.0, 0.3)
+    turned = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", resume=True,
+                       log=msgs.append)
+    assert turned.stats["status"] == "stale", msgs[-1]
+    assert "mesh changed" in msgs[-1] and "volume changed" in msgs[-1], msgs[-1]
+
+
 def _failing_open(err):
     real_open = open
 
