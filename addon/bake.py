@@ -172,16 +172,23 @@ def surface_offset(surface_obj, volume_obj) -> np.ndarray:
     return world_matrix(surface_obj)[:3, 3] - world_matrix(volume_obj)[:3, 3]
 
 
-def input_hashes(surface_obj, volume_obj, method: str, settings: dict) -> dict:
-    """Hashes of everything the bake's numbers depend on (the cache index's ``inputs``)."""
+def volume_file_hash(volume_obj) -> str:
+    """Hash of the volume's grid (its float values), or of its file's bytes."""
     path = bpy.path.abspath(volume_obj.data.filepath)
     try:
-        vdb = volume_data_hash(path)
+        return volume_data_hash(path)
     except Exception:  # noqa: BLE001 - not a float grid openvdb can read: hash the bytes
         try:
-            vdb = bake_cache.file_hash(path)
+            return bake_cache.file_hash(path)
         except OSError as exc:
             raise BakeError(f"cannot read the volume file {path}: {exc.strerror}") from None
+
+
+def input_hashes(surface_obj, volume_obj, method: str, settings: dict,
+                 vdb: str | None = None) -> dict:
+    """Hashes of everything the bake's numbers depend on (the cache index's ``inputs``);
+    ``vdb``: :func:`volume_file_hash`, if already taken."""
+    vdb = volume_file_hash(volume_obj) if vdb is None else vdb
     grids = volume_obj.data.grids
     grids.load()
     # Where the pair sits in the world is not an input, only how it is turned and scaled and
@@ -201,6 +208,19 @@ def input_hashes(surface_obj, volume_obj, method: str, settings: dict) -> dict:
             "method": method,
             "renderer": bake_cache.array_hash(repr(sorted(settings.items()))),
             "blender": bpy.app.version_string}
+
+
+def inputs_before_placement(inputs: dict, surface_obj, volume_obj, vdb: str) -> dict:
+    """``inputs`` as caches made before the placement (``bake_cache.FORMAT`` 1 without an
+    index ``placement``) keyed them: the volume's world matrix and the mesh's world
+    positions and normals. A cache of these opens as the same bake (``BakeCache``'s
+    ``earlier_inputs``), so that a bake from then is not started over."""
+    grids = volume_obj.data.grids
+    grids.load()
+    transform = world_matrix(volume_obj) @ np.array(grids[0].matrix_object)
+    pos, nrm = surface_arrays(surface_obj)
+    return {**inputs, "volume": bake_cache.array_hash(vdb, transform.astype(np.float64)),
+            "mesh": bake_cache.array_hash(pos, nrm)}
 
 
 # ----------------------------------------------------------------------------- renderer
@@ -739,11 +759,14 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
         settings["editable_colours"] = ramp.n_elements
     if method == "ortho":
         settings.update(ortho_res=ortho.res, ortho_scale=round(ortho.scale, 9))
-    inputs = input_hashes(surface_obj, volume_obj, method, settings)
+    vdb = volume_file_hash(volume_obj)
+    inputs = input_hashes(surface_obj, volume_obj, method, settings, vdb)
     cache = BakeCache(cache_dir, inputs, parts, ramp=ramp,
                        surface_matrix=world_matrix(surface_obj),
                        placement=surface_offset(surface_obj, volume_obj),
-                       placement_tolerance=PLACEMENT_TOLERANCE_VOXELS * voxel)
+                       placement_tolerance=PLACEMENT_TOLERANCE_VOXELS * voxel,
+                       earlier_inputs=inputs_before_placement(inputs, surface_obj, volume_obj,
+                                                              vdb))
     status = cache.open(resume=resume)
     if status in ("stale", "resumed") or resume:
         log(cache.message)

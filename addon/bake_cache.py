@@ -326,10 +326,13 @@ class BakeCache:
     placement : (3,) where the surface sits against the volume (``bake.surface_offset``),
         part of the key within ``placement_tolerance`` (a float32 location moved with the
         other's rounds it), so that moving the two together keeps the cache
+    earlier_inputs : ``inputs`` as an index without a ``placement`` would hold them for the
+        same bake (``bake.inputs_before_placement``): such an index is taken as this key's and
+        rewritten with it on opening
     """
 
     def __init__(self, path, inputs: dict, parts: list[Part], ramp=None, surface_matrix=None,
-                 placement=None, placement_tolerance: float = 0.0):
+                 placement=None, placement_tolerance: float = 0.0, earlier_inputs=None):
         self.path = Path(path)
         self.inputs = {str(k): str(v) for k, v in inputs.items()}
         self.parts = {p.name: p for p in parts}
@@ -337,6 +340,8 @@ class BakeCache:
         self.surface_matrix = surface_matrix
         self.placement = None if placement is None else np.asarray(placement, np.float64)
         self.placement_tolerance = float(placement_tolerance)
+        self.earlier_inputs = None if earlier_inputs is None else \
+            {str(k): str(v) for k, v in earlier_inputs.items()}
         self.status = None        # "new", "resumed", "restarted", "stale"
         self.message = ""
 
@@ -359,6 +364,10 @@ class BakeCache:
         if not index:
             return ["the index is missing or unreadable"]
         key = self.key()
+        if "placement" not in index and self.earlier_inputs is not None:
+            key = {**key, "inputs": self.earlier_inputs}
+            index = {**index, "placement": None if self.placement is None else
+                     self.placement.tolist()}
         diffs = []
         if index.get("format") != key["format"]:
             diffs.append(f"cache format {index.get('format')} -> {key['format']}")
@@ -392,6 +401,11 @@ class BakeCache:
         """
         index = self.read_index()
         if index is not None and not self.differences(index):
+            if "placement" not in index and self.placement is not None:
+                self._check_writable()
+                self._atomic_write(INDEX, json.dumps(
+                    {**index, "inputs": self.inputs, "placement": self.placement.tolist()},
+                    indent=1).encode())
             if resume:
                 self.status = "resumed"
                 done = sum(len(self.done_chunks(n)) for n in self.parts)

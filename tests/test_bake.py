@@ -1,6 +1,7 @@
 """The bake (issue 3): OSL ray camera with SVM shading, ortho reference, chunked resumable cache."""
 
 import errno
+import json
 import os
 
 import bpy
@@ -293,6 +294,41 @@ def test_moving_surface_and_volume_together_keeps_the_cache(tmp_path):
                        log=msgs.append)
     assert turned.stats["status"] == "stale", msgs[-1]
     assert "mesh changed" in msgs[-1] and "volume changed" in msgs[-1], msgs[-1]
+
+
+def test_cache_keyed_before_the_placement_resumes(tmp_path):
+    """An index written before the placement entered the key (world positions hashed) opens
+    as the same bake, is rewritten with today's key, and a moved surface still makes it
+    stale."""
+    _, _, vobj, sobj = _setup(tmp_path)
+    dirs = directions.fibonacci_sphere(6)
+    msgs = []
+    first = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", log=msgs.append)
+    path = tmp_path / "c" / bake_cache.INDEX
+    today = json.loads(path.read_text())
+    grids = vobj.data.grids
+    world = np.array(vobj.matrix_world, np.float64) @ np.array(grids[0].matrix_object)
+    pos, nrm = scene.surface_arrays(sobj)
+    vdb = bake.volume_data_hash(bpy.path.abspath(vobj.data.filepath))
+
+    def write_old_index():
+        old = {k: v for k, v in today.items() if k != "placement"}
+        old["inputs"] = {**today["inputs"], "volume": bake_cache.array_hash(vdb, world),
+                         "mesh": bake_cache.array_hash(pos, nrm)}
+        path.write_text(json.dumps(old))
+
+    write_old_index()
+    again = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", resume=True,
+                      log=msgs.append)
+    assert again.stats["status"] == "resumed" and again.stats["rays_rendered"] == 0, msgs[-1]
+    np.testing.assert_array_equal(again.packed, first.packed)
+    rewritten = json.loads(path.read_text())
+    assert rewritten["inputs"] == today["inputs"] and rewritten["placement"] == today["placement"]
+    write_old_index()
+    sobj.location = (0.5 * bake.voxel_size(vobj), 0.0, 0.0)
+    moved = bake.bake(sobj, vobj, dirs, 1, cache_dir=tmp_path / "c", resume=True,
+                      log=msgs.append)
+    assert moved.stats["status"] == "stale" and "mesh changed" in msgs[-1], msgs[-1]
 
 
 def _failing_open(err):
