@@ -401,12 +401,12 @@ class BakeCache:
         """
         index = self.read_index()
         if index is not None and not self.differences(index):
-            if "placement" not in index and self.placement is not None:
-                self._check_writable()
-                self._atomic_write(INDEX, json.dumps(
-                    {**index, "inputs": self.inputs, "placement": self.placement.tolist()},
-                    indent=1).encode())
             if resume:
+                if "placement" not in index and self.placement is not None:
+                    self._check_writable()          # matched by earlier_inputs: today's key
+                    self._atomic_write(INDEX, json.dumps(
+                        {**index, "inputs": self.inputs, "placement": self.placement.tolist()},
+                        indent=1).encode())
                 self.status = "resumed"
                 done = sum(len(self.done_chunks(n)) for n in self.parts)
                 total = sum(p.n_chunks for p in self.parts.values())
