@@ -108,11 +108,21 @@ def ray_layout(n: int) -> tuple[int, int]:
     return w, h
 
 
-def voxel_size(volume_obj) -> float:
-    """World size of the volume's smallest voxel edge."""
+def grid_matrix(volume_obj, placed: bool = True) -> np.ndarray:
+    """(4, 4) float64 map of the volume's voxel indices into the world; without ``placed``,
+    as if the volume object sat at the origin (its location left out exactly, not
+    subtracted, so that the rest stays bit for bit wherever it is moved)."""
     grids = volume_obj.data.grids
     grids.load()
-    m = world_matrix(volume_obj) @ np.array(grids[0].matrix_object)
+    m = world_matrix(volume_obj)
+    if not placed:
+        m[:3, 3] = 0.0
+    return m @ np.array(grids[0].matrix_object)
+
+
+def voxel_size(volume_obj) -> float:
+    """World size of the volume's smallest voxel edge."""
+    m = grid_matrix(volume_obj)
     return float(np.linalg.norm(m[:3, :3], axis=0).min())
 
 
@@ -189,15 +199,10 @@ def input_hashes(surface_obj, volume_obj, method: str, settings: dict,
     """Hashes of everything the bake's numbers depend on (the cache index's ``inputs``);
     ``vdb``: :func:`volume_file_hash`, if already taken."""
     vdb = volume_file_hash(volume_obj) if vdb is None else vdb
-    grids = volume_obj.data.grids
-    grids.load()
     # Where the pair sits in the world is not an input, only how it is turned and scaled and
     # where the surface sits against the volume (surface_offset, compared within a tolerance):
-    # moving both together keeps the cache. Locations are left out exactly, so that the hashes
-    # of the rest stay bit for bit.
-    shape = world_matrix(volume_obj)
-    shape[:3, 3] = 0.0
-    transform = shape @ np.array(grids[0].matrix_object)
+    # moving both together keeps the cache.
+    transform = grid_matrix(volume_obj, placed=False)
     mats = [m for m in volume_obj.data.materials if m is not None]
     colours = not settings.get("editable_colours")
     tf = bake_cache.array_hash(repr([_node_signature(m.node_tree, colours) for m in mats
@@ -210,15 +215,14 @@ def input_hashes(surface_obj, volume_obj, method: str, settings: dict,
             "blender": bpy.app.version_string}
 
 
-def inputs_before_placement(inputs: dict, surface_obj, volume_obj, vdb: str) -> dict:
+def inputs_before_placement(inputs: dict, volume_obj, pos: np.ndarray, nrm: np.ndarray,
+                            vdb: str) -> dict:
     """``inputs`` as caches made before the placement (``bake_cache.FORMAT`` 1 without an
     index ``placement``) keyed them: the volume's world matrix and the mesh's world
-    positions and normals. A cache of these opens as the same bake (``BakeCache``'s
-    ``earlier_inputs``), so that a bake from then is not started over."""
-    grids = volume_obj.data.grids
-    grids.load()
-    transform = world_matrix(volume_obj) @ np.array(grids[0].matrix_object)
-    pos, nrm = surface_arrays(surface_obj)
+    positions and normals (``pos``, ``nrm``: :func:`scene.surface_arrays`). A cache of these
+    opens as the same bake (``BakeCache``'s ``earlier_inputs``), so that a bake from then is
+    not started over."""
+    transform = grid_matrix(volume_obj)
     return {**inputs, "volume": bake_cache.array_hash(vdb, transform.astype(np.float64)),
             "mesh": bake_cache.array_hash(pos, nrm)}
 
@@ -765,8 +769,7 @@ def bake(surface_obj, volume_obj, directions, samples: int, *, method: str = "ra
                        surface_matrix=world_matrix(surface_obj),
                        placement=surface_offset(surface_obj, volume_obj),
                        placement_tolerance=PLACEMENT_TOLERANCE_VOXELS * voxel,
-                       earlier_inputs=inputs_before_placement(inputs, surface_obj, volume_obj,
-                                                              vdb))
+                       earlier_inputs=inputs_before_placement(inputs, volume_obj, pos, nrm, vdb))
     status = cache.open(resume=resume)
     if status in ("stale", "resumed") or resume:
         log(cache.message)

@@ -364,10 +364,10 @@ class BakeCache:
         if not index:
             return ["the index is missing or unreadable"]
         key = self.key()
-        if "placement" not in index and self.earlier_inputs is not None:
-            key = {**key, "inputs": self.earlier_inputs}
-            index = {**index, "placement": None if self.placement is None else
-                     self.placement.tolist()}
+        # an index from before the placement: its inputs' world positions placed the surface
+        earlier = "placement" not in index and self.earlier_inputs is not None
+        if earlier:
+            key["inputs"] = self.earlier_inputs
         diffs = []
         if index.get("format") != key["format"]:
             diffs.append(f"cache format {index.get('format')} -> {key['format']}")
@@ -387,7 +387,8 @@ class BakeCache:
                         diffs.append(f"{name} {k} {a.get(k)} -> {b.get(k)}")
                     else:
                         diffs.append(f"{name} {k} changed")
-        if not placed_alike(index.get("placement"), self.placement, self.placement_tolerance):
+        if not earlier and not placed_alike(index.get("placement"), self.placement,
+                                            self.placement_tolerance):
             diffs.append("the surface moved against the volume")
         return diffs
 

@@ -386,7 +386,7 @@ def completion(mask: np.ndarray, dirs: np.ndarray, L: int, ridge: float = DEFAUL
     k = basis.shape[1]
     w = 4.0 * np.pi / len(basis)
     weights = penalty_weights(L, smooth)
-    full = w * (basis.T @ basis) + ridge * np.diag(weights)
+    full = normal_matrix(basis.T @ basis, w, ridge * weights)
     diagonal = quadrature_error(full) <= quadrature_tolerance
     full_inv = (1.0 / np.diag(full) if diagonal else np.linalg.inv(full)).astype(np.float32)
     full32 = full.astype(np.float32)
