@@ -25,9 +25,10 @@ for the tabulated path below), in less time:
 - Interpolated, one direction: the containing triangle and weights are found once; each
   vertex is a weighted sum of three stored samples.
 - PCA, per-vertex directions: per-vertex SH coefficients are rebuilt from the clusters once
-  (cached up to ``PCA_CACHE_LIMIT`` bytes, ``V*C*K`` floats laid out (C, K, V) with the
-  vertices in cluster order, one matrix product a cluster), then dotted with the basis one
-  band at a time (:func:`sh_dot_rows`, no (K, V) basis in memory).
+  (cached up to ``PCA_CACHE_LIMIT`` bytes, ``V*C*K`` floats with the vertices in cluster
+  order, laid out (K, C, n) a block of vertices (:func:`vertex_blocks`), a few matrix
+  products a cluster), then dotted with the basis one band at a time (:func:`sh_dot_rows`,
+  no (K, V) basis in memory).
 - Both per-vertex paths run one block of vertices per core on a thread pool
   (:func:`vertex_blocks`; numpy releases the GIL): on Neghip's 16,650 vertices and 2 cores,
   ``pca256x16sh900`` takes 26-30 ms against 47-53 ms in one thread, SH 400 13 against 37 ms.
@@ -280,18 +281,18 @@ def sh_basis_rows(d, L):
 
 
 def sh_dot_rows(coeffs: np.ndarray, d, L: int, out: np.ndarray | None = None) -> np.ndarray:
-    """``sum_k coeffs[:, k, v] * Y_k(d_v)``, (C, V) float32, for coefficients ``coeffs``
-    (C, K, V) and (V, 3) unit directions, one band at a time.
+    """``sum_k coeffs[k, :, v] * Y_k(d_v)``, (C, V) float32, for coefficients ``coeffs``
+    (K, C, V) and (V, 3) unit directions, one band at a time.
 
-    Same as ``np.einsum('ckv,kv->cv', coeffs, sh_basis_rows(d, L))`` without writing the
+    Same as ``np.einsum('kcv,kv->cv', coeffs, sh_basis_rows(d, L))`` without writing the
     (K, V) basis and reading it back: at SH 1,600 on Neghip's 16,650 vertices (2 cores)
     49 against 74 ms a frame (medians of 12).
     """
-    out = np.empty((coeffs.shape[0], len(d)), np.float32) if out is None else out
+    out = np.empty((coeffs.shape[1], len(d)), np.float32) if out is None else out
     out[...] = 0.0
     part = np.empty_like(out)
     for l, rows in _sh_bands(d, L):
-        np.einsum("ckv,kv->cv", coeffs[:, l * l:(l + 1) ** 2], rows, out=part)
+        np.einsum("kcv,kv->cv", coeffs[l * l:(l + 1) ** 2], rows, out=part)
         out += part
     return out
 
@@ -471,46 +472,54 @@ class Recolourer:
         return self._polar if self._polar is not False else None
 
     # --------------------------------------------------------------- per-vertex directions
-    def _pca_cache(self) -> np.ndarray | None:
-        """Per-vertex SH coefficients rebuilt once from the clusters, (C, K, V) float32 with
-        the vertices in cluster order (``_order``), so that each cluster is one matrix
-        product into its own columns and each vertex block (:func:`vertex_blocks`) meets its
-        basis rows (K, n) without transposing either; None above ``PCA_CACHE_LIMIT`` bytes.
+    def _pca_cache(self) -> tuple[list[slice], list[np.ndarray]] | None:
+        """Per-vertex SH coefficients rebuilt once from the clusters, with the vertices in
+        cluster order (``_order``): the blocks of :func:`vertex_blocks` and each block's
+        coefficients, (K, C, n) float32, so that a band of a block is one contiguous run
+        (on Neghip's ``pca256x26sh1600`` 23-24 against 27-28 ms a product over a (C, K, V)
+        array's columns, FIGURES.md); None above ``PCA_CACHE_LIMIT`` bytes.
 
-        Every vertex, seen or not: gathering the seen vertices' columns of this layout reads
-        as many cache lines as all of them (FIGURES.md: in cluster order 84 % of the 16-vertex
-        runs hold a seen vertex on Neghip), and the vertex-major layout of
-        :meth:`_sh_per_vertex` needs the basis transposed, which costs more than the product
-        (SH 1,600 on Neghip: 7.9 against 20 recolours a second)."""
+        Every vertex, seen or not: gathering the seen vertices' columns reads as many cache
+        lines as all of them (FIGURES.md: in cluster order 84 % of the 16-vertex runs hold a
+        seen vertex on Neghip), and the vertex-major layout of :meth:`_sh_per_vertex` needs
+        the basis transposed, which costs more than the product (SH 1,600 on Neghip: 7.9
+        against 20 recolours a second)."""
         if self._pca_coeffs is None:
             m = self.model
             q_count, n_weights, c, k = m.bases.shape
             v = self.n_vertices
             if v * c * k * 4 > PCA_CACHE_LIMIT:
                 return None
-            x = np.empty((c * k, v), np.float32)
+            blocks = vertex_blocks(v)
+            caches = [np.empty((k * c, s.stop - s.start), np.float32) for s in blocks]
             step = max(1, CACHE_PRODUCT_BYTES // (c * k * 4))
             for q in range(q_count):
-                basis_t = m.bases[q].reshape(n_weights, c * k).T
+                basis = m.bases[q].transpose(2, 1, 0).reshape(k * c, n_weights)  # rows (k, c)
+                mean = m.means[q].T.reshape(k * c, 1)
                 for a in range(self._bounds[q], self._bounds[q + 1], step):
                     b = min(a + step, self._bounds[q + 1])
-                    x[:, a:b] = basis_t @ self._weights_sorted[a:b, :n_weights].T
-                    x[:, a:b] += m.means[q].reshape(c * k, 1)
-            self._pca_coeffs = x.reshape(c, k, v)
+                    for s, x in zip(blocks, caches):          # the run's part in each block
+                        lo, hi = max(a, s.start), min(b, s.stop)
+                        if lo < hi:
+                            part = x[:, lo - s.start:hi - s.start]
+                            part[...] = basis @ self._weights_sorted[lo:hi, :n_weights].T
+                            part += mean
+            self._pca_coeffs = blocks, [x.reshape(k, c, -1) for x in caches]
         return self._pca_coeffs
 
     def _pca_per_vertex(self, d: np.ndarray) -> np.ndarray | None:
         """Colours (V, C) towards ``d`` (V, 3) from :meth:`_pca_cache` (None without it)."""
-        x = self._pca_cache()
-        if x is None:
+        cache = self._pca_cache()
+        if cache is None:
             return None
+        blocks, coeffs = cache
         d_sorted = d[self._order]
         out = np.empty((self.channels, self.n_vertices), np.float32)
 
-        def block(_, s):
-            sh_dot_rows(x[:, :, s], d_sorted[s], self.order, out=out[:, s])
+        def block(i, s):
+            sh_dot_rows(coeffs[i], d_sorted[s], self.order, out=out[:, s])
 
-        map_blocks(block, vertex_blocks(self.n_vertices))
+        map_blocks(block, blocks)
         colours = np.empty((self.n_vertices, self.channels), np.float32)
         colours[self._order] = out.T
         return colours

@@ -184,8 +184,8 @@ def test_sh_dot_rows_equals_the_basis_product():
     for L in (0, 3, 12):
         v, K = 37, (L + 1) ** 2
         d = recolour.normalize(rng.standard_normal((v, 3)))
-        coeffs = rng.standard_normal((3, K, 2 * v)).astype(np.float32)[:, :, ::2]  # a view
-        want = np.einsum("ckv,kv->cv", coeffs, recolour.sh_basis_rows(d, L))
+        coeffs = rng.standard_normal((K, 3, 2 * v)).astype(np.float32)[:, :, ::2]  # a view
+        want = np.einsum("kcv,kv->cv", coeffs, recolour.sh_basis_rows(d, L))
         out = np.full((3, 2 * v), 7.0, np.float32)
         got = recolour.sh_dot_rows(coeffs, d, L, out=out[:, 1::2])
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
@@ -340,6 +340,8 @@ def test_per_vertex_paths_run_in_blocks_on_threads(monkeypatch):
     from pvrt.addon.pca import PCAModel
     monkeypatch.setattr(recolour, "MIN_BLOCK_VERTICES", 64)
     monkeypatch.setattr(recolour.os, "cpu_count", lambda: 3)
+    # the PCA cache's products a few vertices at a time, some across two blocks
+    monkeypatch.setattr(recolour, "CACHE_PRODUCT_BYTES", 37 * 4 * 36 * 4)
     assert [(s.start, s.stop) for s in recolour.vertex_blocks(300)] == [
         (0, 100), (100, 200), (200, 300)]
     assert recolour.vertex_blocks(100) == [slice(0, 100)]
