@@ -476,8 +476,8 @@ class Recolourer:
         """Per-vertex SH coefficients rebuilt once from the clusters, with the vertices in
         cluster order (``_order``): the blocks of :func:`vertex_blocks` and each block's
         coefficients, (K, C, n) float32, so that a band of a block is one contiguous run
-        (on Neghip's ``pca256x26sh1600`` 23-24 against 27-28 ms a product over a (C, K, V)
-        array's columns, FIGURES.md); None above ``PCA_CACHE_LIMIT`` bytes.
+        (at ``pca256x26sh1600``'s size on Neghip 23-24 against 27-28 ms a product over a
+        (C, K, V) array's columns, FIGURES.md); None above ``PCA_CACHE_LIMIT`` bytes.
 
         Every vertex, seen or not: gathering the seen vertices' columns reads as many cache
         lines as all of them (FIGURES.md: in cluster order 84 % of the 16-vertex runs hold a
