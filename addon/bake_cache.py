@@ -401,7 +401,8 @@ class BakeCache:
         is stale, start over ("stale"; ``message`` says what changed).
         """
         index = self.read_index()
-        if index is not None and not self.differences(index):
+        diffs = None if index is None else self.differences(index)
+        if index is not None and not diffs:
             if resume:
                 if "placement" not in index and self.placement is not None:
                     self._check_writable()          # matched by earlier_inputs: today's key
@@ -421,7 +422,7 @@ class BakeCache:
         elif index is not None:
             self.status = "stale"
             self.message = (f"the bake cache in {self.path} is stale ("
-                            + "; ".join(self.differences(index)[:6]) + "): starting over")
+                            + "; ".join(diffs[:6]) + "): starting over")
         else:
             self.status = "new"
             self.message = f"new bake cache in {self.path}"
