@@ -10,6 +10,9 @@ from pvrt.addon import cli, live, scene
 
 
 @pytest.mark.slow
+# 112 s alone here (two runs, Cycles and EEVEE renders on the CPU): the suite's 300 s bound
+# is for a hang, and on two cores shared with other work this test alone comes near it
+@pytest.mark.timeout(900)
 def test_run_end_to_end_then_resume(tmp_path, capsys):
     out = tmp_path / "job.blend"
     args = ["run", "phantom:16", "-o", str(out), "--max-vertices", "300", "--directions", "64",
