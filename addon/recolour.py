@@ -210,17 +210,41 @@ def sh_basis_one(d, L: int) -> np.ndarray:
 
 @lru_cache(maxsize=None)
 def _recurrence_constants(L):
-    """Per band ``l``: the ``a`` and ``a*b`` factors of ``sh._legendre_rows`` (float32 columns)."""
+    """Per band ``l``: the ``a`` and ``a*b`` factors of ``sh._legendre_rows`` for every
+    ``m < l`` (float32 columns). At ``m = l - 1``, ``b`` is 0 and ``a = sqrt(2l + 1)``: the
+    first step off the sectoral term is the same recurrence."""
     out = []
     for l in range(L + 1):
-        m = np.arange(max(l - 1, 0), dtype=np.float64)
-        if l >= 2:
-            a = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
-            b = np.sqrt(((l - 1.0) ** 2 - m * m) / (4.0 * (l - 1.0) ** 2 - 1.0))
-        else:
-            a = b = np.zeros(0)
+        m = np.arange(l, dtype=np.float64)
+        a = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
+        b = np.sqrt(np.clip((l - 1.0) ** 2 - m * m, 0.0, None) /
+                    max(4.0 * (l - 1.0) ** 2 - 1.0, 1.0))
         out.append((a.astype(np.float32)[:, None], (a * b).astype(np.float32)[:, None]))
     return out
+
+
+def _azimuthal_powers(x: np.ndarray, y: np.ndarray, L: int) -> tuple[np.ndarray, np.ndarray]:
+    """``sqrt(2)`` times the real and imaginary parts of ``(x + iy)^m`` (1 at ``m = 0``),
+    each (L + 1, V) float32, for (V,) float32 ``x``, ``y``.
+
+    By doubling in complex64 (powers ``k+1..2k`` from ``1..k`` times the ``k``-th): 7 numpy
+    calls at L = 39 instead of 234, 0.46 against 0.85 ms on 8,325 directions here.
+    """
+    w = np.empty((L + 1, len(x)), np.complex64)
+    w[0] = 1.0
+    if L:
+        w[1].real, w[1].imag = x, y
+    k = 1
+    while k < L:
+        n = min(k, L - k)
+        np.multiply(w[1:1 + n], w[k], out=w[k + 1:k + 1 + n])
+        k += n
+    re, im = np.empty((2, L + 1, len(x)), np.float32)
+    re[0], im[0] = 1.0, 0.0
+    s = np.float32(np.sqrt(2.0))
+    np.multiply(w.real[1:], s, out=re[1:])
+    np.multiply(w.imag[1:], s, out=im[1:])
+    return re, im
 
 
 def _sh_bands(d, L, out=None):
@@ -233,28 +257,19 @@ def _sh_bands(d, L, out=None):
     d = np.asarray(d, np.float32)
     V = len(d)
     x, y, z = (np.ascontiguousarray(d[:, i]) for i in range(3))
-    # sqrt(2) Re and Im of (x + iy)^m, m >= 1
-    re = np.empty((L + 1, V), np.float32); im = np.empty((L + 1, V), np.float32)
-    re[0] = 1.0; im[0] = 0.0
-    tmp = np.empty(V, np.float32)
-    for m in range(1, L + 1):
-        np.multiply(x, re[m - 1], out=re[m]); np.multiply(y, im[m - 1], out=tmp); re[m] -= tmp
-        np.multiply(x, im[m - 1], out=im[m]); np.multiply(y, re[m - 1], out=tmp); im[m] += tmp
-    re[1:] *= np.float32(np.sqrt(2.0)); im[1:] *= np.float32(np.sqrt(2.0))
+    re, im = _azimuthal_powers(x, y, L)
+    # at m = l - 1 the recurrence reads row l - 1 of band l - 2, never written (times a*b = 0)
     prev2, prev1, cur, scratch = (np.zeros((L + 1, V), np.float32) for _ in range(4))
     buffer = np.empty((2 * L + 1, V), np.float32) if out is None else None
     sectoral = 0.5 / np.sqrt(np.pi)
     consts = _recurrence_constants(L)
     for l in range(L + 1):
-        if l >= 2:
+        if l:
             a, ab = consts[l]
-            n = l - 1
-            np.multiply(prev1[:n], z, out=cur[:n])
-            cur[:n] *= a
-            np.multiply(prev2[:n], ab, out=scratch[:n])
-            cur[:n] -= scratch[:n]
-        if l >= 1:
-            np.multiply(z, np.float32(np.sqrt(2.0 * l + 1.0)) * prev1[l - 1], out=cur[l - 1])
+            np.multiply(prev1[:l], z, out=cur[:l])
+            cur[:l] *= a
+            np.multiply(prev2[:l], ab, out=scratch[:l])
+            cur[:l] -= scratch[:l]
             sectoral *= np.sqrt((2.0 * l + 1.0) / (2.0 * l))
         cur[l] = sectoral
         rows = buffer[:2 * l + 1] if out is None else out[l * l:(l + 1) ** 2]
@@ -272,7 +287,7 @@ def sh_basis_rows(d, L):
     The recurrences of ``sh.sh_basis`` vectorised over ``m`` and written in place in float32
     (into preallocated rows; the real basis' sqrt(2) folded into the powers of ``x + iy``):
     about 15x faster than ``sh.sh_basis(...).astype(float32)`` on 16k directions, equal to it
-    within 3e-5 up to L = 29.
+    within 3e-5 up to L = 39.
     """
     out = np.empty(((L + 1) ** 2, len(d)), np.float32)
     for _ in _sh_bands(d, L, out):

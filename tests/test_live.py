@@ -1146,7 +1146,7 @@ def test_sparse_mode_is_shown_from_the_sidebar_and_follows_the_scene_camera():
     assert "no fitted model" in obj["pvrt_live_status"]
 
 
-@pytest.mark.parametrize("L", [0, 1, 2, 3, 6, 12, 19])
+@pytest.mark.parametrize("L", [0, 1, 2, 3, 6, 12, 19, 29, 39])
 def test_float32_basis_rows_match_sh_basis(L):
     rng = np.random.default_rng(L)
     d = recolour.normalize(rng.standard_normal((200, 3)))
