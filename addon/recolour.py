@@ -26,9 +26,10 @@ for the tabulated path below), in less time:
   vertex is a weighted sum of three stored samples.
 - PCA, per-vertex directions: per-vertex SH coefficients are rebuilt from the clusters once
   (cached up to ``PCA_CACHE_LIMIT`` bytes, ``V*C*K`` floats with the vertices in cluster
-  order, laid out (K, C, n) a block of vertices (:func:`vertex_blocks`), a few matrix
-  products a cluster), then dotted with the basis one band at a time (:func:`sh_dot_rows`,
-  no (K, V) basis in memory).
+  order, laid out (K, C, n) a block of vertices (:func:`vertex_blocks`), the rows of each
+  band reordered and scaled (:func:`scaled_layout`) so that its basis takes fewer numpy
+  calls, a few matrix products a cluster), then dotted with the basis one band at a time
+  (:func:`sh_dot_rows`, no (K, V) basis in memory).
 - Both per-vertex paths run one block of vertices per core on a thread pool
   (:func:`vertex_blocks`; numpy releases the GIL): on Neghip's 16,650 vertices and 2 cores,
   ``pca256x16sh900`` takes 26-30 ms against 47-53 ms in one thread, SH 400 13 against 37 ms.
@@ -223,9 +224,9 @@ def _recurrence_constants(L):
     return out
 
 
-def _azimuthal_powers(x: np.ndarray, y: np.ndarray, L: int) -> tuple[np.ndarray, np.ndarray]:
-    """``sqrt(2)`` times the real and imaginary parts of ``(x + iy)^m`` (1 at ``m = 0``),
-    each (L + 1, V) float32, for (V,) float32 ``x``, ``y``.
+def _azimuthal_powers(x: np.ndarray, y: np.ndarray, L: int) -> np.ndarray:
+    """(2, L + 1, V) float32: ``sqrt(2)`` times the real, then the imaginary parts of
+    ``(x + iy)^m`` (1 and 0 at ``m = 0``), for (V,) float32 ``x``, ``y``.
 
     By doubling in complex64 (powers ``k+1..2k`` from ``1..k`` times the ``k``-th): 7 numpy
     calls at L = 39 instead of 234, 0.46 against 0.85 ms on 8,325 directions here.
@@ -239,12 +240,12 @@ def _azimuthal_powers(x: np.ndarray, y: np.ndarray, L: int) -> tuple[np.ndarray,
         n = min(k, L - k)
         np.multiply(w[1:1 + n], w[k], out=w[k + 1:k + 1 + n])
         k += n
-    re, im = np.empty((2, L + 1, len(x)), np.float32)
-    re[0], im[0] = 1.0, 0.0
+    out = np.empty((2, L + 1, len(x)), np.float32)
+    out[0, 0], out[1, 0] = 1.0, 0.0
     s = np.float32(np.sqrt(2.0))
-    np.multiply(w.real[1:], s, out=re[1:])
-    np.multiply(w.imag[1:], s, out=im[1:])
-    return re, im
+    np.multiply(w.real[1:], s, out=out[0, 1:])
+    np.multiply(w.imag[1:], s, out=out[1, 1:])
+    return out
 
 
 def _sh_bands(d, L, out=None):
@@ -281,6 +282,79 @@ def _sh_bands(d, L, out=None):
         prev2, prev1, cur = prev1, cur, prev2
 
 
+@lru_cache(maxsize=None)
+def scaled_layout(L: int) -> tuple[np.ndarray, np.ndarray, list]:
+    """The row layout of :func:`sh_dot_rows`' coefficients: ``(order, scale, betas)``.
+
+    With ``P_lm = c_lm Q_lm`` (``c_mm`` the sectoral factor, ``c_lm = a_lm c_(l-1)m``) the
+    Legendre recurrence loses a product a step, ``Q_lm = z Q_(l-1)m - beta_lm Q_(l-2)m``, and
+    ``Q_mm = 1`` needs none. Band ``l`` holds ``m = 0``, then ``m = 1..l`` (cosines), then
+    ``m = -1..-l`` (sines), so that both azimuthal products are one.
+
+    Returns
+    -------
+    order : (K,) int, the standard SH index of each row
+    scale : (K,) float64, ``c_l|m|`` of each row (up to 1.2e11 at L = 39: float32 holds it)
+    betas : per band ``l``, (l, 1) float32 ``beta_lm`` for ``m < l`` (0 at ``m = l - 1``)
+    """
+    c = np.zeros((L + 1, L + 1))
+    sectoral = 0.5 / np.sqrt(np.pi)
+    for m in range(L + 1):
+        if m:
+            sectoral *= np.sqrt((2.0 * m + 1.0) / (2.0 * m))
+        c[m, m] = sectoral
+        for l in range(m + 1, L + 1):
+            c[l, m] = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m)) * c[l - 1, m]
+    order, scale, betas = [], [], []
+    for l in range(L + 1):
+        m = np.arange(1, l + 1)
+        order += [l * l + l, *(l * l + l + m), *(l * l + l - m)]
+        scale += [c[l, 0], *c[l, 1:l + 1], *c[l, 1:l + 1]]
+        m = np.arange(l, dtype=np.float64)
+        b = np.sqrt(np.clip((l - 1.0) ** 2 - m * m, 0.0, None) /
+                    max(4.0 * (l - 1.0) ** 2 - 1.0, 1.0))
+        beta = b * c[l - 2, :l] / c[l - 1, :l] if l >= 2 else np.zeros(l)
+        betas.append(beta.astype(np.float32)[:, None])
+    return np.array(order), np.array(scale), betas
+
+
+def to_scaled_layout(coeffs: np.ndarray, L: int) -> np.ndarray:
+    """Coefficients with SH index first (K, ...), in :func:`scaled_layout`'s rows (float32)."""
+    order, scale, _ = scaled_layout(L)
+    return (coeffs[order] * scale.reshape((-1,) + (1,) * (coeffs.ndim - 1))).astype(np.float32)
+
+
+def _scaled_bands(d, L):
+    """Yield ``(l, rows)``: band ``l`` of the SH basis of (V, 3) unit directions in
+    :func:`scaled_layout`'s rows divided by its scale, (2l + 1, V) float32, l = 0..L in turn;
+    one buffer is reused, so a band is valid until the next.
+
+    Seven numpy calls a band against :func:`_sh_bands`' eight and its sectoral fill: on
+    Neghip's ``pca256x26sh1600``, 24.8-26.2 against 26.5-27.8 ms a perspective recolour.
+    """
+    d = np.asarray(d, np.float32)
+    V = len(d)
+    x, y, z = (np.ascontiguousarray(d[:, i]) for i in range(3))
+    powers = _azimuthal_powers(x, y, L)
+    # ones: row l of band l's buffer (Q_ll = 1) is never written before band l, and the
+    # recurrence reads row l - 1 of band l - 2's (times beta = 0)
+    prev2, prev1, cur = (np.ones((L + 1, V), np.float32) for _ in range(3))
+    scratch = np.empty((max(L, 1), V), np.float32)
+    buffer = np.empty((2 * L + 1, V), np.float32)
+    betas = scaled_layout(L)[2]
+    for l in range(L + 1):
+        if l:
+            np.multiply(prev1[:l], z, out=cur[:l])
+            np.multiply(prev2[:l], betas[l], out=scratch[:l])
+            cur[:l] -= scratch[:l]
+        rows = buffer[:2 * l + 1]
+        rows[0] = cur[0]
+        if l:
+            np.multiply(cur[1:l + 1], powers[:, 1:l + 1], out=rows[1:].reshape(2, l, V))
+        yield l, rows
+        prev2, prev1, cur = prev1, cur, prev2
+
+
 def sh_basis_rows(d, L):
     """Float32 SH basis of (V, 3) unit directions as rows, shape (K, V).
 
@@ -297,16 +371,17 @@ def sh_basis_rows(d, L):
 
 def sh_dot_rows(coeffs: np.ndarray, d, L: int, out: np.ndarray | None = None) -> np.ndarray:
     """``sum_k coeffs[k, :, v] * Y_k(d_v)``, (C, V) float32, for coefficients ``coeffs``
-    (K, C, V) and (V, 3) unit directions, one band at a time.
+    (K, C, V) in :func:`scaled_layout`'s rows (:func:`to_scaled_layout`) and (V, 3) unit
+    directions, one band at a time.
 
-    Same as ``np.einsum('kcv,kv->cv', coeffs, sh_basis_rows(d, L))`` without writing the
-    (K, V) basis and reading it back: at SH 1,600 on Neghip's 16,650 vertices (2 cores)
-    49 against 74 ms a frame (medians of 12).
+    Same as ``np.einsum('kcv,kv->cv', standard, sh_basis_rows(d, L))`` for the standard
+    coefficients, without writing the (K, V) basis and reading it back: at SH 1,600 on
+    Neghip's 16,650 vertices (2 cores) 49 against 74 ms a frame (medians of 12).
     """
     out = np.empty((coeffs.shape[1], len(d)), np.float32) if out is None else out
     out[...] = 0.0
     part = np.empty_like(out)
-    for l, rows in _sh_bands(d, L):
+    for l, rows in _scaled_bands(d, L):
         np.einsum("kcv,kv->cv", coeffs[l * l:(l + 1) ** 2], rows, out=part)
         out += part
     return out
@@ -490,9 +565,10 @@ class Recolourer:
     def _pca_cache(self) -> tuple[list[slice], list[np.ndarray]] | None:
         """Per-vertex SH coefficients rebuilt once from the clusters, with the vertices in
         cluster order (``_order``): the blocks of :func:`vertex_blocks` and each block's
-        coefficients, (K, C, n) float32, so that a band of a block is one contiguous run
-        (at ``pca256x26sh1600``'s size on Neghip 23-24 against 27-28 ms a product over a
-        (C, K, V) array's columns, FIGURES.md); None above ``PCA_CACHE_LIMIT`` bytes.
+        coefficients, (K, C, n) float32 (K in :func:`scaled_layout`'s rows), so that a
+        band of a block is one contiguous run (at ``pca256x26sh1600``'s size on Neghip
+        23-24 against 27-28 ms a product over a (C, K, V) array's columns, FIGURES.md);
+        None above ``PCA_CACHE_LIMIT`` bytes.
 
         Every vertex, seen or not: gathering the seen vertices' columns reads as many cache
         lines as all of them (FIGURES.md: in cluster order 84 % of the 16-vertex runs hold a
@@ -508,9 +584,10 @@ class Recolourer:
             blocks = vertex_blocks(v)
             caches = [np.empty((k * c, s.stop - s.start), np.float32) for s in blocks]
             step = max(1, CACHE_PRODUCT_BYTES // (c * k * 4))
-            for q in range(q_count):
-                basis = m.bases[q].transpose(2, 1, 0).reshape(k * c, n_weights)  # rows (k, c)
-                mean = m.means[q].T.reshape(k * c, 1)
+            for q in range(q_count):                 # rows (k, c), k in sh_dot_rows' layout
+                basis = to_scaled_layout(m.bases[q].transpose(2, 1, 0), self.order).reshape(
+                    k * c, n_weights)
+                mean = to_scaled_layout(m.means[q].T, self.order).reshape(k * c, 1)
                 for a in range(self._bounds[q], self._bounds[q + 1], step):
                     b = min(a + step, self._bounds[q + 1])
                     for s, x in zip(blocks, caches):          # the run's part in each block

@@ -181,14 +181,17 @@ def test_facing_vertices_are_those_of_the_triangles_facing_the_eye():
 
 def test_sh_dot_rows_equals_the_basis_product():
     rng = np.random.default_rng(5)
-    for L in (0, 3, 12):
+    for L in (0, 1, 3, 12, 39):
         v, K = 37, (L + 1) ** 2
         d = recolour.normalize(rng.standard_normal((v, 3)))
-        coeffs = rng.standard_normal((K, 3, 2 * v)).astype(np.float32)[:, :, ::2]  # a view
-        want = np.einsum("kcv,kv->cv", coeffs, recolour.sh_basis_rows(d, L))
+        standard = rng.standard_normal((K, 3, v)).astype(np.float32)
+        want = np.einsum("kcv,kv->cv", standard, recolour.sh_basis_rows(d, L))
+        coeffs = np.zeros((K, 3, 2 * v), np.float32)[:, :, ::2]            # a view
+        coeffs[...] = recolour.to_scaled_layout(standard, L)
         out = np.full((3, 2 * v), 7.0, np.float32)
         got = recolour.sh_dot_rows(coeffs, d, L, out=out[:, 1::2])
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+        # two float32 sums of K terms of unit size: their rounding grows as sqrt(K)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=4e-6 * K ** 0.5)
         assert np.all(out[:, ::2] == 7.0)                          # only its view written
 
 
@@ -352,9 +355,11 @@ def test_per_vertex_paths_run_in_blocks_on_threads(monkeypatch):
     pca = PCAModel(rng.standard_normal((v, 3)), rng.integers(0, 4, v),
                    rng.standard_normal((4, 4, K)), rng.standard_normal((4, 3, 4, K)))
     threads = []
-    bands = recolour._sh_bands                       # the basis of both per-vertex paths
+    bands, scaled = recolour._sh_bands, recolour._scaled_bands   # the SH and PCA paths' bases
     monkeypatch.setattr(recolour, "_sh_bands", lambda d, L, out=None: threads.append(
         threading.current_thread().name) or bands(d, L, out))
+    monkeypatch.setattr(recolour, "_scaled_bands", lambda d, L: threads.append(
+        threading.current_thread().name) or scaled(d, L))
     for model in (shm, pca):
         threads.clear()
         got = recolour.Recolourer(model).colours(dirs)
