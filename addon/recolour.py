@@ -209,21 +209,6 @@ def sh_basis_one(d, L: int) -> np.ndarray:
     return np.array(out, np.float32)
 
 
-@lru_cache(maxsize=None)
-def _recurrence_constants(L):
-    """Per band ``l``: the ``a`` and ``a*b`` factors of ``sh._legendre_rows`` for every
-    ``m < l`` (float32 columns). At ``m = l - 1``, ``b`` is 0 and ``a = sqrt(2l + 1)``: the
-    first step off the sectoral term is the same recurrence."""
-    out = []
-    for l in range(L + 1):
-        m = np.arange(l, dtype=np.float64)
-        a = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
-        b = np.sqrt(np.clip((l - 1.0) ** 2 - m * m, 0.0, None) /
-                    max(4.0 * (l - 1.0) ** 2 - 1.0, 1.0))
-        out.append((a.astype(np.float32)[:, None], (a * b).astype(np.float32)[:, None]))
-    return out
-
-
 def _azimuthal_powers(x: np.ndarray, y: np.ndarray, L: int) -> np.ndarray:
     """(2, L + 1, V) float32: ``sqrt(2)`` times the real, then the imaginary parts of
     ``(x + iy)^m`` (1 and 0 at ``m = 0``), for (V,) float32 ``x``, ``y``.
@@ -246,40 +231,6 @@ def _azimuthal_powers(x: np.ndarray, y: np.ndarray, L: int) -> np.ndarray:
     np.multiply(w.real[1:], s, out=out[0, 1:])
     np.multiply(w.imag[1:], s, out=out[1, 1:])
     return out
-
-
-def _sh_bands(d, L, out=None):
-    """Yield ``(l, rows)``: the float32 SH basis of band ``l`` of (V, 3) unit directions,
-    (2l + 1, V), for l = 0..L in turn (:func:`sh_basis_rows`).
-
-    ``out``: (K, V) float32 that the bands are written into (each ``rows`` a view of it);
-    without it one (2L + 1, V) buffer is reused, so a band is valid until the next.
-    """
-    d = np.asarray(d, np.float32)
-    V = len(d)
-    x, y, z = (np.ascontiguousarray(d[:, i]) for i in range(3))
-    re, im = _azimuthal_powers(x, y, L)
-    # at m = l - 1 the recurrence reads row l - 1 of band l - 2, never written (times a*b = 0)
-    prev2, prev1, cur, scratch = (np.zeros((L + 1, V), np.float32) for _ in range(4))
-    buffer = np.empty((2 * L + 1, V), np.float32) if out is None else None
-    sectoral = 0.5 / np.sqrt(np.pi)
-    consts = _recurrence_constants(L)
-    for l in range(L + 1):
-        if l:
-            a, ab = consts[l]
-            np.multiply(prev1[:l], z, out=cur[:l])
-            cur[:l] *= a
-            np.multiply(prev2[:l], ab, out=scratch[:l])
-            cur[:l] -= scratch[:l]
-            sectoral *= np.sqrt((2.0 * l + 1.0) / (2.0 * l))
-        cur[l] = sectoral
-        rows = buffer[:2 * l + 1] if out is None else out[l * l:(l + 1) ** 2]
-        rows[l] = cur[0]
-        if l:
-            np.multiply(cur[1:l + 1], re[1:l + 1], out=rows[l + 1:])
-            np.multiply(cur[1:l + 1], im[1:l + 1], out=rows[:l][::-1])
-        yield l, rows
-        prev2, prev1, cur = prev1, cur, prev2
 
 
 @lru_cache(maxsize=None)
@@ -329,8 +280,8 @@ def _scaled_bands(d, L):
     :func:`scaled_layout`'s rows divided by its scale, (2l + 1, V) float32, l = 0..L in turn;
     one buffer is reused, so a band is valid until the next.
 
-    Seven numpy calls a band against :func:`_sh_bands`' eight and its sectoral fill: on
-    Neghip's ``pca256x26sh1600``, 24.8-26.2 against 26.5-27.8 ms a perspective recolour.
+    Five numpy calls a band, against eight for the standard rows it replaced (on Neghip's
+    ``pca256x26sh1600`` 24.8-26.2 against 26.5-27.8 ms a perspective recolour).
     """
     d = np.asarray(d, np.float32)
     V = len(d)
@@ -358,14 +309,18 @@ def _scaled_bands(d, L):
 def sh_basis_rows(d, L):
     """Float32 SH basis of (V, 3) unit directions as rows, shape (K, V).
 
-    The recurrences of ``sh.sh_basis`` vectorised over ``m`` and written in place in float32
-    (into preallocated rows; the real basis' sqrt(2) folded into the powers of ``x + iy``):
-    about 15x faster than ``sh.sh_basis(...).astype(float32)`` on 16k directions, equal to it
-    within 3e-5 up to L = 39.
+    The recurrences of ``sh.sh_basis`` vectorised over ``m`` in float32 (:func:`_scaled_bands`,
+    the real basis' sqrt(2) folded into the powers of ``x + iy``), each band scaled back into
+    the standard rows: about 15x faster than ``sh.sh_basis(...).astype(float32)`` on 16k
+    directions, equal to it within 3e-5 up to L = 39.
     """
+    scale = scaled_layout(L)[1].astype(np.float32)[:, None]
     out = np.empty(((L + 1) ** 2, len(d)), np.float32)
-    for _ in _sh_bands(d, L, out):
-        pass
+    for l, rows in _scaled_bands(d, L):
+        band = out[l * l:(l + 1) ** 2]              # standard: m = -l..l
+        s = scale[l * l:(l + 1) ** 2]
+        np.multiply(rows[:l + 1], s[:l + 1], out=band[l:])
+        np.multiply(rows[l + 1:], s[l + 1:], out=band[:l][::-1])
     return out
 
 

@@ -355,11 +355,9 @@ def test_per_vertex_paths_run_in_blocks_on_threads(monkeypatch):
     pca = PCAModel(rng.standard_normal((v, 3)), rng.integers(0, 4, v),
                    rng.standard_normal((4, 4, K)), rng.standard_normal((4, 3, 4, K)))
     threads = []
-    bands, scaled = recolour._sh_bands, recolour._scaled_bands   # the SH and PCA paths' bases
-    monkeypatch.setattr(recolour, "_sh_bands", lambda d, L, out=None: threads.append(
-        threading.current_thread().name) or bands(d, L, out))
+    bands = recolour._scaled_bands                   # the basis of both per-vertex paths
     monkeypatch.setattr(recolour, "_scaled_bands", lambda d, L: threads.append(
-        threading.current_thread().name) or scaled(d, L))
+        threading.current_thread().name) or bands(d, L))
     for model in (shm, pca):
         threads.clear()
         got = recolour.Recolourer(model).colours(dirs)
