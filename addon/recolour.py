@@ -233,6 +233,11 @@ def _azimuthal_powers(x: np.ndarray, y: np.ndarray, L: int) -> np.ndarray:
     return out
 
 
+#: Highest SH order of :func:`scaled_layout`: its scales reach 2.9e29 there (float32 ends at
+#: 3.4e38, near L = 130) and the scaled basis stays above float32's smallest normal numbers.
+SCALED_MAX_ORDER = 100
+
+
 @lru_cache(maxsize=None)
 def scaled_layout(L: int) -> tuple[np.ndarray, np.ndarray, list]:
     """The row layout of :func:`sh_dot_rows`' coefficients: ``(order, scale, betas)``.
@@ -247,7 +252,14 @@ def scaled_layout(L: int) -> tuple[np.ndarray, np.ndarray, list]:
     order : (K,) int, the standard SH index of each row
     scale : (K,) float64, ``c_l|m|`` of each row (up to 1.2e11 at L = 39: float32 holds it)
     betas : per band ``l``, (l, 1) float32 ``beta_lm`` for ``m < l`` (0 at ``m = l - 1``)
+
+    Raises
+    ------
+    ValueError
+        above ``SCALED_MAX_ORDER``.
     """
+    if L > SCALED_MAX_ORDER:
+        raise ValueError(f"SH order {L} is above the scaled layout's {SCALED_MAX_ORDER}")
     c = np.zeros((L + 1, L + 1))
     sectoral = 0.5 / np.sqrt(np.pi)
     for m in range(L + 1):
@@ -312,8 +324,11 @@ def sh_basis_rows(d, L):
     The recurrences of ``sh.sh_basis`` vectorised over ``m`` in float32 (:func:`_scaled_bands`,
     the real basis' sqrt(2) folded into the powers of ``x + iy``), each band scaled back into
     the standard rows: about 15x faster than ``sh.sh_basis(...).astype(float32)`` on 16k
-    directions, equal to it within 3e-5 up to L = 39.
+    directions, equal to it within 3e-5 up to L = 39. Above ``SCALED_MAX_ORDER``:
+    ``sh.sh_basis`` in float32.
     """
+    if L > SCALED_MAX_ORDER:
+        return np.ascontiguousarray(sh_basis32(d, L).T)
     scale = scaled_layout(L)[1].astype(np.float32)[:, None]
     out = np.empty(((L + 1) ** 2, len(d)), np.float32)
     for l, rows in _scaled_bands(d, L):
@@ -523,7 +538,7 @@ class Recolourer:
         coefficients, (K, C, n) float32 (K in :func:`scaled_layout`'s rows), so that a
         band of a block is one contiguous run (at ``pca256x26sh1600``'s size on Neghip
         23-24 against 27-28 ms a product over a (C, K, V) array's columns, FIGURES.md);
-        None above ``PCA_CACHE_LIMIT`` bytes.
+        None above ``PCA_CACHE_LIMIT`` bytes or ``SCALED_MAX_ORDER``.
 
         Every vertex, seen or not: gathering the seen vertices' columns reads as many cache
         lines as all of them (FIGURES.md: in cluster order 84 % of the 16-vertex runs hold a
@@ -534,7 +549,7 @@ class Recolourer:
             m = self.model
             q_count, n_weights, c, k = m.bases.shape
             v = self.n_vertices
-            if v * c * k * 4 > PCA_CACHE_LIMIT:
+            if v * c * k * 4 > PCA_CACHE_LIMIT or self.order > SCALED_MAX_ORDER:
                 return None
             blocks = vertex_blocks(v)
             caches = [np.empty((k * c, s.stop - s.start), np.float32) for s in blocks]

@@ -195,6 +195,21 @@ def test_sh_dot_rows_equals_the_basis_product():
         assert np.all(out[:, ::2] == 7.0)                          # only its view written
 
 
+def test_pca_per_vertex_above_the_scaled_layouts_order_evaluates_the_model():
+    from pvrt.addon.pca import PCAModel
+    L = recolour.SCALED_MAX_ORDER + 1                  # its scales would leave float32
+    with pytest.raises(ValueError, match="above the scaled layout"):
+        recolour.scaled_layout(L)
+    rng = np.random.default_rng(9)
+    v, K = 6, (L + 1) ** 2
+    model = PCAModel(rng.standard_normal((v, 2)), rng.integers(0, 2, v),
+                     rng.standard_normal((2, 4, K)), rng.standard_normal((2, 2, 4, K)))
+    dirs = recolour.normalize(rng.standard_normal((v, 3)))
+    r = recolour.Recolourer(model)
+    np.testing.assert_allclose(r.colours(dirs), model.evaluate(dirs), rtol=1e-5, atol=1e-4)
+    assert r._pca_cache() is None
+
+
 def _front_vertices(obj, eye):
     """Vertices of the polygons Blender itself finds facing ``eye`` (its own normals)."""
     mesh = obj.data
@@ -1149,13 +1164,16 @@ def test_sparse_mode_is_shown_from_the_sidebar_and_follows_the_scene_camera():
     assert "no fitted model" in obj["pvrt_live_status"]
 
 
-@pytest.mark.parametrize("L", [0, 1, 2, 3, 6, 12, 19, 29, 39])
+@pytest.mark.parametrize("L", [0, 1, 2, 3, 6, 12, 19, 29, 39, recolour.SCALED_MAX_ORDER,
+                               recolour.SCALED_MAX_ORDER + 1])
 def test_float32_basis_rows_match_sh_basis(L):
     rng = np.random.default_rng(L)
     d = recolour.normalize(rng.standard_normal((200, 3)))
     d[0] = (0.0, 0.0, 1.0)
     d[1] = (0.0, 0.0, -1.0)
-    np.testing.assert_allclose(recolour.sh_basis_rows(d, L).T, sh.sh_basis(d, L), atol=3e-5)
+    # float32 rounding grows with the order: 3e-5 up to L = 39, 6e-5 at 100
+    atol = 3e-5 if L <= 39 else 1e-4
+    np.testing.assert_allclose(recolour.sh_basis_rows(d, L).T, sh.sh_basis(d, L), atol=atol)
 
 
 def test_animation_render_follows_the_camera_natively(tmp_path):
