@@ -256,7 +256,11 @@ def main(argv=None):
     result["goals"] = {
         "sh49_one_direction>=200/s": rc["sh49_one_direction"]["recolours_per_s"] >= 200,
         "sh400_one_direction>=60/s": rc["sh400_one_direction"]["recolours_per_s"] >= 60,
-        "sh49_per_vertex>=30/s": rc["sh49_per_vertex"]["recolours_per_s"] >= 30}
+        "sh49_per_vertex>=30/s": rc["sh49_per_vertex"]["recolours_per_s"] >= 30,
+        # issue 15: the modes `./pvrt fit --bytes 300,1200` chooses on Neghip
+        **{f"{name}_{path}>={goal}/s": rc[f"{name}_{path}"]["recolours_per_s"] >= goal
+           for name in ("pca96x28sh900", "pca256x26sh1600")
+           for path, goal in (("one_direction", 200), ("per_vertex", 30))}}
     print(json.dumps(result))
 
 
