@@ -166,12 +166,8 @@ def _scalar_constants(L: int) -> tuple:
     """Per band ``l``: ((a, a*b) per m < l-1, sqrt(2l+1), the sectoral factor)."""
     bands = []
     for l in range(L + 1):
-        ab = []
-        for m in range(l - 1):
-            a = math.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
-            b = math.sqrt(((l - 1.0) ** 2 - m * m) / (4.0 * (l - 1.0) ** 2 - 1.0))
-            ab.append((a, a * b))
-        bands.append((tuple(ab), math.sqrt(2.0 * l + 1.0),
+        a, b = (f[:max(l - 1, 0)] for f in sh.legendre_factors(l))
+        bands.append((tuple(zip(a.tolist(), (a * b).tolist())), math.sqrt(2.0 * l + 1.0),
                       math.sqrt((2.0 * l + 1.0) / (2.0 * l)) if l else 1.0))
     return tuple(bands)
 
@@ -262,20 +258,16 @@ def scaled_layout(L: int) -> tuple[np.ndarray, np.ndarray, list]:
         raise ValueError(f"SH order {L} is above the scaled layout's {SCALED_MAX_ORDER}")
     c = np.zeros((L + 1, L + 1))
     sectoral = 0.5 / np.sqrt(np.pi)
-    for m in range(L + 1):
-        if m:
-            sectoral *= np.sqrt((2.0 * m + 1.0) / (2.0 * m))
-        c[m, m] = sectoral
-        for l in range(m + 1, L + 1):
-            c[l, m] = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m)) * c[l - 1, m]
     order, scale, betas = [], [], []
     for l in range(L + 1):
+        a, b = sh.legendre_factors(l)
+        if l:
+            sectoral *= np.sqrt((2.0 * l + 1.0) / (2.0 * l))
+            c[l, :l] = a * c[l - 1, :l]
+        c[l, l] = sectoral
         m = np.arange(1, l + 1)
         order += [l * l + l, *(l * l + l + m), *(l * l + l - m)]
         scale += [c[l, 0], *c[l, 1:l + 1], *c[l, 1:l + 1]]
-        m = np.arange(l, dtype=np.float64)
-        b = np.sqrt(np.clip((l - 1.0) ** 2 - m * m, 0.0, None) /
-                    max(4.0 * (l - 1.0) ** 2 - 1.0, 1.0))
         beta = b * c[l - 2, :l] / c[l - 1, :l] if l >= 2 else np.zeros(l)
         betas.append(beta.astype(np.float32)[:, None])
     return np.array(order), np.array(scale), betas
@@ -302,7 +294,7 @@ def _scaled_bands(d, L):
     # ones: row l of band l's buffer (Q_ll = 1) is never written before band l, and the
     # recurrence reads row l - 1 of band l - 2's (times beta = 0)
     prev2, prev1, cur = (np.ones((L + 1, V), np.float32) for _ in range(3))
-    scratch = np.empty((max(L, 1), V), np.float32)
+    scratch = np.empty((L, V), np.float32)
     buffer = np.empty((2 * L + 1, V), np.float32)
     betas = scaled_layout(L)[2]
     for l in range(L + 1):

@@ -53,6 +53,15 @@ def _azimuthal(x: np.ndarray, y: np.ndarray, L: int) -> tuple[np.ndarray, np.nda
     return re, im
 
 
+def legendre_factors(l: int) -> tuple[np.ndarray, np.ndarray]:
+    """``a`` and ``b`` of :func:`_legendre_rows`' recurrence at band ``l`` for ``m = 0..l-1``,
+    (l,) float64 each; at ``m = l - 1`` (its first step) ``b`` is 0 and ``a = sqrt(2l+1)``."""
+    m = np.arange(l, dtype=np.float64)
+    a = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
+    b = np.sqrt(np.clip((l - 1.0) ** 2 - m * m, 0.0, None) / max(4.0 * (l - 1.0) ** 2 - 1.0, 1.0))
+    return a, b
+
+
 def _legendre_rows(z: np.ndarray, L: int):
     """Yield ``(l, Q)`` with ``Q`` (l+1, N): ``Q[m] = Pbar_l^m(z) / sin(theta)^m``.
 
@@ -66,10 +75,8 @@ def _legendre_rows(z: np.ndarray, L: int):
     sectoral = 0.5 / np.sqrt(np.pi)
     for l in range(L + 1):
         cur = np.empty((l + 1, z.size))
-        m = np.arange(l - 1)[:, None]
         if l >= 2:
-            a = np.sqrt((4.0 * l * l - 1.0) / (l * l - m * m))
-            b = np.sqrt(((l - 1.0) ** 2 - m * m) / (4.0 * (l - 1.0) ** 2 - 1.0))
+            a, b = (f[:l - 1, None] for f in legendre_factors(l))
             cur[:l - 1] = a * (z * prev1[:l - 1] - b * prev2[:l - 1])
         if l >= 1:
             cur[l - 1] = np.sqrt(2.0 * l + 1.0) * z * prev1[l - 1]
